@@ -1,0 +1,39 @@
+"""ndsweep: JAX-accelerated dynamics of a wheeled robot climbing a small step on a
+deformable tire (the elastic-wheel model of "Dynamics of Step-climbing with Deformable
+Wheels"), with event-based floor contact, thresholds and parametric sweeps."""
+
+import jax
+
+# 64-bit floats everywhere: thresholds are found to 1e-4 of the static torque and events
+# to 1e-9 of the wheelbase.
+jax.config.update("jax_enable_x64", True)
+
+from ._cart import Cart as Cart  # noqa: E402
+from ._cart import from_groups as from_groups  # noqa: E402
+from ._cart import load_cart as load_cart  # noqa: E402
+from ._cart import to_groups as to_groups  # noqa: E402
+from ._errors import UserError as UserError  # noqa: E402
+from ._groups import GROUP_NAMES as GROUP_NAMES  # noqa: E402
+from ._groups import Groups as Groups  # noqa: E402
+from ._inputs import TorqueInput as TorqueInput  # noqa: E402
+from ._inputs import ramp_input as ramp_input  # noqa: E402
+from ._inputs import step_input as step_input  # noqa: E402
+from ._integrate import STATUS_NAMES as STATUS_NAMES  # noqa: E402
+from ._integrate import RunResult as RunResult  # noqa: E402
+from ._integrate import SolverSettings as SolverSettings  # noqa: E402
+from ._integrate import Status as Status  # noqa: E402
+from ._integrate import simulate as simulate  # noqa: E402
+from ._integrate import simulate_jit as simulate_jit  # noqa: E402
+from ._static import start_angle as start_angle  # noqa: E402
+from ._static import static_torque as static_torque  # noqa: E402
+from ._static import static_torque_along_climb as static_torque_along_climb  # noqa: E402
+from ._thresholds import Threshold as Threshold  # noqa: E402
+from ._thresholds import min_climb_torque as min_climb_torque  # noqa: E402
+from ._thresholds import min_climb_torque_jit as min_climb_torque_jit  # noqa: E402
+from ._thresholds import ramp_horizon as ramp_horizon  # noqa: E402
+from ._thresholds import ramp_threshold as ramp_threshold  # noqa: E402
+from ._thresholds import ramp_threshold_jit as ramp_threshold_jit  # noqa: E402
+from ._trajectory import trajectory as trajectory  # noqa: E402
+from ._trajectory import trajectory_to_si as trajectory_to_si  # noqa: E402
+
+__version__ = "0.1.0"

@@ -1,0 +1,185 @@
+"""Cart files (TOML, SI units), their validation, and conversion to non-dimensional groups."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+from ._errors import UserError
+from ._groups import Groups
+
+#: Cart keys, their SI units and a one-line meaning (used for validation and messages).
+CART_KEYS = {
+    "mass": ("kg", "cart mass m"),
+    "wheelbase": ("m", "wheelbase b (front to rear wheel centre)"),
+    "wheel_radius": ("m", "undeformed wheel radius r"),
+    "cm_behind": ("m", "centre of mass behind the front wheel centre, c_x"),
+    "cm_above": ("m", "centre of mass above the front wheel centre, c_y"),
+    "pitch_inertia": ("kg m^2", "pitch inertia about the centre of mass, I"),
+    "k_radial": ("N/m", "radial tire stiffness at the corner, k_c"),
+    "k_vertical": ("N/m", "vertical tire stiffness on the floor, k_v"),
+    "damping": ("N s/m", "damping of both tire dampers, k_d"),
+    "preload": ("N m", "preload torque T_pre before the input starts"),
+    "gravity": ("m/s^2", "gravitational acceleration g"),
+}
+_OPTIONAL_TEXT_KEYS = ("name",)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cart:
+    """A dimensional cart (SI units). Construct with `Cart(...)` or `load_cart(path)`;
+    the constructor validates every field."""
+
+    mass: float
+    wheelbase: float
+    wheel_radius: float
+    cm_behind: float
+    cm_above: float
+    pitch_inertia: float
+    k_radial: float
+    k_vertical: float
+    damping: float
+    preload: float
+    gravity: float = 9.81
+    name: str = ""
+
+    def __post_init__(self):
+        for key in CART_KEYS:
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise UserError(f"cart key '{key}' must be a finite number, got {v!r}")
+            object.__setattr__(self, key, float(v))
+        for key in ("mass", "wheelbase", "wheel_radius", "pitch_inertia", "k_radial",
+                    "k_vertical", "gravity"):
+            if getattr(self, key) <= 0:
+                raise UserError(f"cart key '{key}' must be positive, got {getattr(self, key)}")
+        for key in ("damping", "preload"):
+            if getattr(self, key) < 0:
+                raise UserError(f"cart key '{key}' must be >= 0, got {getattr(self, key)}")
+        if self.wheelbase <= 2 * self.wheel_radius:
+            raise UserError(
+                f"cart key 'wheelbase' ({self.wheelbase} m) is too short for the geometry: "
+                f"it must exceed two wheel radii ({2 * self.wheel_radius} m)"
+            )
+        if not (self.cm_behind < self.wheelbase):
+            raise UserError(
+                f"cart key 'cm_behind' ({self.cm_behind} m) must be less than the wheelbase "
+                f"({self.wheelbase} m): the centre of mass would lie behind the rear wheel"
+            )
+
+    # Units of the non-dimensional form.
+    @property
+    def torque_unit(self) -> float:
+        """m g b [N m]."""
+        return self.mass * self.gravity * self.wheelbase
+
+    @property
+    def time_unit(self) -> float:
+        """sqrt(b/g) [s]."""
+        return math.sqrt(self.wheelbase / self.gravity)
+
+    def replace(self, **changes) -> Cart:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in CART_KEYS}
+
+
+def check_step_height(cart: Cart, step_height: float) -> None:
+    """Raise UserError unless 0 < h < r."""
+    if not math.isfinite(step_height) or step_height <= 0:
+        raise UserError(f"step_height must be positive, got {step_height}")
+    if step_height >= cart.wheel_radius:
+        raise UserError(
+            f"step_height ({step_height} m) must be less than wheel_radius "
+            f"({cart.wheel_radius} m): the model only holds for h < r"
+        )
+
+
+def to_groups(cart: Cart, step_height: float, clamp_floor: bool = False) -> Groups:
+    """The non-dimensional groups of a cart on a step of height `step_height` [m]."""
+    check_step_height(cart, step_height)
+    m, g, b, r = cart.mass, cart.gravity, cart.wheelbase, cart.wheel_radius
+    return Groups(
+        h_r=step_height / r,
+        b_r=b / r,
+        cx_b=cart.cm_behind / b,
+        cy_b=cart.cm_above / b,
+        K=cart.k_radial * b / (m * g),
+        K_v=cart.k_vertical * b / (m * g),
+        D=cart.damping * math.sqrt(b / g) / m,
+        I_mb2=cart.pitch_inertia / (m * b**2),
+        preload_mgb=cart.preload / (m * g * b),
+        clamp_floor=1.0 if clamp_floor else 0.0,
+    )
+
+
+def from_groups(groups: Groups, mass: float, wheelbase: float, gravity: float = 9.81):
+    """A dimensional cart and step height [m] with the given groups, mass, wheelbase and g.
+
+    Returns:
+        (cart, step_height)
+    """
+    gd = groups.as_dict()
+    m, b, g = mass, wheelbase, gravity
+    r = b / gd["b_r"]
+    cart = Cart(
+        mass=m,
+        wheelbase=b,
+        wheel_radius=r,
+        cm_behind=gd["cx_b"] * b,
+        cm_above=gd["cy_b"] * b,
+        pitch_inertia=gd["I_mb2"] * m * b**2,
+        k_radial=gd["K"] * m * g / b,
+        k_vertical=gd["K_v"] * m * g / b,
+        damping=gd["D"] * m / math.sqrt(b / g),
+        preload=gd["preload_mgb"] * m * g * b,
+        gravity=g,
+    )
+    return cart, gd["h_r"] * r
+
+
+def parse_cart_dict(data: dict, source: str = "cart") -> Cart:
+    """Build a Cart from a dict of TOML keys, naming any unknown or missing key."""
+    for key in data:
+        if key not in CART_KEYS and key not in _OPTIONAL_TEXT_KEYS:
+            raise UserError(f"{source}: unknown cart key '{key}' (known: {', '.join(CART_KEYS)})")
+    missing = [k for k in CART_KEYS if k not in data and k != "gravity"]
+    if missing:
+        raise UserError(f"{source}: missing cart key '{missing[0]}'")
+    try:
+        return Cart(**data)
+    except UserError as err:
+        raise UserError(f"{source}: {err}") from None
+
+
+def load_cart(path: str | Path, overrides: dict | None = None) -> Cart:
+    """Read and validate a TOML cart file; `overrides` (key -> value) replace file values."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"cart file not found: {path}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise UserError(f"{path}: not valid TOML ({err})") from None
+    data.update(overrides or {})
+    return parse_cart_dict(data, source=str(path))
+
+
+def parse_set_options(items: list[str] | None) -> dict:
+    """Parse CLI `--set key=value` items into a dict of floats."""
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep:
+            raise UserError(f"--set expects key=value, got '{item}'")
+        if key not in CART_KEYS:
+            raise UserError(f"--set: unknown cart key '{key}' (known: {', '.join(CART_KEYS)})")
+        try:
+            out[key] = float(value)
+        except ValueError:
+            raise UserError(f"--set {key}: '{value}' is not a number") from None
+    return out

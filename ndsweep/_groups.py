@@ -1,0 +1,75 @@
+"""Non-dimensional groups of the elastic-wheel model (MODEL.md, "Non-dimensional form").
+
+Length unit b (wheelbase), mass unit m, time unit sqrt(b/g). Everything the simulation
+needs is a function of these groups, so two carts with equal groups behave identically.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+#: Names of the groups, in a fixed order (this is also their column order in results).
+GROUP_NAMES = ("h_r", "b_r", "cx_b", "cy_b", "K", "K_v", "D", "I_mb2", "preload_mgb")
+
+
+class Groups(eqx.Module):
+    """The non-dimensional groups of one design (or, batched, of many).
+
+    Attributes:
+        h_r: step height over undeformed wheel radius, h/r (0 < h/r < 1).
+        b_r: wheelbase over wheel radius, b/r.
+        cx_b, cy_b: centre of mass behind / above the front wheel centre, over b.
+        K: radial tire stiffness k_c b/(m g).
+        K_v: vertical (floor) tire stiffness k_v b/(m g).
+        D: damping of both dampers k_d sqrt(b/g)/m.
+        I_mb2: pitch inertia about the CM, I/(m b^2).
+        preload_mgb: preload torque T_pre/(m g b).
+        clamp_floor: 1.0 to clamp the floor spring-damper force at zero (it cannot pull),
+            0.0 for the paper's unclamped spring-damper (the default).
+    """
+
+    h_r: Float[Array, ""]
+    b_r: Float[Array, ""]
+    cx_b: Float[Array, ""]
+    cy_b: Float[Array, ""]
+    K: Float[Array, ""]
+    K_v: Float[Array, ""]
+    D: Float[Array, ""]
+    I_mb2: Float[Array, ""]
+    preload_mgb: Float[Array, ""]
+    clamp_floor: Float[Array, ""] = eqx.field(default=0.0)
+
+    def __init__(self, h_r, b_r, cx_b, cy_b, K, K_v, D, I_mb2, preload_mgb, clamp_floor=0.0):
+        as_f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+        self.h_r, self.b_r, self.cx_b, self.cy_b = map(as_f, (h_r, b_r, cx_b, cy_b))
+        self.K, self.K_v, self.D, self.I_mb2 = map(as_f, (K, K_v, D, I_mb2))
+        self.preload_mgb = as_f(preload_mgb)
+        self.clamp_floor = as_f(clamp_floor)
+
+    # Derived lengths, in units of b.
+    @property
+    def r(self):
+        """Undeformed wheel radius r/b."""
+        return 1.0 / self.b_r
+
+    @property
+    def h(self):
+        """Step height h/b."""
+        return self.h_r / self.b_r
+
+    @property
+    def e(self):
+        """Height of the wheel centre above the step corner on the lower floor, (r - h)/b."""
+        return self.r - self.h
+
+    def as_dict(self) -> dict[str, float]:
+        """The groups as plain floats (unbatched designs only)."""
+        return {n: float(getattr(self, n)) for n in GROUP_NAMES}
+
+    def replace(self, **changes) -> Groups:
+        """A copy with some groups changed."""
+        d = {n: getattr(self, n) for n in (*GROUP_NAMES, "clamp_floor")}
+        d.update(changes)
+        return Groups(**d)

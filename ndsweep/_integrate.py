@@ -1,0 +1,322 @@
+"""Integration of one design with event-based switching of the floor contact.
+
+A run is a sequence of diffrax solves ("segments"). Each segment integrates one regime
+(floor contact on or off) and stops at the first of: the floor event delta = 0 (lift-off or
+landing, located by `diffrax.Event` root-finding), the top event theta = pi/2 (climbed), or
+the horizon. After a floor event the run restarts in the other regime, as many times as the
+motion needs. The segments are driven by a `lax.while_loop`, so a whole run is one jitted,
+vmappable function (`simulate`); `trajectory` drives the same segment step from Python to
+keep the time series.
+
+Restart guard: each regime's floor event is one-sided, the crossing that leaves the regime
+(delta falls through 0 in contact, -delta falls through 0 in flight), so the round-off
+residue of delta at the restart instant cannot re-trigger it. Short bounces inside one step
+are caught by capping the step at a fraction of the shortest natural period.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from ._groups import Groups
+from ._physics import corner_forces, equilibrium, floor_penetration, vector_field
+
+
+class Status(enum.IntEnum):
+    """Why a run ended the way it did. OK covers both climbed and not climbed in time."""
+
+    OK = 0
+    STEP_LIMIT = 1  # a segment used up max_steps
+    NONFINITE = 2  # the state became NaN or infinite
+    TOO_MANY_SWITCHES = 3  # more floor-contact switches than max_switches
+    CORNER_SEPARATION = 4  # F_N < 0 at some step: the tire would pull on the corner
+    NO_EQUILIBRIUM = 5  # no rest state in floor contact under the preload
+    SOLVER_FAILURE = 6  # any other solver or root-finder failure
+    NO_CLIMB_IN_BRACKET = 7  # threshold search: even the bracket's top torque did not climb
+
+
+STATUS_NAMES = tuple(s.name.lower() for s in Status)
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverSettings:
+    """Static solver settings (hashable, so jit specialises on them once).
+
+    Attributes:
+        rtol, atol: tolerances of the adaptive Tsit5 step (on the non-dimensional state).
+        max_steps: step budget of one segment.
+        max_switches: floor-contact switches allowed before the run is abandoned.
+        dtmax_fraction: step cap as a fraction of the shortest natural period
+            2 pi / sqrt(max(K, K_v)), so that a bounce cannot hide inside one step.
+        event_tol: tolerance of the Newton root-find of event times.
+    """
+
+    rtol: float = 1e-7
+    atol: float = 1e-9
+    max_steps: int = 20_000
+    max_switches: int = 200
+    dtmax_fraction: float = 0.1
+    event_tol: float = 1e-13
+
+
+class RunResult(eqx.Module):
+    """Outcome of one run (all non-dimensional; times over sqrt(b/g)).
+
+    `t_liftoff` is the first loss of floor contact, `liftoff_torque` the applied torque at
+    the last loss of floor contact (the ramp threshold when `climbed`), NaN if none.
+    `max_switch_delta` is the largest |delta| at a switch (a check on the event location).
+    """
+
+    climbed: jax.Array
+    status: jax.Array
+    t_end: jax.Array
+    t_liftoff: jax.Array
+    t_top: jax.Array
+    n_switches: jax.Array
+    max_compression: jax.Array
+    max_mu_c: jax.Array
+    min_F_N: jax.Array
+    steps: jax.Array
+    liftoff_torque: jax.Array
+    max_switch_delta: jax.Array
+
+
+# ----------------------------------------------------------------------------- solver
+def _diagnostics(t, y, args):
+    p, torque_input, _ = args
+    fn, _, mu = corner_forces(y, torque_input(t), p)
+    return jnp.stack([y[1], jnp.where(fn > 0, mu, -jnp.inf), fn])
+
+
+def _merge(a, b):
+    """Running (max c, max mu_c, min F_N)."""
+    return jnp.stack([jnp.maximum(a[0], b[0]), jnp.maximum(a[1], b[1]), jnp.minimum(a[2], b[2])])
+
+
+class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
+    """Wraps a solver and keeps, in its state, the running extremes of the compression,
+    the friction factor and the corner normal force at the accepted steps."""
+
+    solver: dfx.AbstractAdaptiveSolver
+
+    @property
+    def term_structure(self):
+        return self.solver.term_structure
+
+    @property
+    def interpolation_cls(self):  # pyright: ignore
+        return self.solver.interpolation_cls
+
+    @property
+    def term_compatible_contr_kwargs(self):
+        return self.solver.term_compatible_contr_kwargs
+
+    @property
+    def scan_kind(self):
+        # diffrax's ForwardMode looks through wrapped Runge-Kutta solvers for this.
+        return self.solver.scan_kind
+
+    def order(self, terms):
+        return self.solver.order(terms)
+
+    def error_order(self, terms):
+        return self.solver.error_order(terms)
+
+    def init(self, terms, t0, t1, y0, args):
+        return self.solver.init(terms, t0, t1, y0, args), _diagnostics(t0, y0, args)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        inner, extremes = solver_state
+        y1, err, dense, inner, result = self.solver.step(
+            terms, t0, t1, y0, args, inner, made_jump
+        )
+        # diffrax keeps the new solver state only when the step is accepted.
+        return y1, err, dense, (inner, _merge(extremes, _diagnostics(t1, y1, args))), result
+
+    def func(self, terms, t0, y0, args):
+        return self.solver.func(terms, t0, y0, args)
+
+
+def _floor_event(t, y, args, **kwargs):
+    p, _, contact = args
+    delta = floor_penetration(y[:2], p)
+    return jnp.where(contact, delta, -delta)
+
+
+def _top_event(t, y, args, **kwargs):
+    return y[0] - jnp.pi / 2
+
+
+def _segment(t0, y0, contact, t1, p, torque_input, settings: SolverSettings, save_steps: bool):
+    args = (p, torque_input, contact)
+    dtmax = settings.dtmax_fraction * 2 * jnp.pi / jnp.sqrt(jnp.maximum(p.K, p.K_v))
+    controller = dfx.PIDController(rtol=settings.rtol, atol=settings.atol, dtmax=dtmax)
+    event = dfx.Event(
+        [_floor_event, _top_event],
+        root_finder=optx.Newton(rtol=settings.event_tol, atol=settings.event_tol),
+        direction=[False, False],
+    )
+    if save_steps:
+        saveat = dfx.SaveAt(
+            subs=[dfx.SubSaveAt(t0=True, steps=True), dfx.SubSaveAt(t1=True)], solver_state=True
+        )
+    else:
+        saveat = dfx.SaveAt(t1=True, solver_state=True)
+    sol = dfx.diffeqsolve(
+        dfx.ODETerm(vector_field),
+        _TrackingSolver(dfx.Tsit5(scan_kind="lax")),
+        t0,
+        t1,
+        None,
+        y0,
+        args,
+        saveat=saveat,
+        stepsize_controller=controller,
+        event=event,
+        max_steps=settings.max_steps,
+        throw=False,
+        adjoint=dfx.ForwardMode(),
+    )
+    if save_steps:
+        ts_end, ys_end = sol.ts[1], sol.ys[1]
+        traj = ((sol.ts[0], sol.ys[0]), (ts_end, ys_end))
+    else:
+        ts_end, ys_end = sol.ts, sol.ys
+        traj = None
+    floor_hit, top_hit = sol.event_mask if sol.event_mask is not None else (False, False)
+    return dict(
+        t=ts_end[-1],
+        y=ys_end[-1],
+        floor_hit=jnp.asarray(floor_hit),
+        top_hit=jnp.asarray(top_hit),
+        result=sol.result,
+        extremes=sol.solver_state[1],
+        steps=sol.stats["num_steps"],
+        traj=traj,
+    )
+
+
+# ----------------------------------------------------------------------------- run state
+class _State(eqx.Module):
+    t: jax.Array
+    y: jax.Array
+    contact: jax.Array
+    done: jax.Array
+    climbed: jax.Array
+    status: jax.Array
+    n_switches: jax.Array
+    t_liftoff: jax.Array
+    t_top: jax.Array
+    extremes: jax.Array
+    steps: jax.Array
+    liftoff_torque: jax.Array
+    max_switch_delta: jax.Array
+
+
+def _initial_state(p: Groups):
+    q0, residual = equilibrium(p, p.preload_mgb)
+    y0 = jnp.concatenate([q0, jnp.zeros(2)])
+    delta0 = floor_penetration(q0, p)
+    ok = (residual < 1e-9) & (delta0 > 0) & jnp.all(jnp.isfinite(q0))
+    nan = jnp.array(jnp.nan)
+    return _State(
+        t=jnp.array(0.0),
+        y=y0,
+        contact=jnp.array(True),
+        done=~ok,
+        climbed=jnp.array(False),
+        status=jnp.where(ok, Status.OK, Status.NO_EQUILIBRIUM).astype(jnp.int32),
+        n_switches=jnp.array(0, jnp.int32),
+        t_liftoff=nan,
+        t_top=nan,
+        extremes=jnp.array([-jnp.inf, -jnp.inf, jnp.inf]),
+        steps=jnp.array(0, jnp.int32),
+        liftoff_torque=nan,
+        max_switch_delta=jnp.array(0.0),
+    )
+
+
+def _advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
+    """One segment from the current state, and the bookkeeping of what ended it."""
+    t1 = jnp.where(s.done, s.t, horizon)  # a finished lane of a batch does no work
+    seg = _segment(s.t, s.y, s.contact, t1, p, torque_input, settings, save_steps)
+    R = dfx.RESULTS
+    finite = jnp.all(jnp.isfinite(seg["y"]))
+    solved = (seg["result"] == R.successful) | (seg["result"] == R.event_occurred)
+    status = jnp.select(
+        [~finite, seg["result"] == R.max_steps_reached, ~solved],
+        [Status.NONFINITE, Status.STEP_LIMIT, Status.SOLVER_FAILURE],
+        Status.OK,
+    ).astype(jnp.int32)
+    failed = status != Status.OK
+    top = seg["top_hit"] & ~failed
+    switch = seg["floor_hit"] & ~top & ~failed
+    liftoff = switch & s.contact
+    n_switches = s.n_switches + switch.astype(jnp.int32)
+    too_many = n_switches > settings.max_switches
+    status = jnp.where(too_many & ~failed, Status.TOO_MANY_SWITCHES, status).astype(jnp.int32)
+    torque_now = torque_input(seg["t"])
+    delta = jnp.abs(floor_penetration(seg["y"][:2], p))
+    new = _State(
+        t=seg["t"],
+        y=seg["y"],
+        contact=jnp.where(switch, ~s.contact, s.contact),
+        done=top | failed | too_many | ~switch,  # ~switch: horizon reached
+        climbed=top,
+        status=status,
+        n_switches=n_switches,
+        t_liftoff=jnp.where(liftoff & jnp.isnan(s.t_liftoff), seg["t"], s.t_liftoff),
+        t_top=jnp.where(top, seg["t"], s.t_top),
+        extremes=_merge(s.extremes, seg["extremes"]),
+        steps=s.steps + seg["steps"].astype(jnp.int32),
+        liftoff_torque=jnp.where(liftoff, torque_now, s.liftoff_torque),
+        max_switch_delta=jnp.where(switch, jnp.maximum(s.max_switch_delta, delta),
+                                   s.max_switch_delta),
+    )
+    # A lane that was already done keeps its state unchanged.
+    new = jax.tree.map(lambda a, b: jnp.where(s.done, a, b), s, new)
+    return new, seg["traj"]
+
+
+def _result(s: _State) -> RunResult:
+    sep = (s.status == Status.OK) & (s.extremes[2] < 0)
+    status = jnp.where(sep, Status.CORNER_SEPARATION, s.status).astype(jnp.int32)
+    return RunResult(
+        climbed=s.climbed,
+        status=status,
+        t_end=s.t,
+        t_liftoff=s.t_liftoff,
+        t_top=s.t_top,
+        n_switches=s.n_switches,
+        max_compression=s.extremes[0],
+        max_mu_c=s.extremes[1],
+        min_F_N=s.extremes[2],
+        steps=s.steps,
+        liftoff_torque=s.liftoff_torque,
+        max_switch_delta=s.max_switch_delta,
+    )
+
+
+def simulate(p: Groups, torque_input, horizon, settings: SolverSettings = SolverSettings()):
+    """Run one design from rest under the preload, with the torque input from t = 0,
+    until it climbs (theta = pi/2) or the (non-dimensional) horizon.
+
+    Pure and traceable: wrap in `jax.jit` / `jax.vmap` (see `simulate_jit`).
+    """
+    s0 = _initial_state(p)
+    s = jax.lax.while_loop(
+        lambda s: ~s.done,
+        lambda s: _advance(s, p, torque_input, horizon, settings, False)[0],
+        s0,
+    )
+    return _result(s)
+
+
+simulate_jit = jax.jit(simulate, static_argnames="settings")

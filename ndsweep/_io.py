@@ -1,0 +1,76 @@
+"""Parquet files: atomic writes with ndsweep's metadata, and loading them back."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from importlib import metadata as _md
+from pathlib import Path
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ._errors import UserError
+
+METADATA_KEY = b"ndsweep"
+
+
+def versions() -> dict[str, str]:
+    """Versions of the packages that produced a result."""
+    out = {}
+    for name in ("ndsweep", "jax", "jaxlib", "diffrax", "equinox", "optimistix"):
+        try:
+            out[name] = _md.version(name)
+        except _md.PackageNotFoundError:
+            out[name] = "unknown"
+    return out
+
+
+def atomic_write_bytes(path: str | Path, write) -> None:
+    """Call `write(tmp_path)` then rename over `path`, so readers never see half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_parquet(df: pd.DataFrame, path: str | Path, meta: dict) -> None:
+    """Write `df` to `path` atomically, with `meta` (JSON) plus versions in the metadata."""
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    info = {"versions": versions(), **meta}
+    table = table.replace_schema_metadata(
+        {**(table.schema.metadata or {}), METADATA_KEY: json.dumps(info).encode()}
+    )
+    atomic_write_bytes(path, lambda tmp: pq.write_table(table, tmp))
+
+
+def read_metadata(path: str | Path) -> dict:
+    """ndsweep's metadata of a result file (UserError if it is not ndsweep's)."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"result file not found: {path}")
+    try:
+        schema = pq.read_schema(path)
+    except Exception:
+        raise UserError(f"{path}: not a Parquet file") from None
+    raw = (schema.metadata or {}).get(METADATA_KEY)
+    if raw is None:
+        raise UserError(f"{path}: not an ndsweep result (no ndsweep metadata)")
+    return json.loads(raw)
+
+
+def load(path: str | Path) -> pd.DataFrame:
+    """Load an ndsweep result as a pandas DataFrame; its metadata is in `df.attrs`."""
+    meta = read_metadata(path)
+    df = pd.read_parquet(path)
+    df.attrs["ndsweep"] = meta
+    return df

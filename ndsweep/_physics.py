@@ -1,0 +1,158 @@
+"""The elastic-wheel model (paper II.B, MODEL.md): geometry, energies, forces and the
+equations of motion, all non-dimensional (length b, mass m, time sqrt(b/g), so m = b = g = 1).
+
+Generalized coordinates q = (theta, c); the state is y = (theta, c, theta_dot, c_dot).
+The equations of motion are derived here from the kinetic energy by automatic
+differentiation (Lagrange's equations for a point mass at B plus a pitch inertia):
+
+    sum_i  m (d2B/dt2 . dB/dq_i) + I alpha_ddot dalpha/dq_i = Q_i,
+
+with d2B/dt2 = J_B q_ddot + (q_dot^T Hess(B) q_dot) and the same for alpha. The 2x2 mass
+matrix is solved in closed form. Tests check this against a hand-derived numpy version.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._groups import Groups
+
+
+def wheel_centre(q, p: Groups):
+    """Front wheel centre F = (r - c)(cos theta, sin theta)."""
+    theta, c = q[0], q[1]
+    rho = p.r - c
+    return jnp.stack([rho * jnp.cos(theta), rho * jnp.sin(theta)])
+
+
+def platform_angle(q, p: Groups):
+    """Platform pitch alpha, from sin alpha = ((r - c) sin theta - e)/b with cos alpha > 0."""
+    sa = wheel_centre(q, p)[1] - p.e
+    return jnp.arctan2(sa, jnp.sqrt(1.0 - sa**2))
+
+
+def centre_of_mass(q, p: Groups):
+    """B = F - c_x (cos alpha, sin alpha) + c_y (-sin alpha, cos alpha)."""
+    f = wheel_centre(q, p)
+    a = platform_angle(q, p)
+    ca, sa = jnp.cos(a), jnp.sin(a)
+    return f + jnp.stack([-p.cx_b * ca - p.cy_b * sa, -p.cx_b * sa + p.cy_b * ca])
+
+
+def floor_penetration(q, p: Groups):
+    """delta = e - (r - c) sin theta: how far the undeformed tire would sink into the lower
+    floor. The tire touches the floor iff delta > 0."""
+    return p.e - wheel_centre(q, p)[1]
+
+
+def _rate(fn, q, qd, p):
+    """d fn(q)/dt = J q_dot."""
+    return jax.jvp(lambda qq: fn(qq, p), (q,), (qd,))[1]
+
+
+def _bias(fn, q, qd, p):
+    """The velocity-squared part of d2 fn(q)/dt2: q_dot^T Hess(fn) q_dot."""
+    return jax.jvp(lambda qq: _rate(fn, qq, qd, p), (q,), (qd,))[1]
+
+
+def floor_force(q, qd, p: Groups, contact):
+    """Vertical floor force on the tire, K_v delta + D delta_dot while in contact (0 off).
+    With `p.clamp_floor` = 1 it is clamped at zero, so the floor cannot pull."""
+    delta = floor_penetration(q, p)
+    ddelta = _rate(floor_penetration, q, qd, p)
+    n = p.K_v * delta + p.D * ddelta
+    n = jnp.where(p.clamp_floor > 0.5, jnp.maximum(n, 0.0), n)
+    return jnp.where(contact, n, 0.0)
+
+
+def corner_forces(y, torque, p: Groups):
+    """Forces at the step corner (paper eqs. 30-32).
+
+    Returns:
+        (F_N, F_T, mu_c): radial normal force K c + D c_dot, tangential force T_f/(r - c),
+        and the friction factor needed to prevent slip F_T/F_N (all over m g).
+    """
+    c, cd = y[1], y[3]
+    fn = p.K * c + p.D * cd
+    ft = torque / (p.r - c)
+    return fn, ft, ft / fn
+
+
+def kinetic_energy(y, p: Groups):
+    q, qd = y[:2], y[2:]
+    vb = _rate(centre_of_mass, q, qd, p)
+    ad = _rate(platform_angle, q, qd, p)
+    return 0.5 * jnp.sum(vb**2) + 0.5 * p.I_mb2 * ad**2
+
+
+def spring_energy(y, p: Groups, contact):
+    """Radial spring plus (in contact) floor spring energy, over m g b."""
+    q = y[:2]
+    delta = floor_penetration(q, p)
+    return 0.5 * p.K * y[1] ** 2 + jnp.where(contact, 0.5 * p.K_v * delta**2, 0.0)
+
+
+def gravity_energy(y, p: Groups):
+    """m g y_B over m g b (zero at the corner's height)."""
+    return centre_of_mass(y[:2], p)[1]
+
+
+def generalized_forces(t, y, p: Groups, torque, contact):
+    """Q = -dU/dq + damping + floor + motor torque, for q = (theta, c)."""
+    q, qd = y[:2], y[2:]
+    grad_yb = jax.grad(lambda qq: centre_of_mass(qq, p)[1])(q)
+    grad_alpha = jax.grad(lambda qq: platform_angle(qq, p))(q)
+    grad_yf = jax.grad(lambda qq: wheel_centre(qq, p)[1])(q)
+    radial = jnp.stack([0.0, -p.K * q[1] - p.D * qd[1]])
+    motor = torque * (grad_alpha - jnp.array([1.0, 0.0]))
+    # The floor pushes F up with force n: generalized force n dy_F/dq.
+    floor = floor_force(q, qd, p, contact) * grad_yf
+    return -grad_yb + radial + motor + floor
+
+
+def accelerations(t, y, p: Groups, torque, contact):
+    """(theta_ddot, c_ddot) from Lagrange's equations."""
+    q, qd = y[:2], y[2:]
+    jb = jax.jacfwd(lambda qq: centre_of_mass(qq, p))(q)  # 2x2, rows x/y
+    ja = jax.grad(lambda qq: platform_angle(qq, p))(q)  # 2
+    bb = _bias(centre_of_mass, q, qd, p)
+    ba = _bias(platform_angle, q, qd, p)
+    mass = jb.T @ jb + p.I_mb2 * jnp.outer(ja, ja)
+    rhs = generalized_forces(t, y, p, torque, contact) - jb.T @ bb - p.I_mb2 * ja * ba
+    det = mass[0, 0] * mass[1, 1] - mass[0, 1] * mass[1, 0]
+    return jnp.stack(
+        [
+            (mass[1, 1] * rhs[0] - mass[0, 1] * rhs[1]) / det,
+            (mass[0, 0] * rhs[1] - mass[1, 0] * rhs[0]) / det,
+        ]
+    )
+
+
+def vector_field(t, y, args):
+    """dy/dt for diffrax. args = (groups, torque_input, contact)."""
+    p, torque_input, contact = args
+    acc = accelerations(t, y, p, torque_input(t), contact)
+    return jnp.concatenate([y[2:], acc])
+
+
+def equilibrium(p: Groups, torque, iterations: int = 40):
+    """Static equilibrium in floor contact under a constant torque, by Newton's method
+    from the rigid wheel at the base of the step.
+
+    Returns:
+        (q, residual_norm): q = (theta, c) at rest, and |Q(q)| there.
+    """
+    from ._static import start_angle
+
+    def residual(q):
+        y = jnp.concatenate([q, jnp.zeros(2)])
+        return generalized_forces(0.0, y, p, torque, True)
+
+    def newton(_, q):
+        jac = jax.jacfwd(residual)(q)
+        return q - jnp.linalg.solve(jac, residual(q))
+
+    q0 = jnp.stack([start_angle(p.h_r), jnp.zeros_like(p.h_r)])
+    q = jax.lax.fori_loop(0, iterations, newton, q0)
+    return q, jnp.linalg.norm(residual(q))

@@ -1,0 +1,42 @@
+"""Static rigid-wheel model (paper II.A, MODEL.md "Static rigid model").
+
+Rigid tire, no dynamics: the front wheel is a rigid link C->F pinned at the corner, the rear
+wheel a slider on the lower floor. All functions are non-dimensional (torque over m g b) and
+work on scalars or arrays, inside or outside jit.
+"""
+
+import jax.numpy as jnp
+
+
+def start_angle(h_r):
+    """Contact angle theta_0 at the base of the step (in (pi/2, pi)): cos theta_0 = -sqrt(h/r (2 - h/r))."""
+    return jnp.pi - jnp.arcsin(1.0 - h_r)
+
+
+def static_torque(h_r, b_r, cx_b):
+    """Static torque at the base of the step, T_static/(m g b).
+
+    T_static = m g r s (b - c_x)/(b + r s) with s = |cos theta_0| = sqrt(h (2r - h))/r, so
+    T_static/(m g b) = (r/b) s (1 - c_x/b) / (1 + (r/b) s).
+    """
+    s = jnp.sqrt(h_r * (2.0 - h_r))
+    rb = 1.0 / b_r
+    return rb * s * (1.0 - cx_b) / (1.0 + rb * s)
+
+
+def static_torque_along_climb(theta, h_r, b_r, cx_b, cy_b):
+    """Static torque needed to hold the rigid cart at contact angle theta, T/(m g b).
+
+    From virtual work with the wheel off the floor: T (d alpha - d theta) = m g d y_B, so
+    T = -(d y_B/d theta)/(1 - d alpha/d theta). At theta_0 it equals `static_torque` when c_y
+    is irrelevant (the platform is level there); it falls to zero as theta -> pi/2 only
+    approximately, because the platform tilts as it climbs.
+    """
+    r = 1.0 / b_r
+    e = r * (1.0 - h_r)
+    sa = r * jnp.sin(theta) - e
+    ca = jnp.sqrt(1.0 - sa**2)
+    dalpha = r * jnp.cos(theta) / ca
+    # y_B = r sin(theta) - c_x sin(alpha) + c_y cos(alpha)
+    dyb = r * jnp.cos(theta) + (-cx_b * ca - cy_b * sa) * dalpha
+    return -dyb / (1.0 - dalpha)

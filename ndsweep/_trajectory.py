@@ -1,0 +1,141 @@
+"""Time series of one run (what the paper's Figs. 4-6 plot).
+
+The same segment step as `simulate` runs here from Python, one jitted call per segment, with
+the accepted steps saved; derived quantities are then evaluated at every saved state.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from ._cart import Cart
+from ._groups import Groups
+from ._integrate import RunResult, SolverSettings, _advance, _initial_state, _result
+from ._physics import (
+    centre_of_mass,
+    corner_forces,
+    floor_force,
+    floor_penetration,
+    gravity_energy,
+    kinetic_energy,
+    platform_angle,
+    spring_energy,
+)
+
+#: Non-dimensional trajectory columns and (unit kind, SI column name).
+TRAJECTORY_COLUMNS = {
+    "t": ("time", "t_s"),
+    "theta": ("angle", "theta_rad"),
+    "c": ("length", "c_m"),
+    "delta": ("length", "delta_m"),
+    "contact": ("none", "contact"),
+    "alpha": ("angle", "alpha_rad"),
+    "torque": ("torque", "torque_Nm"),
+    "F_N": ("force", "F_N_N"),
+    "F_T": ("force", "F_T_N"),
+    "mu_c": ("none", "mu_c"),
+    "Fy_radial": ("force", "Fy_radial_N"),
+    "Fy_tangential": ("force", "Fy_tangential_N"),
+    "Fy_floor": ("force", "Fy_floor_N"),
+    "E_kinetic": ("energy", "E_kinetic_J"),
+    "E_spring": ("energy", "E_spring_J"),
+    "E_gravity": ("energy", "E_gravity_J"),
+    "x_B": ("length", "x_B_m"),
+    "y_B": ("length", "y_B_m"),
+}
+
+
+@functools.partial(jax.jit, static_argnames="settings")
+def _segment_with_steps(state, p, torque_input, horizon, settings):
+    return _advance(state, p, torque_input, horizon, settings, save_steps=True)
+
+
+@jax.jit
+def _derived(t, y, contact, p, torque_input):
+    def one(t, y, contact):
+        q, qd = y[:2], y[2:]
+        torque = torque_input(t)
+        fn, ft, mu = corner_forces(y, torque, p)
+        theta = y[0]
+        b = centre_of_mass(q, p)
+        return dict(
+            t=t,
+            theta=theta,
+            c=y[1],
+            delta=floor_penetration(q, p),
+            contact=contact.astype(jnp.float64),
+            alpha=platform_angle(q, p),
+            torque=torque,
+            F_N=fn,
+            F_T=ft,
+            mu_c=mu,
+            Fy_radial=fn * jnp.sin(theta),
+            Fy_tangential=-ft * jnp.cos(theta),
+            Fy_floor=floor_force(q, qd, p, contact),
+            E_kinetic=kinetic_energy(y, p),
+            E_spring=spring_energy(y, p, contact),
+            E_gravity=gravity_energy(y, p),
+            x_B=b[0],
+            y_B=b[1],
+        )
+
+    return jax.vmap(one)(t, y, contact)
+
+
+def trajectory(
+    p: Groups, torque_input, horizon, settings: SolverSettings = SolverSettings()
+) -> tuple[pd.DataFrame, RunResult]:
+    """Integrate one design and return its time series (non-dimensional columns, see
+    `TRAJECTORY_COLUMNS`) with the run's summary. At a floor-contact switch the series has
+    two rows at the same time, the end of one regime and the start of the next."""
+    state = _initial_state(p)
+    ts, ys, flags = [], [], []
+    while not bool(state.done):
+        contact = bool(state.contact)
+        state, ((t_steps, y_steps), (t_end, y_end)) = _segment_with_steps(
+            state, p, torque_input, horizon, settings
+        )
+        t_all = np.concatenate([np.asarray(t_steps), np.asarray(t_end)])
+        y_all = np.concatenate([np.asarray(y_steps), np.asarray(y_end)])
+        keep = np.isfinite(t_all) & (t_all <= float(t_end[-1]))
+        t_all, y_all = t_all[keep], y_all[keep]
+        _, first = np.unique(t_all, return_index=True)  # drop the repeated end point
+        ts.append(t_all[first])
+        ys.append(y_all[first])
+        flags.append(np.full(first.size, contact))
+    if not ts:  # no equilibrium: nothing was integrated
+        ts, ys, flags = [np.zeros(1)], [np.asarray(state.y)[None]], [np.ones(1, bool)]
+    cols = _derived(
+        jnp.asarray(np.concatenate(ts)),
+        jnp.asarray(np.concatenate(ys)),
+        jnp.asarray(np.concatenate(flags)),
+        p,
+        torque_input,
+    )
+    df = pd.DataFrame({k: np.asarray(cols[k]) for k in TRAJECTORY_COLUMNS})
+    df["contact"] = df["contact"].astype(bool)
+    return df, _result(state)
+
+
+def trajectory_to_si(df: pd.DataFrame, cart: Cart, t_offset: float = 0.0) -> pd.DataFrame:
+    """Convert a non-dimensional trajectory to SI units (column names carry the units).
+    `t_offset` [s] shifts time, e.g. 3.0 to match the paper's plots (step at 3 s)."""
+    scale = {
+        "time": cart.time_unit,
+        "angle": 1.0,
+        "length": cart.wheelbase,
+        "none": 1.0,
+        "torque": cart.torque_unit,
+        "force": cart.mass * cart.gravity,
+        "energy": cart.torque_unit,
+    }
+    out = pd.DataFrame()
+    for col, (kind, si_name) in TRAJECTORY_COLUMNS.items():
+        out[si_name] = df[col] * scale[kind] if kind != "none" else df[col]
+    out["t_s"] += t_offset
+    return out

@@ -1,0 +1,219 @@
+"""The `ndsweep` command line: a thin layer over the Python API.
+
+User mistakes (bad files, impossible carts, bad arguments) print one line, `ndsweep: error:
+...`, and exit with code 2; no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from ._errors import UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, instead of usage + message
+        raise UserError(f"{self.prog}: error: {message}")
+
+
+def _positive(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return v
+
+
+def _number(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+    return v
+
+
+def _add_design_args(p):
+    p.add_argument("--cart", required=True, help="cart file (TOML, SI units)")
+    p.add_argument("--step-height", required=True, type=_positive, help="step height h [m]")
+    p.add_argument("--input", choices=("step", "ramp"), default="step",
+                   help="torque input: a step from the preload, or a ramp (default: step)")
+    p.add_argument("--ramp-rate", type=_positive, help="ramp rate [N m/s] (ramp input)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a cart key (repeatable), e.g. --set k_vertical=9e4")
+    p.add_argument("--horizon", type=_positive,
+                   help="simulated time after the input starts [s] (default: 3 s for a step; "
+                        "for a ramp, until it passes 1.5x the static torque, plus settling)")
+    p.add_argument("--clamp-floor", action="store_true",
+                   help="clamp the floor spring-damper force at zero (it cannot pull)")
+    p.add_argument("--rtol", type=_positive, default=1e-7, help="solver rtol (default 1e-7)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="ndsweep",
+        description="Step-climbing dynamics of a cart with deformable wheels (JAX/diffrax).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    p = sub.add_parser("torque", help="static and minimum climbing torque of one design",
+                       description="Print the rigid static torque, the minimum climbing torque "
+                                   "(step: bisection; ramp: torque at the last lift-off), and "
+                                   "lift-off/top times and max mu_c of a climbing run.")
+    _add_design_args(p)
+    p.add_argument("--tol", type=_positive, default=1e-4,
+                   help="bisection tolerance, relative to the static torque (default 1e-4)")
+    p.add_argument("--margin", type=_number, default=0.01,
+                   help="times are reported at the minimum torque plus this [N m] "
+                        "(default 0.01; at the threshold itself the top time diverges)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("simulate", help="one run, saved as a time series",
+                       description="Simulate one design and write its time series (SI units) "
+                                   "to Parquet, optionally with a Fig. 4-6-style picture.")
+    _add_design_args(p)
+    p.add_argument("--torque", type=_number, help="step level T_f [N m] (step input)")
+    p.add_argument("--out", required=True, help="output Parquet file")
+    p.add_argument("--plot", help="output PNG picture")
+    p.add_argument("--t-offset", type=_number, default=0.0,
+                   help="add this to the time axis [s] (the paper steps the torque at 3 s)")
+    return parser
+
+
+def _design(args):
+    from ._cart import load_cart, parse_set_options, to_groups
+    from ._integrate import SolverSettings
+
+    cart = load_cart(args.cart, parse_set_options(args.set))
+    groups = to_groups(cart, args.step_height, clamp_floor=args.clamp_floor)
+    if args.input == "ramp" and args.ramp_rate is None:
+        raise UserError("--input ramp needs --ramp-rate [N m/s]")
+    settings = SolverSettings(rtol=args.rtol, atol=args.rtol * 1e-2)
+    return cart, groups, settings
+
+
+def _horizon(args, cart, groups, rate_nd):
+    from ._thresholds import ramp_horizon
+
+    if args.horizon is not None:
+        return args.horizon / cart.time_unit
+    if args.input == "ramp":
+        return float(ramp_horizon(groups, rate_nd))
+    return 3.0 / cart.time_unit
+
+
+def _ramp_rate_nd(args, cart):
+    return None if args.ramp_rate is None else args.ramp_rate * cart.time_unit / cart.torque_unit
+
+
+def cmd_torque(args) -> int:
+    from ._inputs import step_input
+    from ._integrate import STATUS_NAMES, simulate_jit
+    from ._static import static_torque
+    from ._thresholds import min_climb_torque_jit, ramp_threshold_jit
+
+    cart, p, settings = _design(args)
+    tu, su = cart.torque_unit, cart.time_unit
+    rate = _ramp_rate_nd(args, cart)
+    horizon = _horizon(args, cart, p, rate)
+    t_static = float(static_torque(p.h_r, p.b_r, p.cx_b)) * tu
+    if args.input == "step":
+        th = min_climb_torque_jit(p, horizon, settings=settings, rel_tol=args.tol)
+        t_min = float(th.torque) * tu
+        t_run = t_min + args.margin
+        run = simulate_jit(p, step_input(t_run / tu), horizon, settings=settings)
+    else:
+        th = ramp_threshold_jit(p, rate, horizon, settings=settings)
+        t_min = float(th.torque) * tu
+        t_run = None
+        run = th.run
+    out = {
+        "input": args.input,
+        "step_height_m": args.step_height,
+        "static_torque_Nm": t_static,
+        "min_torque_Nm": t_min,
+        "torque_for_times_Nm": t_run,
+        "t_liftoff_s": float(run.t_liftoff) * su,
+        "t_top_s": float(run.t_top) * su,
+        "max_mu_c": float(run.max_mu_c),
+        "min_F_N_N": float(run.min_F_N) * cart.mass * cart.gravity,
+        "status": STATUS_NAMES[int(th.status)],
+        "groups": p.as_dict(),
+    }
+    if args.input == "ramp":
+        out["ramp_rate_Nm_s"] = args.ramp_rate
+    if args.json:
+        print(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v)
+                          for k, v in out.items()}))
+        return 0
+    name = cart.name or args.cart
+    print(f"{name}: step {1e3 * args.step_height:.2f} mm (h/r = {p.as_dict()['h_r']:.4f}), "
+          f"{args.input} input" + (f" at {args.ramp_rate} N m/s" if rate else ""))
+    print(f"  static torque (rigid wheel)  {t_static:8.4f} N m")
+    label = "minimum step torque" if args.input == "step" else "ramp threshold"
+    print(f"  {label:<28} {t_min:8.4f} N m   status {out['status']}")
+    at = f"at {t_run:.4f} N m" if t_run is not None else "in the ramp run"
+    print(f"  {at}: lift-off {out['t_liftoff_s']:.3f} s, top {out['t_top_s']:.3f} s "
+          f"after the input starts, max mu_c {out['max_mu_c']:.2f}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from ._inputs import ramp_input, step_input
+    from ._integrate import STATUS_NAMES
+    from ._io import write_parquet
+    from ._trajectory import trajectory, trajectory_to_si
+
+    cart, p, settings = _design(args)
+    tu = cart.torque_unit
+    rate = _ramp_rate_nd(args, cart)
+    if args.input == "step":
+        if args.torque is None:
+            raise UserError("--input step needs --torque [N m]")
+        inp = step_input(args.torque / tu)
+    else:
+        inp = ramp_input(p.preload_mgb, rate)
+    horizon = _horizon(args, cart, p, rate)
+    df, run = trajectory(p, inp, horizon, settings)
+    si = trajectory_to_si(df, cart, t_offset=args.t_offset)
+    meta = {"kind": "trajectory", "cart": cart.to_dict(), "step_height_m": args.step_height,
+            "input": args.input, "torque_Nm": args.torque, "ramp_rate_Nm_s": args.ramp_rate,
+            "groups": p.as_dict(), "settings": vars(settings) if hasattr(settings, "__dict__")
+            else {}, "climbed": bool(run.climbed), "status": STATUS_NAMES[int(run.status)]}
+    write_parquet(si, args.out, meta)
+    su = cart.time_unit
+    print(f"wrote {args.out} ({len(si)} rows): climbed {bool(run.climbed)}, "
+          f"status {meta['status']}, lift-off {float(run.t_liftoff) * su:.3f} s, "
+          f"top {float(run.t_top) * su:.3f} s, switches {int(run.n_switches)}")
+    if args.plot:
+        from ._plot import plot_trajectory
+
+        what = (f"step {args.torque:.2f} N m" if args.input == "step"
+                else f"ramp {args.ramp_rate} N m/s")
+        plot_trajectory(si, args.plot, title=f"{cart.name or args.cart}: "
+                        f"h = {1e3 * args.step_height:.2f} mm, {what}")
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return {"torque": cmd_torque, "simulate": cmd_simulate}[args.command](args)
+    except UserError as err:
+        msg = str(err)
+        if not msg.startswith("ndsweep"):
+            msg = f"ndsweep: error: {msg}"
+        print(msg.splitlines()[0] if msg else "ndsweep: error", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
