@@ -55,7 +55,7 @@ class SolverSettings:
         max_switches: floor-contact switches allowed before the run is abandoned.
         dtmax_fraction: step cap as a fraction of the shortest natural period
             2 pi / sqrt(max(K, K_v)), so that a bounce cannot hide inside one step.
-        event_tol: tolerance of the Newton root-find of event times.
+        event_tol: tolerance of the root-find of event times (on t, and on delta in b).
     """
 
     rtol: float = 1e-7
@@ -63,7 +63,7 @@ class SolverSettings:
     max_steps: int = 20_000
     max_switches: int = 200
     dtmax_fraction: float = 0.1
-    event_tol: float = 1e-13
+    event_tol: float = 1e-12
 
 
 class RunResult(eqx.Module):
@@ -144,14 +144,22 @@ class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         return self.solver.func(terms, t0, y0, args)
 
 
-def _floor_event(t, y, args, **kwargs):
-    p, _, contact = args
+def _floor_value(y, p, contact):
+    """Positive inside the current regime; falls through 0 when the regime is left."""
     delta = floor_penetration(y[:2], p)
     return jnp.where(contact, delta, -delta)
 
 
-def _top_event(t, y, args, **kwargs):
+def _top_value(y):
     return y[0] - jnp.pi / 2
+
+
+def _event_value(t, y, args, **kwargs):
+    # One scalar for both events (bisection needs a scalar): it falls through zero when the
+    # floor regime is left or when theta reaches pi/2; which one it was is read off the end
+    # state. Both parts are positive inside a segment.
+    p, _, contact = args
+    return jnp.minimum(_floor_value(y, p, contact), _top_value(y))
 
 
 def _segment(t0, y0, contact, t1, p, torque_input, settings: SolverSettings, save_steps: bool):
@@ -159,9 +167,14 @@ def _segment(t0, y0, contact, t1, p, torque_input, settings: SolverSettings, sav
     dtmax = settings.dtmax_fraction * 2 * jnp.pi / jnp.sqrt(jnp.maximum(p.K, p.K_v))
     controller = dfx.PIDController(rtol=settings.rtol, atol=settings.atol, dtmax=dtmax)
     event = dfx.Event(
-        [_floor_event, _top_event],
-        root_finder=optx.Newton(rtol=settings.event_tol, atol=settings.event_tol),
-        direction=[False, False],
+        _event_value,
+        # Bisection on the step's bracket, not Newton: at a grazing touch-down Newton can
+        # wander off the bracket and fail; the bracket always holds the sign change. The
+        # crossing is always downward (flip=True), which also spares optimistix's bracket
+        # check, that fails on the lanes of a batch that had no event.
+        root_finder=optx.Bisection(rtol=settings.event_tol, atol=settings.event_tol,
+                                   flip=True),
+        direction=False,
     )
     if save_steps:
         saveat = dfx.SaveAt(
@@ -190,12 +203,14 @@ def _segment(t0, y0, contact, t1, p, torque_input, settings: SolverSettings, sav
     else:
         ts_end, ys_end = sol.ts, sol.ys
         traj = None
-    floor_hit, top_hit = sol.event_mask if sol.event_mask is not None else (False, False)
+    hit = sol.result == dfx.RESULTS.event_occurred
+    y_end = ys_end[-1]
+    top_first = jnp.abs(_top_value(y_end)) <= jnp.abs(_floor_value(y_end, p, contact))
     return dict(
         t=ts_end[-1],
         y=ys_end[-1],
-        floor_hit=jnp.asarray(floor_hit),
-        top_hit=jnp.asarray(top_hit),
+        floor_hit=hit & ~top_first,
+        top_hit=hit & top_first,
         result=sol.result,
         extremes=sol.solver_state[1],
         steps=sol.stats["num_steps"],

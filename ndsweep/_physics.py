@@ -145,6 +145,10 @@ def equilibrium(p: Groups, torque, iterations: int = 40):
     """
     from ._static import start_angle
 
+    # At rest in contact the floor force is K_v delta > 0, so clamping is irrelevant there;
+    # solving unclamped keeps Newton off the kink of max(., 0) at the rigid start (delta = 0).
+    p = p.replace(clamp_floor=0.0)
+
     def residual(q):
         y = jnp.concatenate([q, jnp.zeros(2)])
         return generalized_forces(0.0, y, p, torque, True)

@@ -4,7 +4,8 @@ The paper does not give k_v. This script evaluates the minimum step torque at bo
 heights (8.42 mm, 16 mm) on a grid of k_v (vmapped), and picks the k_v that minimises the
 weighted squared error (chi2) against the experiments (2.67 +- 0.05 and 3.89 +- 0.06 N m).
 A grid, not a gradient: the minimum torque is not smooth or monotone in k_v (MODEL.md); the
-chosen k_v is the one whose worst chi2 within +-7.5 % is least, so it sits on a plateau.
+chosen k_v is the one whose worst chi2 within +-7.5 % is least, so it sits on a plateau
+rather than on a lone good grid point.
 
     .venv/bin/python studies/calibrate_k_vertical.py
 """

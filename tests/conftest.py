@@ -1,0 +1,45 @@
+"""Shared fixtures. JAX compiles are the expensive part of this suite, so the compiled
+functions are module-level jits (shared by every test in the session) and the costly
+results are session fixtures computed once."""
+
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import ndsweep
+
+jax.config.update("jax_numpy_dtype_promotion", "standard")
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_CART = ROOT / "studies" / "paper_cart.toml"
+H_LOW, H_HIGH = 0.00842, 0.016  # Table II step heights [m]
+STEP_HORIZON_S = 3.0
+
+
+@pytest.fixture(scope="session")
+def cart():
+    return ndsweep.load_cart(PAPER_CART)
+
+
+@pytest.fixture(scope="session")
+def horizon(cart):
+    """The default step horizon (3 s), non-dimensional."""
+    return STEP_HORIZON_S / cart.time_unit
+
+
+@pytest.fixture(scope="session")
+def groups(cart):
+    return {h: ndsweep.to_groups(cart, h) for h in (H_LOW, H_HIGH)}
+
+
+@pytest.fixture(scope="session")
+def min_torques(groups, horizon):
+    """Minimum step torque (non-dimensional Threshold) at both Table II heights."""
+    return {h: ndsweep.min_climb_torque_jit(p, horizon) for h, p in groups.items()}
+
+
+def stack(items):
+    """Stack a list of equal pytrees into one batched pytree."""
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *items)

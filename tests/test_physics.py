@@ -1,0 +1,55 @@
+"""Equations of motion: the autodiff derivation against the hand-derived numpy one."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ndsweep
+from ndsweep._physics import accelerations, equilibrium, floor_penetration
+
+from . import reference as ref
+from .conftest import H_HIGH
+
+
+def ref_cart(cart, clamp=False):
+    return ref.Cart(cart.mass, cart.wheelbase, cart.wheel_radius, cart.cm_behind,
+                    cart.cm_above, cart.pitch_inertia, cart.k_radial, cart.k_vertical,
+                    cart.damping, cart.preload, cart.gravity, clamp=clamp)
+
+
+def to_nd(y, cart):
+    b, tu = cart.wheelbase, cart.time_unit
+    return jnp.asarray([y[0], y[1] / b, y[2] * tu, y[3] * tu / b])
+
+
+@pytest.mark.parametrize("contact", [True, False])
+@pytest.mark.parametrize("clamp", [False, True])
+def test_accelerations_match_hand_derivation(cart, contact, clamp):
+    rng = np.random.default_rng(1)
+    P = ref_cart(cart, clamp)
+    p = ndsweep.to_groups(cart, H_HIGH, clamp_floor=clamp)
+    for _ in range(20):
+        y = np.array([rng.uniform(1.7, 2.3), rng.uniform(-1e-3, 5e-3), rng.normal(0, 1),
+                      rng.normal(0, 0.05)])
+        torque = rng.uniform(0, 6)
+        a_ref = ref.rhs(0.0, y, P, H_HIGH, lambda t: torque, contact)[2:]
+        a = np.asarray(accelerations(0.0, to_nd(y, cart), p, torque / cart.torque_unit,
+                                     contact))
+        tu = cart.time_unit
+        np.testing.assert_allclose(a[0] / tu**2, a_ref[0], rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(a[1] * cart.wheelbase / tu**2, a_ref[1], rtol=1e-10,
+                                   atol=1e-9)
+
+
+def test_equilibrium_is_at_rest_in_contact(cart, groups):
+    for h, p in groups.items():
+        q, res = equilibrium(p, p.preload_mgb)
+        assert float(res) < 1e-12
+        assert float(floor_penetration(q, p)) > 0  # resting on the floor
+        assert 0 < float(q[1])  # the tire is pressed against the corner
+        y = jnp.concatenate([q, jnp.zeros(2)])
+        acc = accelerations(0.0, y, p, p.preload_mgb, True)
+        np.testing.assert_allclose(np.asarray(acc), 0.0, atol=1e-10)
+        q_ref = ref.equilibrium(ref_cart(cart), h)
+        np.testing.assert_allclose(float(q[0]), q_ref[0], rtol=1e-9)
+        np.testing.assert_allclose(float(q[1]) * cart.wheelbase, q_ref[1], rtol=1e-6)

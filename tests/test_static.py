@@ -1,0 +1,65 @@
+"""Static rigid model (paper II.A) against Table II and closed forms."""
+
+import math
+
+import numpy as np
+import pytest
+
+import ndsweep
+from ndsweep import static_torque, static_torque_along_climb
+
+from .conftest import H_HIGH, H_LOW
+
+
+@pytest.mark.parametrize("h, table", [(H_LOW, 3.53), (H_HIGH, 4.63)])
+def test_static_torque_matches_table_ii(cart, h, table):
+    p = ndsweep.to_groups(cart, h)
+    t = float(static_torque(p.h_r, p.b_r, p.cx_b)) * cart.torque_unit
+    assert abs(t - table) / table < 0.01
+
+
+@pytest.mark.parametrize("h", [0.002, H_LOW, H_HIGH, 0.05, 0.07])
+def test_nondimensional_formula_equals_dimensional(cart, h):
+    m, g, b, r, cx = cart.mass, cart.gravity, cart.wheelbase, cart.wheel_radius, cart.cm_behind
+    s = math.sqrt(h * (2 * r - h)) / r
+    dimensional = m * g * r * s * (b - cx) / (b + r * s)
+    p = ndsweep.to_groups(cart, h)
+    assert float(static_torque(p.h_r, p.b_r, p.cx_b)) * cart.torque_unit == pytest.approx(
+        dimensional, rel=1e-12
+    )
+
+
+def test_printed_eq1_with_half_wheelbase(cart):
+    """MODEL.md: eq. (1) as printed (c_x = b/2) gives 3.23 / 4.24 N m."""
+    for h, expect in [(H_LOW, 3.23), (H_HIGH, 4.24)]:
+        p = ndsweep.to_groups(cart, h)
+        t = float(static_torque(p.h_r, p.b_r, 0.5)) * cart.torque_unit
+        assert t == pytest.approx(expect, abs=0.02)
+
+
+def test_torque_along_climb_by_virtual_work(cart):
+    """T(theta) equals -dU/dtheta / (1 - dalpha/dtheta) by finite differences of the
+    rigid geometry, starts at the base-of-step torque, and vanishes near the top."""
+    p = ndsweep.to_groups(cart, H_HIGH)
+    gd = p.as_dict()
+    r = 1 / gd["b_r"]
+    e = r * (1 - gd["h_r"])
+
+    def geom(th):
+        sa = r * math.sin(th) - e
+        a = math.asin(sa)
+        yb = r * math.sin(th) - gd["cx_b"] * math.sin(a) + gd["cy_b"] * math.cos(a)
+        return yb, a
+
+    th0 = float(ndsweep.start_angle(p.h_r))
+    for th in np.linspace(th0, math.pi / 2 + 0.05, 7):
+        eps = 1e-6
+        (y1, a1), (y2, a2) = geom(th + eps), geom(th - eps)
+        fd = -((y1 - y2) / (2 * eps)) / (1 - (a1 - a2) / (2 * eps))
+        got = float(static_torque_along_climb(th, p.h_r, p.b_r, p.cx_b, p.cy_b))
+        assert got == pytest.approx(fd, rel=1e-6, abs=1e-9)
+    t0 = float(static_torque_along_climb(th0, p.h_r, p.b_r, p.cx_b, p.cy_b))
+    assert t0 == pytest.approx(float(static_torque(p.h_r, p.b_r, p.cx_b)), rel=1e-12)
+    near_top = float(static_torque_along_climb(math.pi / 2 + 0.01, p.h_r, p.b_r, p.cx_b,
+                                               p.cy_b))
+    assert abs(near_top) < 0.1 * t0
