@@ -24,6 +24,8 @@ from ._integrate import SolverSettings as SolverSettings  # noqa: E402
 from ._integrate import Status as Status  # noqa: E402
 from ._integrate import simulate as simulate  # noqa: E402
 from ._integrate import simulate_jit as simulate_jit  # noqa: E402
+from ._io import load as load  # noqa: E402
+from ._io import read_metadata as read_metadata  # noqa: E402
 from ._static import start_angle as start_angle  # noqa: E402
 from ._static import static_torque as static_torque  # noqa: E402
 from ._static import static_torque_along_climb as static_torque_along_climb  # noqa: E402

@@ -51,8 +51,15 @@ class Cart:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise UserError(f"cart key '{key}' must be a finite number, got {v!r}")
             object.__setattr__(self, key, float(v))
-        for key in ("mass", "wheelbase", "wheel_radius", "pitch_inertia", "k_radial",
-                    "k_vertical", "gravity"):
+        for key in (
+            "mass",
+            "wheelbase",
+            "wheel_radius",
+            "pitch_inertia",
+            "k_radial",
+            "k_vertical",
+            "gravity",
+        ):
             if getattr(self, key) <= 0:
                 raise UserError(f"cart key '{key}' must be positive, got {getattr(self, key)}")
         for key in ("damping", "preload"):

@@ -7,8 +7,8 @@ needs is a function of these groups, so two carts with equal groups behave ident
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
 
 #: Names of the groups, in a fixed order (this is also their column order in results).
 GROUP_NAMES = ("h_r", "b_r", "cx_b", "cy_b", "K", "K_v", "D", "I_mb2", "preload_mgb")
@@ -30,16 +30,16 @@ class Groups(eqx.Module):
             0.0 for the paper's unclamped spring-damper (the default).
     """
 
-    h_r: Float[Array, ""]
-    b_r: Float[Array, ""]
-    cx_b: Float[Array, ""]
-    cy_b: Float[Array, ""]
-    K: Float[Array, ""]
-    K_v: Float[Array, ""]
-    D: Float[Array, ""]
-    I_mb2: Float[Array, ""]
-    preload_mgb: Float[Array, ""]
-    clamp_floor: Float[Array, ""] = eqx.field(default=0.0)
+    h_r: jax.Array
+    b_r: jax.Array
+    cx_b: jax.Array
+    cy_b: jax.Array
+    K: jax.Array
+    K_v: jax.Array
+    D: jax.Array
+    I_mb2: jax.Array
+    preload_mgb: jax.Array
+    clamp_floor: jax.Array
 
     def __init__(self, h_r, b_r, cx_b, cy_b, K, K_v, D, I_mb2, preload_mgb, clamp_floor=0.0):
         as_f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731

@@ -8,16 +8,16 @@ call. Any other profile is an `eqx.Module` (or plain function) `f(t) -> torque`.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
 
 
 class TorqueInput(eqx.Module):
     """T_f(t) = min(start + rate * t, cap) for t >= 0."""
 
-    start: Float[Array, ""]
-    rate: Float[Array, ""]
-    cap: Float[Array, ""]
+    start: jax.Array
+    rate: jax.Array
+    cap: jax.Array
 
     def __init__(self, start, rate=0.0, cap=jnp.inf):
         self.start = jnp.asarray(start, dtype=jnp.float64)

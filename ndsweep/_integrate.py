@@ -134,9 +134,7 @@ class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         inner, extremes = solver_state
-        y1, err, dense, inner, result = self.solver.step(
-            terms, t0, t1, y0, args, inner, made_jump
-        )
+        y1, err, dense, inner, result = self.solver.step(terms, t0, t1, y0, args, inner, made_jump)
         # diffrax keeps the new solver state only when the step is accepted.
         return y1, err, dense, (inner, _merge(extremes, _diagnostics(t1, y1, args))), result
 
@@ -172,8 +170,7 @@ def _segment(t0, y0, contact, t1, p, torque_input, settings: SolverSettings, sav
         # wander off the bracket and fail; the bracket always holds the sign change. The
         # crossing is always downward (flip=True), which also spares optimistix's bracket
         # check, that fails on the lanes of a batch that had no event.
-        root_finder=optx.Bisection(rtol=settings.event_tol, atol=settings.event_tol,
-                                   flip=True),
+        root_finder=optx.Bisection(rtol=settings.event_tol, atol=settings.event_tol, flip=True),
         direction=False,
     )
     if save_steps:
@@ -292,8 +289,9 @@ def _advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
         extremes=_merge(s.extremes, seg["extremes"]),
         steps=s.steps + seg["steps"].astype(jnp.int32),
         liftoff_torque=jnp.where(liftoff, torque_now, s.liftoff_torque),
-        max_switch_delta=jnp.where(switch, jnp.maximum(s.max_switch_delta, delta),
-                                   s.max_switch_delta),
+        max_switch_delta=jnp.where(
+            switch, jnp.maximum(s.max_switch_delta, delta), s.max_switch_delta
+        ),
     )
     # A lane that was already done keeps its state unchanged.
     new = jax.tree.map(lambda a, b: jnp.where(s.done, a, b), s, new)

@@ -9,7 +9,10 @@ import jax.numpy as jnp
 
 
 def start_angle(h_r):
-    """Contact angle theta_0 at the base of the step (in (pi/2, pi)): cos theta_0 = -sqrt(h/r (2 - h/r))."""
+    """Contact angle theta_0 at the base of the step, in (pi/2, pi).
+
+    cos theta_0 = -sqrt(h/r (2 - h/r)), i.e. sin theta_0 = 1 - h/r.
+    """
     return jnp.pi - jnp.arcsin(1.0 - h_r)
 
 

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from ._groups import Groups
-from ._inputs import TorqueInput, ramp_input, step_input
+from ._inputs import ramp_input, step_input
 from ._integrate import RunResult, SolverSettings, Status, simulate
 from ._static import static_torque
 
@@ -100,9 +100,5 @@ def ramp_horizon(p: Groups, rate, overshoot: float = 1.5, settle: float = 10.0):
     return (overshoot * t_static - p.preload_mgb) / rate + settle
 
 
-min_climb_torque_jit = jax.jit(
-    min_climb_torque, static_argnames=("settings", "rel_tol", "bracket")
-)
+min_climb_torque_jit = jax.jit(min_climb_torque, static_argnames=("settings", "rel_tol", "bracket"))
 ramp_threshold_jit = jax.jit(ramp_threshold, static_argnames="settings")
-
-

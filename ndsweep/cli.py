@@ -42,16 +42,30 @@ def _number(text):
 def _add_design_args(p):
     p.add_argument("--cart", required=True, help="cart file (TOML, SI units)")
     p.add_argument("--step-height", required=True, type=_positive, help="step height h [m]")
-    p.add_argument("--input", choices=("step", "ramp"), default="step",
-                   help="torque input: a step from the preload, or a ramp (default: step)")
+    p.add_argument(
+        "--input",
+        choices=("step", "ramp"),
+        default="step",
+        help="torque input: a step from the preload, or a ramp (default: step)",
+    )
     p.add_argument("--ramp-rate", type=_positive, help="ramp rate [N m/s] (ramp input)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a cart key (repeatable), e.g. --set k_vertical=9e4")
-    p.add_argument("--horizon", type=_positive,
-                   help="simulated time after the input starts [s] (default: 3 s for a step; "
-                        "for a ramp, until it passes 1.5x the static torque, plus settling)")
-    p.add_argument("--clamp-floor", action="store_true",
-                   help="clamp the floor spring-damper force at zero (it cannot pull)")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a cart key (repeatable), e.g. --set k_vertical=9e4",
+    )
+    p.add_argument(
+        "--horizon",
+        type=_positive,
+        help="simulated time after the input starts [s] (default: 3 s for a step; "
+        "for a ramp, until it passes 1.5x the static torque, plus settling)",
+    )
+    p.add_argument(
+        "--clamp-floor",
+        action="store_true",
+        help="clamp the floor spring-damper force at zero (it cannot pull)",
+    )
     p.add_argument("--rtol", type=_positive, default=1e-7, help="solver rtol (default 1e-7)")
 
 
@@ -63,27 +77,45 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    p = sub.add_parser("torque", help="static and minimum climbing torque of one design",
-                       description="Print the rigid static torque, the minimum climbing torque "
-                                   "(step: bisection; ramp: torque at the last lift-off), and "
-                                   "lift-off/top times and max mu_c of a climbing run.")
+    p = sub.add_parser(
+        "torque",
+        help="static and minimum climbing torque of one design",
+        description="Print the rigid static torque, the minimum climbing torque "
+        "(step: bisection; ramp: torque at the last lift-off), and "
+        "lift-off/top times and max mu_c of a climbing run.",
+    )
     _add_design_args(p)
-    p.add_argument("--tol", type=_positive, default=1e-4,
-                   help="bisection tolerance, relative to the static torque (default 1e-4)")
-    p.add_argument("--margin", type=_number, default=0.01,
-                   help="times are reported at the minimum torque plus this [N m] "
-                        "(default 0.01; at the threshold itself the top time diverges)")
+    p.add_argument(
+        "--tol",
+        type=_positive,
+        default=1e-4,
+        help="bisection tolerance, relative to the static torque (default 1e-4)",
+    )
+    p.add_argument(
+        "--margin",
+        type=_number,
+        default=0.01,
+        help="times are reported at the minimum torque plus this [N m] "
+        "(default 0.01; at the threshold itself the top time diverges)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
-    p = sub.add_parser("simulate", help="one run, saved as a time series",
-                       description="Simulate one design and write its time series (SI units) "
-                                   "to Parquet, optionally with a Fig. 4-6-style picture.")
+    p = sub.add_parser(
+        "simulate",
+        help="one run, saved as a time series",
+        description="Simulate one design and write its time series (SI units) "
+        "to Parquet, optionally with a Fig. 4-6-style picture.",
+    )
     _add_design_args(p)
     p.add_argument("--torque", type=_number, help="step level T_f [N m] (step input)")
     p.add_argument("--out", required=True, help="output Parquet file")
     p.add_argument("--plot", help="output PNG picture")
-    p.add_argument("--t-offset", type=_number, default=0.0,
-                   help="add this to the time axis [s] (the paper steps the torque at 3 s)")
+    p.add_argument(
+        "--t-offset",
+        type=_number,
+        default=0.0,
+        help="add this to the time axis [s] (the paper steps the torque at 3 s)",
+    )
     return parser
 
 
@@ -150,18 +182,25 @@ def cmd_torque(args) -> int:
     if args.input == "ramp":
         out["ramp_rate_Nm_s"] = args.ramp_rate
     if args.json:
-        print(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v)
-                          for k, v in out.items()}))
+        print(
+            json.dumps(
+                {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
+            )
+        )
         return 0
     name = cart.name or args.cart
-    print(f"{name}: step {1e3 * args.step_height:.2f} mm (h/r = {p.as_dict()['h_r']:.4f}), "
-          f"{args.input} input" + (f" at {args.ramp_rate} N m/s" if rate else ""))
+    print(
+        f"{name}: step {1e3 * args.step_height:.2f} mm (h/r = {p.as_dict()['h_r']:.4f}), "
+        f"{args.input} input" + (f" at {args.ramp_rate} N m/s" if rate else "")
+    )
     print(f"  static torque (rigid wheel)  {t_static:8.4f} N m")
     label = "minimum step torque" if args.input == "step" else "ramp threshold"
     print(f"  {label:<28} {t_min:8.4f} N m   status {out['status']}")
     at = f"at {t_run:.4f} N m" if t_run is not None else "in the ramp run"
-    print(f"  {at}: lift-off {out['t_liftoff_s']:.3f} s, top {out['t_top_s']:.3f} s "
-          f"after the input starts, max mu_c {out['max_mu_c']:.2f}")
+    print(
+        f"  {at}: lift-off {out['t_liftoff_s']:.3f} s, top {out['t_top_s']:.3f} s "
+        f"after the input starts, max mu_c {out['max_mu_c']:.2f}"
+    )
     return 0
 
 
@@ -183,22 +222,38 @@ def cmd_simulate(args) -> int:
     horizon = _horizon(args, cart, p, rate)
     df, run = trajectory(p, inp, horizon, settings)
     si = trajectory_to_si(df, cart, t_offset=args.t_offset)
-    meta = {"kind": "trajectory", "cart": cart.to_dict(), "step_height_m": args.step_height,
-            "input": args.input, "torque_Nm": args.torque, "ramp_rate_Nm_s": args.ramp_rate,
-            "groups": p.as_dict(), "settings": vars(settings) if hasattr(settings, "__dict__")
-            else {}, "climbed": bool(run.climbed), "status": STATUS_NAMES[int(run.status)]}
+    meta = {
+        "kind": "trajectory",
+        "cart": cart.to_dict(),
+        "step_height_m": args.step_height,
+        "input": args.input,
+        "torque_Nm": args.torque,
+        "ramp_rate_Nm_s": args.ramp_rate,
+        "groups": p.as_dict(),
+        "settings": vars(settings) if hasattr(settings, "__dict__") else {},
+        "climbed": bool(run.climbed),
+        "status": STATUS_NAMES[int(run.status)],
+    }
     write_parquet(si, args.out, meta)
     su = cart.time_unit
-    print(f"wrote {args.out} ({len(si)} rows): climbed {bool(run.climbed)}, "
-          f"status {meta['status']}, lift-off {float(run.t_liftoff) * su:.3f} s, "
-          f"top {float(run.t_top) * su:.3f} s, switches {int(run.n_switches)}")
+    print(
+        f"wrote {args.out} ({len(si)} rows): climbed {bool(run.climbed)}, "
+        f"status {meta['status']}, lift-off {float(run.t_liftoff) * su:.3f} s, "
+        f"top {float(run.t_top) * su:.3f} s, switches {int(run.n_switches)}"
+    )
     if args.plot:
         from ._plot import plot_trajectory
 
-        what = (f"step {args.torque:.2f} N m" if args.input == "step"
-                else f"ramp {args.ramp_rate} N m/s")
-        plot_trajectory(si, args.plot, title=f"{cart.name or args.cart}: "
-                        f"h = {1e3 * args.step_height:.2f} mm, {what}")
+        what = (
+            f"step {args.torque:.2f} N m"
+            if args.input == "step"
+            else f"ramp {args.ramp_rate} N m/s"
+        )
+        plot_trajectory(
+            si,
+            args.plot,
+            title=f"{cart.name or args.cart}: h = {1e3 * args.step_height:.2f} mm, {what}",
+        )
         print(f"wrote {args.plot}")
     return 0
 

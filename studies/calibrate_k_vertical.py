@@ -34,8 +34,10 @@ for h, T_exp, sd in targets:
 window = np.abs(k_v[None, :] - k_v[:, None]) <= 0.075 * k_v[:, None]
 robust = np.where(window, chi2[None, :], -np.inf).max(axis=1)
 best = int(np.argmin(robust))
-print(f"{'k_v [N/m]':>10} {'T(8.42mm)':>10} {'T(16mm)':>10} {'chi2':>8} {'worst+-7.5%':>12}")
+head = ("k_v [N/m]", "T(8.42mm)", "T(16mm)", "chi2", "worst+-7.5%")
+print(" ".join(f"{h:>{w}}" for h, w in zip(head, (10, 10, 10, 8, 12), strict=True)))
 for i, k in enumerate(k_v):
     mark = "  <- best" if i == best else ""
-    print(f"{k:10.0f} {torques[0.00842][i]:10.4f} {torques[0.016][i]:10.4f} {chi2[i]:8.3f} {robust[i]:12.3f}{mark}")
+    lo, hi = torques[0.00842][i], torques[0.016][i]
+    print(f"{k:10.0f} {lo:10.4f} {hi:10.4f} {chi2[i]:8.3f} {robust[i]:12.3f}{mark}")
 print(f"best k_vertical = {k_v[best]:.0f} N/m")

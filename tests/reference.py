@@ -22,8 +22,8 @@ from scipy.optimize import fsolve
 
 
 class Cart:
-    def __init__(self, m, b, r, cx, cy, I, kc, kv, kd, pre, g=9.81, clamp=False):
-        self.m, self.b, self.r, self.cx, self.cy, self.I = m, b, r, cx, cy, I
+    def __init__(self, m, b, r, cx, cy, inertia, kc, kv, kd, pre, g=9.81, clamp=False):
+        self.m, self.b, self.r, self.cx, self.cy, self.I = m, b, r, cx, cy, inertia
         self.kc, self.kv, self.kd, self.pre, self.g, self.clamp = kc, kv, kd, pre, g, clamp
 
 
@@ -46,8 +46,19 @@ def _kin(y, P, h):
     JB = JF + np.outer(up, Ja)
     bB = bF + up * ba - u * ad**2
     delta = e - yF
-    return dict(JB=JB, bB=bB, Ja=Ja, ba=ba, JF=JF, delta=delta, ddelta=-ydF, ad=ad,
-                yB=yF + u[1], sa=sa, ca=ca)
+    return dict(
+        JB=JB,
+        bB=bB,
+        Ja=Ja,
+        ba=ba,
+        JF=JF,
+        delta=delta,
+        ddelta=-ydF,
+        ad=ad,
+        yB=yF + u[1],
+        sa=sa,
+        ca=ca,
+    )
 
 
 def forces(y, P, h, torque, contact):
@@ -86,8 +97,9 @@ def energy(y, P, h, torque, contact):
 
 def equilibrium(P, h):
     th0 = math.pi - math.asin((P.r - h) / P.r)
-    q = fsolve(lambda q: forces(np.array([q[0], q[1], 0, 0]), P, h, P.pre, True)[0],
-               [th0, 0.0], xtol=1e-12)
+    q = fsolve(
+        lambda q: forces(np.array([q[0], q[1], 0, 0]), P, h, P.pre, True)[0], [th0, 0.0], xtol=1e-12
+    )
     return np.array([q[0], q[1], 0.0, 0.0])
 
 
@@ -102,16 +114,24 @@ def simulate(P, h, torque_fn, horizon, rtol=1e-9, atol=1e-12, max_switches=200):
 
     top.terminal, top.direction = True, -1
     while t < horizon and switches <= max_switches:
+
         def floor(t, y, *a, _c=contact):
             d = e - (P.r - y[1]) * math.sin(y[0])
             return d if _c else -d
 
         floor.terminal, floor.direction = True, -1
-        sol = solve_ivp(rhs, (t, horizon), y, method="DOP853", args=(P, h, torque_fn, contact),
-                        events=(floor, top), rtol=rtol, atol=atol)
+        sol = solve_ivp(
+            rhs,
+            (t, horizon),
+            y,
+            method="DOP853",
+            args=(P, h, torque_fn, contact),
+            events=(floor, top),
+            rtol=rtol,
+            atol=atol,
+        )
         if sol.t_events[1].size:
-            return dict(climbed=True, t_top=sol.t_events[1][0], t_liftoff=t_lift,
-                        switches=switches)
+            return dict(climbed=True, t_top=sol.t_events[1][0], t_liftoff=t_lift, switches=switches)
         if sol.t_events[0].size:
             t = sol.t_events[0][0]
             y = sol.y_events[0][0]

@@ -7,9 +7,18 @@ import pytest
 import ndsweep
 from ndsweep import Cart, UserError
 
-GOOD = dict(mass=20.64, wheelbase=0.477, wheel_radius=0.0738, cm_behind=0.215, cm_above=0.25,
-            pitch_inertia=1.24, k_radial=61974.5, k_vertical=105000.0, damping=200.0,
-            preload=0.73)
+GOOD = dict(
+    mass=20.64,
+    wheelbase=0.477,
+    wheel_radius=0.0738,
+    cm_behind=0.215,
+    cm_above=0.25,
+    pitch_inertia=1.24,
+    k_radial=61974.5,
+    k_vertical=105000.0,
+    damping=200.0,
+    preload=0.73,
+)
 
 
 def write(tmp_path, text):
@@ -32,9 +41,17 @@ def test_paper_cart_has_table_i_values(cart):
 
 @pytest.mark.parametrize(
     "key, value",
-    [("mass", 0.0), ("mass", -1.0), ("k_radial", 0.0), ("k_vertical", -5.0),
-     ("pitch_inertia", 0.0), ("wheelbase", 0.1), ("damping", -1.0), ("cm_behind", 0.6),
-     ("gravity", 0.0)],
+    [
+        ("mass", 0.0),
+        ("mass", -1.0),
+        ("k_radial", 0.0),
+        ("k_vertical", -5.0),
+        ("pitch_inertia", 0.0),
+        ("wheelbase", 0.1),
+        ("damping", -1.0),
+        ("cm_behind", 0.6),
+        ("gravity", 0.0),
+    ],
 )
 def test_impossible_cart_names_the_key(tmp_path, key, value):
     with pytest.raises(UserError, match=f"'{key}'"):

@@ -66,11 +66,16 @@ def test_equal_groups_give_equal_nondimensional_results(cart, groups, horizon):
     L, M, G = 1.7, 3.0, 1.62 / 9.81
     g2 = cart.gravity * G
     scaled = ndsweep.Cart(
-        mass=cart.mass * M, wheelbase=cart.wheelbase * L, wheel_radius=cart.wheel_radius * L,
-        cm_behind=cart.cm_behind * L, cm_above=cart.cm_above * L,
-        pitch_inertia=cart.pitch_inertia * M * L**2, k_radial=cart.k_radial * M * G / L,
+        mass=cart.mass * M,
+        wheelbase=cart.wheelbase * L,
+        wheel_radius=cart.wheel_radius * L,
+        cm_behind=cart.cm_behind * L,
+        cm_above=cart.cm_above * L,
+        pitch_inertia=cart.pitch_inertia * M * L**2,
+        k_radial=cart.k_radial * M * G / L,
         k_vertical=cart.k_vertical * M * G / L,
-        damping=cart.damping * M * math.sqrt(G / L), preload=cart.preload * M * G * L,
+        damping=cart.damping * M * math.sqrt(G / L),
+        preload=cart.preload * M * G * L,
         gravity=g2,
     )
     p1, p2 = groups[H_HIGH], ndsweep.to_groups(scaled, H_HIGH * L)
@@ -79,8 +84,7 @@ def test_equal_groups_give_equal_nondimensional_results(cart, groups, horizon):
     T = 4.2 / cart.torque_unit  # non-dimensional step level
     outs = []
     for c, h in [(cart, H_HIGH), (scaled, H_HIGH * L)]:
-        r = ref.simulate(ref_cart(c), h, lambda t, c=c: T * c.torque_unit,
-                         horizon * c.time_unit)
+        r = ref.simulate(ref_cart(c), h, lambda t, c=c: T * c.torque_unit, horizon * c.time_unit)
         outs.append((r["t_liftoff"] / c.time_unit, r["t_top"] / c.time_unit))
     ours = simulate_jit(p1, step_input(T), horizon)
     np.testing.assert_allclose(outs[0], outs[1], rtol=1e-6)
@@ -95,23 +99,31 @@ def test_vmap_equals_loop(groups, horizon):
         designs, levels
     )
     for i, lv in enumerate(levels):
-        q = jax.tree.map(lambda x: x[i], designs)
+        q = jax.tree.map(lambda x, i=i: x[i], designs)
         one = simulate_jit(q, step_input(lv), horizon)
         for field in ("climbed", "status", "n_switches", "steps"):
             assert int(getattr(batched, field)[i]) == int(getattr(one, field)), field
         for field in ("t_end", "t_liftoff", "t_top", "max_compression", "max_mu_c", "min_F_N"):
-            np.testing.assert_allclose(float(getattr(batched, field)[i]),
-                                       float(getattr(one, field)), rtol=1e-9, err_msg=field)
+            np.testing.assert_allclose(
+                float(getattr(batched, field)[i]),
+                float(getattr(one, field)),
+                rtol=1e-9,
+                err_msg=field,
+            )
     assert bool(batched.climbed.any()) and not bool(batched.climbed.all())
 
 
 @pytest.mark.parametrize("h", [H_LOW, H_HIGH])
 def test_min_torque_matches_independent_integrator(cart, min_torques, h):
     ours = float(min_torques[h].torque) * cart.torque_unit
-    static = cart.torque_unit * float(ndsweep.static_torque(
-        *(getattr(ndsweep.to_groups(cart, h), n) for n in ("h_r", "b_r", "cx_b"))))
-    theirs = ref.min_step_torque(ref_cart(cart), h, 3.0, cart.preload, 1.5 * static,
-                                 tol=1e-4 * static)
+    static = cart.torque_unit * float(
+        ndsweep.static_torque(
+            *(getattr(ndsweep.to_groups(cart, h), n) for n in ("h_r", "b_r", "cx_b"))
+        )
+    )
+    theirs = ref.min_step_torque(
+        ref_cart(cart), h, 3.0, cart.preload, 1.5 * static, tol=1e-4 * static
+    )
     assert ours == pytest.approx(theirs, rel=1e-3)
 
 
@@ -181,12 +193,38 @@ def test_status_reports(groups, horizon, cart):
     assert ndsweep.STATUS_NAMES[int(run.status)] == "no_equilibrium"
     # a tall step and a hard step input: the tire would pull on the corner
     q = p.replace(h_r=0.7)
-    run = simulate_jit(q, step_input(2.0 * float(ndsweep.static_torque(q.h_r, q.b_r,
-                                                                       q.cx_b))), horizon)
+    run = simulate_jit(
+        q, step_input(2.0 * float(ndsweep.static_torque(q.h_r, q.b_r, q.cx_b))), horizon
+    )
     assert ndsweep.STATUS_NAMES[int(run.status)] == "corner_separation"
     assert float(run.min_F_N) < 0
     # switch budget
     few = SolverSettings(max_switches=2)
-    run = simulate_jit(p.replace(D=0.0), step_input(3.3 / cart.torque_unit), horizon,
-                       settings=few)
+    run = simulate_jit(p.replace(D=0.0), step_input(3.3 / cart.torque_unit), horizon, settings=few)
     assert ndsweep.STATUS_NAMES[int(run.status)] == "too_many_switches"
+
+
+def test_vmapped_threshold_equals_single(groups, horizon, min_torques):
+    hs = sorted(groups)
+    batched = jax.jit(jax.vmap(lambda p: ndsweep.min_climb_torque(p, horizon)))(
+        stack([groups[h] for h in hs])
+    )
+    for i, h in enumerate(hs):
+        assert float(batched.torque[i]) == pytest.approx(float(min_torques[h].torque), rel=1e-12)
+
+
+def test_custom_torque_profile(groups, horizon, cart):
+    p = groups[H_HIGH]
+    level = 4.2 / cart.torque_unit
+    a = simulate_jit(p, step_input(level), horizon)
+    # any JAX function of time works, as a pytree callable
+    custom = jax.tree_util.Partial(lambda lv, t: lv + 0.0 * t, level)
+    b = simulate_jit(p, custom, horizon)
+    assert float(b.t_top) == pytest.approx(float(a.t_top), rel=1e-12)
+    # a time-varying one: a linear ramp written by hand equals the built-in ramp
+    rate = 0.01
+    hand = jax.tree_util.Partial(lambda r, p0, t: p0 + r * t, rate, p.preload_mgb)
+    c = simulate_jit(p, hand, 20.0)
+    d = simulate_jit(p, ndsweep.ramp_input(p.preload_mgb, rate), 20.0)
+    assert bool(c.climbed)
+    assert float(c.liftoff_torque) == pytest.approx(float(d.liftoff_torque), rel=1e-12)

@@ -1,5 +1,6 @@
 """Equations of motion: the autodiff derivation against the hand-derived numpy one."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -10,11 +11,24 @@ from ndsweep._physics import accelerations, equilibrium, floor_penetration
 from . import reference as ref
 from .conftest import H_HIGH
 
+_acc = jax.jit(lambda y, p, torque, contact: accelerations(0.0, y, p, torque, contact))
+
 
 def ref_cart(cart, clamp=False):
-    return ref.Cart(cart.mass, cart.wheelbase, cart.wheel_radius, cart.cm_behind,
-                    cart.cm_above, cart.pitch_inertia, cart.k_radial, cart.k_vertical,
-                    cart.damping, cart.preload, cart.gravity, clamp=clamp)
+    return ref.Cart(
+        cart.mass,
+        cart.wheelbase,
+        cart.wheel_radius,
+        cart.cm_behind,
+        cart.cm_above,
+        cart.pitch_inertia,
+        cart.k_radial,
+        cart.k_vertical,
+        cart.damping,
+        cart.preload,
+        cart.gravity,
+        clamp=clamp,
+    )
 
 
 def to_nd(y, cart):
@@ -29,16 +43,15 @@ def test_accelerations_match_hand_derivation(cart, contact, clamp):
     P = ref_cart(cart, clamp)
     p = ndsweep.to_groups(cart, H_HIGH, clamp_floor=clamp)
     for _ in range(20):
-        y = np.array([rng.uniform(1.7, 2.3), rng.uniform(-1e-3, 5e-3), rng.normal(0, 1),
-                      rng.normal(0, 0.05)])
+        y = np.array(
+            [rng.uniform(1.7, 2.3), rng.uniform(-1e-3, 5e-3), rng.normal(0, 1), rng.normal(0, 0.05)]
+        )
         torque = rng.uniform(0, 6)
-        a_ref = ref.rhs(0.0, y, P, H_HIGH, lambda t: torque, contact)[2:]
-        a = np.asarray(accelerations(0.0, to_nd(y, cart), p, torque / cart.torque_unit,
-                                     contact))
+        a_ref = ref.rhs(0.0, y, P, H_HIGH, lambda t, tq=torque: tq, contact)[2:]
+        a = np.asarray(_acc(to_nd(y, cart), p, torque / cart.torque_unit, contact))
         tu = cart.time_unit
         np.testing.assert_allclose(a[0] / tu**2, a_ref[0], rtol=1e-10, atol=1e-9)
-        np.testing.assert_allclose(a[1] * cart.wheelbase / tu**2, a_ref[1], rtol=1e-10,
-                                   atol=1e-9)
+        np.testing.assert_allclose(a[1] * cart.wheelbase / tu**2, a_ref[1], rtol=1e-10, atol=1e-9)
 
 
 def test_equilibrium_is_at_rest_in_contact(cart, groups):

@@ -60,6 +60,5 @@ def test_torque_along_climb_by_virtual_work(cart):
         assert got == pytest.approx(fd, rel=1e-6, abs=1e-9)
     t0 = float(static_torque_along_climb(th0, p.h_r, p.b_r, p.cx_b, p.cy_b))
     assert t0 == pytest.approx(float(static_torque(p.h_r, p.b_r, p.cx_b)), rel=1e-12)
-    near_top = float(static_torque_along_climb(math.pi / 2 + 0.01, p.h_r, p.b_r, p.cx_b,
-                                               p.cy_b))
+    near_top = float(static_torque_along_climb(math.pi / 2 + 0.01, p.h_r, p.b_r, p.cx_b, p.cy_b))
     assert abs(near_top) < 0.1 * t0

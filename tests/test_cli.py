@@ -1,0 +1,128 @@
+"""The command line: outputs, files, and one-line errors with exit code 2."""
+
+import json
+
+import pandas as pd
+import pytest
+
+import ndsweep
+from ndsweep.cli import main
+
+from .conftest import PAPER_CART
+from .test_cart import GOOD, toml
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_help_lists_commands(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "torque" in out and "simulate" in out
+    for cmd in ("torque", "simulate"):
+        with pytest.raises(SystemExit):
+            main([cmd, "--help"])
+        assert "--cart" in capsys.readouterr().out
+
+
+def test_torque_json(capsys, cart, min_torques):
+    code, out, _ = run(capsys, "torque", "--cart", PAPER_CART, "--step-height", 0.016, "--json")
+    assert code == 0
+    d = json.loads(out)
+    for key in ("static_torque_Nm", "min_torque_Nm", "t_liftoff_s", "t_top_s", "max_mu_c"):
+        assert isinstance(d[key], float), key
+    assert d["static_torque_Nm"] == pytest.approx(4.63, rel=0.01)
+    # the CLI's answer is the library's (same bisection, dimensional)
+    assert d["min_torque_Nm"] == pytest.approx(
+        float(min_torques[0.016].torque) * cart.torque_unit, rel=1e-12
+    )
+    assert 0 < d["t_liftoff_s"] < d["t_top_s"]
+    assert d["status"] == "ok"
+
+
+def test_torque_text_and_set(capsys):
+    code, out, _ = run(
+        capsys, "torque", "--cart", PAPER_CART, "--step-height", 0.016, "--set", "k_vertical=105000"
+    )
+    assert code == 0
+    assert "static torque" in out and "minimum step torque" in out and "lift-off" in out
+
+
+def test_simulate_writes_series_and_plot(capsys, tmp_path):
+    out_file, png = tmp_path / "run.parquet", tmp_path / "run.png"
+    code, out, _ = run(
+        capsys,
+        "simulate",
+        "--cart",
+        PAPER_CART,
+        "--step-height",
+        0.016,
+        "--torque",
+        4.0,
+        "--out",
+        out_file,
+        "--plot",
+        png,
+        "--t-offset",
+        3.0,
+    )
+    assert code == 0, out
+    df = pd.read_parquet(out_file)
+    assert {
+        "t_s",
+        "theta_rad",
+        "c_m",
+        "delta_m",
+        "contact",
+        "alpha_rad",
+        "F_N_N",
+        "F_T_N",
+        "mu_c",
+        "Fy_radial_N",
+        "Fy_tangential_N",
+        "Fy_floor_N",
+        "E_kinetic_J",
+        "E_spring_J",
+        "E_gravity_J",
+    } <= set(df.columns)
+    assert df.t_s.iloc[0] == pytest.approx(3.0)
+    assert df.t_s.is_monotonic_increasing
+    assert ndsweep.load(out_file).attrs["ndsweep"]["kind"] == "trajectory"
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+BAD = [
+    (["torque", "--cart", "nope.toml", "--step-height", "0.01"], "cart file not found"),
+    (["torque", "--cart", PAPER_CART, "--step-height", "0.08"], "step_height"),
+    (["torque", "--cart", PAPER_CART, "--step-height", "-1"], "--step-height"),
+    (["torque", "--cart", PAPER_CART, "--step-height", "abc"], "--step-height"),
+    (["torque", "--cart", PAPER_CART], "--step-height"),
+    (["torque", "--cart", PAPER_CART, "--step-height", "0.01", "--set", "mass=-3"], "'mass'"),
+    (["torque", "--cart", PAPER_CART, "--step-height", "0.01", "--set", "colour=3"], "'colour'"),
+    (["torque", "--cart", PAPER_CART, "--step-height", "0.01", "--input", "ramp"], "--ramp-rate"),
+    (["torque", "--cart", PAPER_CART, "--step-height", "0.01", "--input", "pulse"], "--input"),
+    (["simulate", "--cart", PAPER_CART, "--step-height", "0.01", "--out", "x.parquet"], "--torque"),
+    (["frobnicate"], "invalid choice"),
+]
+
+
+@pytest.mark.parametrize("argv, needle", BAD)
+def test_bad_arguments_one_line_exit_2(capsys, argv, needle):
+    code, out, err = run(capsys, *argv)
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1, err
+    assert needle in err and err.startswith("ndsweep")
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("key, value", [("wheelbase", 0.1), ("k_radial", 0), ("bogus", 1)])
+def test_bad_cart_file_one_line_exit_2(capsys, tmp_path, key, value):
+    f = tmp_path / "bad.toml"
+    f.write_text(toml({**GOOD, key: value}))
+    code, _, err = run(capsys, "torque", "--cart", f, "--step-height", 0.01)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and f"'{key}'" in err
