@@ -51,19 +51,26 @@ class SolverSettings:
 
     Attributes:
         rtol, atol: tolerances of the adaptive Tsit5 step (on the non-dimensional state).
-        max_steps: step budget of one segment.
+        max_steps: step budget of one regime (between two floor-contact switches).
+        chunk_steps: steps per diffrax solve; the run is a loop of such solves, so that the
+            lanes of a batch wait for each other at most this many steps.
         max_switches: floor-contact switches allowed before the run is abandoned.
         dtmax_fraction: step cap as a fraction of the shortest natural period
             2 pi / sqrt(max(K, K_v)), so that a bounce cannot hide inside one step.
         event_tol: tolerance of the root-find of event times (on t, and on delta in b).
+        contact_hysteresis: the floor contact switches at |delta| = this (in b), not at
+            exactly 0, so that round-off cannot put a restart on the wrong side; it must
+            exceed event_tol and round-off, and is far below anything physical.
     """
 
     rtol: float = 1e-7
     atol: float = 1e-9
     max_steps: int = 20_000
+    chunk_steps: int = 64
     max_switches: int = 200
     dtmax_fraction: float = 0.1
-    event_tol: float = 1e-12
+    event_tol: float = 1e-13
+    contact_hysteresis: float = 1e-11
 
 
 class RunResult(eqx.Module):
@@ -100,9 +107,19 @@ def _merge(a, b):
     return jnp.stack([jnp.maximum(a[0], b[0]), jnp.maximum(a[1], b[1]), jnp.minimum(a[2], b[2])])
 
 
+class _Track(eqx.Module):
+    """What the tracking solver remembers of the last accepted step."""
+
+    dt: jax.Array
+    t: jax.Array
+    y: jax.Array
+    extremes: jax.Array
+
+
 class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
-    """Wraps a solver and keeps, in its state, the running extremes of the compression,
-    the friction factor and the corner normal force at the accepted steps."""
+    """Wraps a solver and keeps, in its state, the last accepted step (see `_Track`) and the
+    running extremes of the compression, the friction factor and the corner normal force
+    at the accepted steps."""
 
     solver: dfx.AbstractAdaptiveSolver
 
@@ -130,13 +147,23 @@ class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         return self.solver.error_order(terms)
 
     def init(self, terms, t0, t1, y0, args):
-        return self.solver.init(terms, t0, t1, y0, args), _diagnostics(t0, y0, args)
+        track = _Track(
+            dt=jnp.asarray(t1 - t0), t=jnp.asarray(t0), y=y0, extremes=_diagnostics(t0, y0, args)
+        )
+        return self.solver.init(terms, t0, t1, y0, args), track
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        inner, extremes = solver_state
+        inner, track = solver_state
         y1, err, dense, inner, result = self.solver.step(terms, t0, t1, y0, args, inner, made_jump)
-        # diffrax keeps the new solver state only when the step is accepted.
-        return y1, err, dense, (inner, _merge(extremes, _diagnostics(t1, y1, args))), result
+        # diffrax keeps the new solver state only when the step is accepted, so `track`
+        # holds the last accepted step: its size, end point and the running extremes.
+        track = _Track(
+            dt=t1 - t0,
+            t=jnp.asarray(t1),
+            y=y1,
+            extremes=_merge(track.extremes, _diagnostics(t1, y1, args)),
+        )
+        return y1, err, dense, (inner, track), result
 
     def func(self, terms, t0, y0, args):
         return self.solver.func(terms, t0, y0, args)
@@ -152,20 +179,44 @@ def _top_value(y):
     return y[0] - jnp.pi / 2
 
 
-def _event_value(t, y, args, **kwargs):
+def _event_value(y, p, contact, hysteresis):
     # One scalar for both events (bisection needs a scalar): it falls through zero when the
     # floor regime is left or when theta reaches pi/2; which one it was is read off the end
-    # state. Both parts are positive inside a segment.
-    p, _, contact = args
-    return jnp.minimum(_floor_value(y, p, contact), _top_value(y))
+    # state. Both parts are positive inside a regime. The floor part switches at
+    # delta = -h (lift-off) and +h (landing): after a switch the new regime's value starts at
+    # +2h, well clear of the round-off in delta, so a one-sided event can neither re-fire at
+    # once nor miss the next crossing because delta restarted on the wrong side of zero.
+    return jnp.minimum(_floor_value(y, p, contact) + hysteresis, _top_value(y))
 
 
-def _segment(t0, y0, contact, t1, p, torque_input, settings: SolverSettings, save_steps: bool):
-    args = (p, torque_input, contact)
+def _controller(p: Groups, settings: SolverSettings):
     dtmax = settings.dtmax_fraction * 2 * jnp.pi / jnp.sqrt(jnp.maximum(p.K, p.K_v))
-    controller = dfx.PIDController(rtol=settings.rtol, atol=settings.atol, dtmax=dtmax)
+    return dfx.PIDController(rtol=settings.rtol, atol=settings.atol, dtmax=dtmax)
+
+
+_SOLVER = _TrackingSolver(dfx.Tsit5(scan_kind="lax"))
+_TERM = dfx.ODETerm(vector_field)
+_DT_FIRST = 1e-3  # first trial step (non-dimensional); the controller adapts it at once
+
+
+def _fresh_controller_state(p, settings, t0, y0, args):
+    _, cs = _controller(p, settings).init(
+        _TERM, t0, t0 + _DT_FIRST, y0, _DT_FIRST, args, _SOLVER.func, _SOLVER.order(_TERM)
+    )
+    return jax.tree.map(jnp.asarray, cs)
+
+
+def _chunk(s, t1, p, torque_input, settings: SolverSettings, save_steps: bool):
+    """Integrate the current regime for at most `settings.chunk_steps` steps.
+
+    The solver's and the step-size controller's states and the step size are carried from
+    one chunk to the next, so chunking does not change the steps taken; it only bounds how
+    long the lanes of a vmapped batch wait for each other (a batch resynchronises at every
+    chunk, not at every lane's floor-contact switch).
+    """
+    args = (p, torque_input, s.contact)
     event = dfx.Event(
-        _event_value,
+        lambda t, y, args, **kw: _event_value(y, args[0], args[2], settings.contact_hysteresis),
         # Bisection on the step's bracket, not Newton: at a grazing touch-down Newton can
         # wander off the bracket and fail; the bracket always holds the sign change. The
         # crossing is always downward (flip=True), which also spares optimistix's bracket
@@ -173,26 +224,37 @@ def _segment(t0, y0, contact, t1, p, torque_input, settings: SolverSettings, sav
         root_finder=optx.Bisection(rtol=settings.event_tol, atol=settings.event_tol, flip=True),
         direction=False,
     )
+    common = dict(solver_state=True, controller_state=True)
     if save_steps:
         saveat = dfx.SaveAt(
-            subs=[dfx.SubSaveAt(t0=True, steps=True), dfx.SubSaveAt(t1=True)], solver_state=True
+            subs=[dfx.SubSaveAt(t0=True, steps=True), dfx.SubSaveAt(t1=True)], **common
         )
     else:
-        saveat = dfx.SaveAt(t1=True, solver_state=True)
+        saveat = dfx.SaveAt(t1=True, **common)
+    # After a floor-contact switch the vector field jumps: restart the controller, and
+    # `made_jump` makes the solver re-evaluate its first stage.
+    controller_state = jax.tree.map(
+        lambda a, b: jnp.where(s.restart, a, b),
+        _fresh_controller_state(p, settings, s.t, s.y, args),
+        s.controller_state,
+    )
     sol = dfx.diffeqsolve(
-        dfx.ODETerm(vector_field),
-        _TrackingSolver(dfx.Tsit5(scan_kind="lax")),
-        t0,
+        _TERM,
+        _SOLVER,
+        s.t,
         t1,
-        None,
-        y0,
+        s.dt,
+        s.y,
         args,
         saveat=saveat,
-        stepsize_controller=controller,
+        stepsize_controller=_controller(p, settings),
         event=event,
-        max_steps=settings.max_steps,
+        max_steps=settings.chunk_steps,
         throw=False,
         adjoint=dfx.ForwardMode(),
+        solver_state=s.solver_state,
+        controller_state=controller_state,
+        made_jump=s.restart,
     )
     if save_steps:
         ts_end, ys_end = sol.ts[1], sol.ys[1]
@@ -201,15 +263,22 @@ def _segment(t0, y0, contact, t1, p, torque_input, settings: SolverSettings, sav
         ts_end, ys_end = sol.ts, sol.ys
         traj = None
     hit = sol.result == dfx.RESULTS.event_occurred
-    y_end = ys_end[-1]
-    top_first = jnp.abs(_top_value(y_end)) <= jnp.abs(_floor_value(y_end, p, contact))
+    track = sol.solver_state[1]
+    # A lane without an event ends at its last accepted step. (diffeqsolve's own final
+    # value is not that under vmap: when another lane of the batch had an event, every
+    # lane goes through the event root-find, and a lane that stopped at max_steps is
+    # extrapolated to the end of the step it would have tried next.)
+    t_end = jnp.where(hit, ts_end[-1], track.t)
+    y_end = jnp.where(hit, ys_end[-1], track.y)
+    top_first = jnp.abs(_top_value(y_end)) <= jnp.abs(_floor_value(y_end, p, s.contact))
     return dict(
-        t=ts_end[-1],
-        y=ys_end[-1],
+        t=t_end,
+        y=y_end,
         floor_hit=hit & ~top_first,
         top_hit=hit & top_first,
         result=sol.result,
-        extremes=sol.solver_state[1],
+        solver_state=sol.solver_state,
+        controller_state=sol.controller_state,
         steps=sol.stats["num_steps"],
         traj=traj,
     )
@@ -230,16 +299,25 @@ class _State(eqx.Module):
     steps: jax.Array
     liftoff_torque: jax.Array
     max_switch_delta: jax.Array
+    # integrator carry between chunks
+    dt: jax.Array
+    restart: jax.Array
+    regime_steps: jax.Array
+    solver_state: tuple
+    controller_state: tuple
 
 
-def _initial_state(p: Groups):
+def _initial_state(p: Groups, torque_input, settings: SolverSettings):
     q0, residual = equilibrium(p, p.preload_mgb)
     y0 = jnp.concatenate([q0, jnp.zeros(2)])
     delta0 = floor_penetration(q0, p)
     ok = (residual < 1e-9) & (delta0 > 0) & jnp.all(jnp.isfinite(q0))
     nan = jnp.array(jnp.nan)
+    t0 = jnp.array(0.0)
+    args = (p, torque_input, jnp.array(True))
+    solver_state = jax.tree.map(jnp.asarray, _SOLVER.init(_TERM, t0, t0 + _DT_FIRST, y0, args))
     return _State(
-        t=jnp.array(0.0),
+        t=t0,
         y=y0,
         contact=jnp.array(True),
         done=~ok,
@@ -252,18 +330,25 @@ def _initial_state(p: Groups):
         steps=jnp.array(0, jnp.int32),
         liftoff_torque=nan,
         max_switch_delta=jnp.array(0.0),
+        dt=jnp.array(_DT_FIRST),
+        restart=jnp.array(True),
+        regime_steps=jnp.array(0, jnp.int32),
+        solver_state=solver_state,
+        controller_state=_fresh_controller_state(p, settings, t0, y0, args),
     )
 
 
 def _advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
-    """One segment from the current state, and the bookkeeping of what ended it."""
+    """One chunk from the current state, and the bookkeeping of what ended it."""
     t1 = jnp.where(s.done, s.t, horizon)  # a finished lane of a batch does no work
-    seg = _segment(s.t, s.y, s.contact, t1, p, torque_input, settings, save_steps)
+    seg = _chunk(s, t1, p, torque_input, settings, save_steps)
     R = dfx.RESULTS
     finite = jnp.all(jnp.isfinite(seg["y"]))
-    solved = (seg["result"] == R.successful) | (seg["result"] == R.event_occurred)
+    chunk_full = seg["result"] == R.max_steps_reached
+    solved = (seg["result"] == R.successful) | (seg["result"] == R.event_occurred) | chunk_full
+    regime_steps = s.regime_steps + seg["steps"].astype(jnp.int32)
     status = jnp.select(
-        [~finite, seg["result"] == R.max_steps_reached, ~solved],
+        [~finite, regime_steps > settings.max_steps, ~solved],
         [Status.NONFINITE, Status.STEP_LIMIT, Status.SOLVER_FAILURE],
         Status.OK,
     ).astype(jnp.int32)
@@ -276,22 +361,29 @@ def _advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
     status = jnp.where(too_many & ~failed, Status.TOO_MANY_SWITCHES, status).astype(jnp.int32)
     torque_now = torque_input(seg["t"])
     delta = jnp.abs(floor_penetration(seg["y"][:2], p))
+    horizon_reached = ~chunk_full & ~seg["floor_hit"] & ~seg["top_hit"]
+    track = seg["solver_state"][1]
     new = _State(
         t=seg["t"],
         y=seg["y"],
         contact=jnp.where(switch, ~s.contact, s.contact),
-        done=top | failed | too_many | ~switch,  # ~switch: horizon reached
+        done=top | failed | too_many | horizon_reached,
         climbed=top,
         status=status,
         n_switches=n_switches,
         t_liftoff=jnp.where(liftoff & jnp.isnan(s.t_liftoff), seg["t"], s.t_liftoff),
         t_top=jnp.where(top, seg["t"], s.t_top),
-        extremes=_merge(s.extremes, seg["extremes"]),
+        extremes=_merge(s.extremes, track.extremes),
         steps=s.steps + seg["steps"].astype(jnp.int32),
         liftoff_torque=jnp.where(liftoff, torque_now, s.liftoff_torque),
         max_switch_delta=jnp.where(
             switch, jnp.maximum(s.max_switch_delta, delta), s.max_switch_delta
         ),
+        dt=track.dt,
+        restart=switch,
+        regime_steps=jnp.where(switch, 0, regime_steps).astype(jnp.int32),
+        solver_state=seg["solver_state"],
+        controller_state=seg["controller_state"],
     )
     # A lane that was already done keeps its state unchanged.
     new = jax.tree.map(lambda a, b: jnp.where(s.done, a, b), s, new)
@@ -323,7 +415,7 @@ def simulate(p: Groups, torque_input, horizon, settings: SolverSettings = Solver
 
     Pure and traceable: wrap in `jax.jit` / `jax.vmap` (see `simulate_jit`).
     """
-    s0 = _initial_state(p)
+    s0 = _initial_state(p, torque_input, settings)
     s = jax.lax.while_loop(
         lambda s: ~s.done,
         lambda s: _advance(s, p, torque_input, horizon, settings, False)[0],

@@ -111,8 +111,9 @@ def generalized_forces(t, y, p: Groups, torque, contact):
     return -grad_yb + radial + motor + floor
 
 
-def accelerations(t, y, p: Groups, torque, contact):
-    """(theta_ddot, c_ddot) from Lagrange's equations."""
+def accelerations_lagrange(t, y, p: Groups, torque, contact):
+    """(theta_ddot, c_ddot) from Lagrange's equations by automatic differentiation of the
+    geometry. The definition; `accelerations` is the same in closed form, and faster."""
     q, qd = y[:2], y[2:]
     jb = jax.jacfwd(lambda qq: centre_of_mass(qq, p))(q)  # 2x2, rows x/y
     ja = jax.grad(lambda qq: platform_angle(qq, p))(q)  # 2
@@ -127,6 +128,49 @@ def accelerations(t, y, p: Groups, torque, contact):
             (mass[0, 0] * rhs[1] - mass[1, 0] * rhs[0]) / det,
         ]
     )
+
+
+def accelerations(t, y, p: Groups, torque, contact):
+    """(theta_ddot, c_ddot) in closed form: the same equations as `accelerations_lagrange`
+    (tested to agree), written out so that one evaluation costs one sin, one cos and one
+    sqrt instead of the dozens an autodiff expansion recomputes. With rho = r - c:
+
+        F_dd = J_F q_dd + b_F,  alpha_dd = J_a q_dd + b_a,  B = F + u(alpha),
+        B_dd = (J_F + u' J_a) q_dd + b_F + u' b_a - u alpha_d^2,
+        (J_B^T J_B + I J_a J_a^T) q_dd = Q - J_B^T b_B - I J_a b_a.
+    """
+    th, c, thd, cd = y[0], y[1], y[2], y[3]
+    rho = p.r - c
+    s, co = jnp.sin(th), jnp.cos(th)
+    yf_dot = -cd * s + rho * thd * co
+    sa = rho * s - p.e
+    ca = jnp.sqrt(1.0 - sa * sa)
+    ad = yf_dot / ca
+    # Jacobian of F (columns theta, c) and its velocity-squared term.
+    jf00, jf01, jf10, jf11 = -rho * s, -co, rho * co, -s
+    bf0 = 2.0 * cd * thd * s - rho * thd * thd * co
+    bf1 = -2.0 * cd * thd * co - rho * thd * thd * s
+    ja0, ja1 = jf10 / ca, jf11 / ca
+    ba = (bf1 + sa * ad * ad) / ca
+    u0, u1 = -p.cx_b * ca - p.cy_b * sa, -p.cx_b * sa + p.cy_b * ca
+    up0, up1 = p.cx_b * sa - p.cy_b * ca, -p.cx_b * ca - p.cy_b * sa
+    jb00, jb01 = jf00 + up0 * ja0, jf01 + up0 * ja1
+    jb10, jb11 = jf10 + up1 * ja0, jf11 + up1 * ja1
+    bb0 = bf0 + up0 * ba - u0 * ad * ad
+    bb1 = bf1 + up1 * ba - u1 * ad * ad
+    # Generalized forces: gravity, radial spring-damper, motor, floor.
+    n = p.K_v * (p.e - rho * s) - p.D * yf_dot
+    n = jnp.where(p.clamp_floor > 0.5, jnp.maximum(n, 0.0), n)
+    n = jnp.where(contact, n, 0.0)
+    q0 = -jb10 + torque * (ja0 - 1.0) + n * jf10
+    q1 = -jb11 - p.K * c - p.D * cd + torque * ja1 + n * jf11
+    f0 = q0 - (jb00 * bb0 + jb10 * bb1) - p.I_mb2 * ja0 * ba
+    f1 = q1 - (jb01 * bb0 + jb11 * bb1) - p.I_mb2 * ja1 * ba
+    m00 = jb00 * jb00 + jb10 * jb10 + p.I_mb2 * ja0 * ja0
+    m01 = jb00 * jb01 + jb10 * jb11 + p.I_mb2 * ja0 * ja1
+    m11 = jb01 * jb01 + jb11 * jb11 + p.I_mb2 * ja1 * ja1
+    det = m00 * m11 - m01 * m01
+    return jnp.stack([(m11 * f0 - m01 * f1) / det, (m00 * f1 - m01 * f0) / det])
 
 
 def vector_field(t, y, args):

@@ -93,18 +93,20 @@ def trajectory(
     """Integrate one design and return its time series (non-dimensional columns, see
     `TRAJECTORY_COLUMNS`) with the run's summary. At a floor-contact switch the series has
     two rows at the same time, the end of one regime and the start of the next."""
-    state = _initial_state(p)
+    state = _initial_state(p, torque_input, settings)
     ts, ys, flags = [], [], []
     while not bool(state.done):
         contact = bool(state.contact)
-        state, ((t_steps, y_steps), (t_end, y_end)) = _segment_with_steps(
+        state, ((t_steps, y_steps), _) = _segment_with_steps(
             state, p, torque_input, horizon, settings
         )
-        t_all = np.concatenate([np.asarray(t_steps), np.asarray(t_end)])
-        y_all = np.concatenate([np.asarray(y_steps), np.asarray(y_end)])
-        keep = np.isfinite(t_all) & (t_all <= float(t_end[-1]))
+        t_end = float(state.t)  # the chunk's end as the run sees it (event time or last step)
+        t_all = np.append(np.asarray(t_steps), t_end)
+        y_all = np.vstack([np.asarray(y_steps), np.asarray(state.y)[None]])
+        keep = np.isfinite(t_all) & (t_all <= t_end)
         t_all, y_all = t_all[keep], y_all[keep]
-        _, first = np.unique(t_all, return_index=True)  # drop the repeated end point
+        _, first = np.unique(t_all[::-1], return_index=True)  # keep the end point's row
+        first = np.sort(t_all.size - 1 - first)
         ts.append(t_all[first])
         ys.append(y_all[first])
         flags.append(np.full(first.size, contact))

@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 import ndsweep
-from ndsweep._physics import accelerations, equilibrium, floor_penetration
+from ndsweep._physics import (
+    accelerations,
+    accelerations_lagrange,
+    equilibrium,
+    floor_penetration,
+)
 
 from . import reference as ref
 from .conftest import H_HIGH
@@ -52,6 +57,36 @@ def test_accelerations_match_hand_derivation(cart, contact, clamp):
         tu = cart.time_unit
         np.testing.assert_allclose(a[0] / tu**2, a_ref[0], rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(a[1] * cart.wheelbase / tu**2, a_ref[1], rtol=1e-10, atol=1e-9)
+
+
+_acc_lagrange = jax.jit(
+    lambda y, p, torque, contact: accelerations_lagrange(0.0, y, p, torque, contact)
+)
+
+
+@pytest.mark.parametrize("clamp", [0.0, 1.0])
+def test_closed_form_equals_autodiff_lagrangian(groups, clamp):
+    """The closed-form accelerations used for speed equal Lagrange's equations obtained by
+    automatic differentiation of the geometry (a separate derivation)."""
+    rng = np.random.default_rng(2)
+    for h, p in groups.items():
+        p = p.replace(clamp_floor=clamp, D=rng.uniform(0.5, 3.0))
+        for _ in range(25):
+            y = jnp.asarray(
+                [
+                    rng.uniform(1.6, 2.4),
+                    rng.uniform(-0.002, 0.01),
+                    rng.normal(0, 1),
+                    rng.normal(0, 0.1),
+                ]
+            )
+            torque, contact = rng.uniform(0, 0.08), bool(rng.integers(2))
+            np.testing.assert_allclose(
+                np.asarray(_acc(y, p, torque, contact)),
+                np.asarray(_acc_lagrange(y, p, torque, contact)),
+                rtol=1e-11,
+                atol=1e-11,
+            )
 
 
 def test_equilibrium_is_at_rest_in_contact(cart, groups):
