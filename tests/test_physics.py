@@ -69,7 +69,7 @@ def test_closed_form_equals_autodiff_lagrangian(groups, clamp):
     """The closed-form accelerations used for speed equal Lagrange's equations obtained by
     automatic differentiation of the geometry (a separate derivation)."""
     rng = np.random.default_rng(2)
-    for h, p in groups.items():
+    for p in groups.values():
         p = p.replace(clamp_floor=clamp, D=rng.uniform(0.5, 3.0))
         for _ in range(25):
             y = jnp.asarray(
