@@ -2,11 +2,32 @@
 deformable tire (the elastic-wheel model of "Dynamics of Step-climbing with Deformable
 Wheels"), with event-based floor contact, thresholds and parametric sweeps."""
 
+import os
+
 import jax
 
 # 64-bit floats everywhere: thresholds are found to 1e-4 of the static torque and events
 # to 1e-9 of the wheelbase.
 jax.config.update("jax_enable_x64", True)
+
+
+def _enable_compilation_cache():
+    """JAX's persistent compilation cache, on by default in the user's cache folder, so a
+    second run of a study does not pay the compile again. NDSWEEP_CACHE_DIR moves it;
+    NDSWEEP_NO_CACHE=1 turns it off."""
+    if os.environ.get("NDSWEEP_NO_CACHE"):
+        return
+    path = os.environ.get("NDSWEEP_CACHE_DIR")
+    if not path:
+        import platformdirs
+
+        path = os.path.join(platformdirs.user_cache_dir("ndsweep"), "jax")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+_enable_compilation_cache()
 
 from ._cart import Cart as Cart  # noqa: E402
 from ._cart import from_groups as from_groups  # noqa: E402

@@ -180,15 +180,13 @@ def vector_field(t, y, args):
     return jnp.concatenate([y[2:], acc])
 
 
-def equilibrium(p: Groups, torque, iterations: int = 40):
-    """Static equilibrium in floor contact under a constant torque, by Newton's method
-    from the rigid wheel at the base of the step.
+def equilibrium(p: Groups, torque, iterations: int = 60):
+    """Static equilibrium in floor contact under a constant torque, by damped Newton from
+    the unloaded rest state.
 
     Returns:
         (q, residual_norm): q = (theta, c) at rest, and |Q(q)| there.
     """
-    from ._static import start_angle
-
     # At rest in contact the floor force is K_v delta > 0, so clamping is irrelevant there;
     # solving unclamped keeps Newton off the kink of max(., 0) at the rigid start (delta = 0).
     p = p.replace(clamp_floor=0.0)
@@ -199,8 +197,17 @@ def equilibrium(p: Groups, torque, iterations: int = 40):
 
     def newton(_, q):
         jac = jax.jacfwd(residual)(q)
-        return q - jnp.linalg.solve(jac, residual(q))
+        step = jnp.linalg.solve(jac, residual(q))
+        # Damped: at most 0.05 rad and 5 % of r per iteration, to stay in the physical basin.
+        scale = jnp.maximum(1.0, jnp.max(jnp.abs(step) / jnp.stack([0.05, 0.05 * p.r])))
+        return q - step / scale
 
-    q0 = jnp.stack([start_angle(p.h_r), jnp.zeros_like(p.h_r)])
+    # Start from the unloaded rest state: no torque, so no horizontal force and F_N = 0:
+    # c = 0, the wheel touching the corner and sunk into the floor under the front axle's
+    # share of the weight, (1 - c_x/b) m g.
+    sink = (1.0 - p.cx_b) / p.K_v
+    q0 = jnp.stack(
+        [jnp.pi - jnp.arcsin(jnp.clip((p.e - sink) / p.r, -1.0, 1.0)), jnp.zeros_like(p.h_r)]
+    )
     q = jax.lax.fori_loop(0, iterations, newton, q0)
     return q, jnp.linalg.norm(residual(q))

@@ -76,7 +76,9 @@ def min_climb_torque(
 
     lo, hi, best = jax.lax.fori_loop(0, n_iter, halve, (lo, hi, top))
     found = top.climbed
-    status = jnp.where(found, best.status, Status.NO_CLIMB_IN_BRACKET).astype(jnp.int32)
+    # Not found: say why (e.g. no equilibrium), or that the bracket's top did not climb.
+    why = jnp.where(top.status == Status.OK, Status.NO_CLIMB_IN_BRACKET, top.status)
+    status = jnp.where(found, best.status, why).astype(jnp.int32)
     return Threshold(
         torque=jnp.where(found, hi, jnp.nan),
         lower=jnp.where(found, lo, jnp.nan),

@@ -116,7 +116,79 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="add this to the time axis [s] (the paper steps the torque at 3 s)",
     )
+    p = sub.add_parser(
+        "run",
+        help="run a sweep study, write its Parquet results",
+        description="Run a study file (TOML): every grid point in jitted, "
+        "vmapped chunks, saved as they finish; --resume continues "
+        "an interrupted run.",
+    )
+    p.add_argument("study", help="study file (TOML)")
+    p.add_argument("--out", help="result file (default: results/<study name>.parquet)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run, redoing only unfinished chunks",
+    )
+    p.add_argument(
+        "--restart",
+        action="store_true",
+        help="discard the saved chunks of an interrupted run and start again",
+    )
+    p.add_argument("--plot", help="also draw the result's picture to this PNG")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    p = sub.add_parser(
+        "plot",
+        help="draw a result file's picture",
+        description="Draw the right picture for the study kind: curves with "
+        "the static reference (min_torque, static), filled contour "
+        "maps (two axes, style map), climb maps (climb_map).",
+    )
+    p.add_argument("result", help="result file written by `ndsweep run`")
+    p.add_argument("--x", help="column on the x axis")
+    p.add_argument("--y", help="column on the y axis (value for curves, axis for maps)")
+    p.add_argument("--hue", help="one curve per value of this column")
+    p.add_argument("--out", help="output PNG (default: the result's name with .png)")
     return parser
+
+
+def cmd_run(args) -> int:
+    from pathlib import Path
+
+    from ._study import load_study
+    from ._sweep import run_study
+
+    study = load_study(args.study)
+    out = Path(args.out) if args.out else Path("results") / (Path(args.study).stem + ".parquet")
+    df = run_study(
+        study, out, resume=args.resume, restart=args.restart, progress=not args.no_progress
+    )
+    counts = df["status"].value_counts().to_dict() if "status" in df else {}
+    print(f"wrote {out} ({len(df)} rows" + (f"; status {counts}" if counts else "") + ")")
+    if args.plot:
+        from ._io import read_metadata
+        from ._plot import plot_result
+
+        plot_result(df, read_metadata(out), args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from pathlib import Path
+
+    from ._io import load
+    from ._plot import plot_result
+
+    df = load(args.result)
+    meta = df.attrs["ndsweep"]
+    if meta.get("kind") not in ("min_torque", "climb_map", "static"):
+        raise UserError(f"{args.result}: not a study result (kind {meta.get('kind')!r})")
+    out = args.out or str(Path(args.result).with_suffix(".png"))
+    plot_result(df, meta, out, x=args.x, y=args.y, hue=args.hue)
+    print(f"wrote {out}")
+    return 0
 
 
 def _design(args):
@@ -261,7 +333,18 @@ def cmd_simulate(args) -> int:
 def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return {"torque": cmd_torque, "simulate": cmd_simulate}[args.command](args)
+        commands = {
+            "torque": cmd_torque,
+            "simulate": cmd_simulate,
+            "run": cmd_run,
+            "plot": cmd_plot,
+        }
+        return commands[args.command](args)
+    except KeyboardInterrupt:
+        print(
+            "ndsweep: interrupted (finished chunks are kept; rerun with --resume)", file=sys.stderr
+        )
+        return 130
     except UserError as err:
         msg = str(err)
         if not msg.startswith("ndsweep"):

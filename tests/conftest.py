@@ -2,13 +2,18 @@
 functions are module-level jits (shared by every test in the session) and the costly
 results are session fixtures computed once."""
 
+import os
 from pathlib import Path
 
-import jax
-import numpy as np
-import pytest
+# The suite keeps its compilation cache inside the checkout (git-ignored): a fresh clone,
+# like CI's, starts cold, and the user's own cache is left alone.
+os.environ.setdefault("NDSWEEP_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
 
-import ndsweep
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import ndsweep  # noqa: E402
 
 jax.config.update("jax_numpy_dtype_promotion", "standard")
 

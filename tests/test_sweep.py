@@ -1,0 +1,261 @@
+"""The sweep engine: study files, one compile per study, resumable chunks, Parquet results,
+plots, and the paper's Fig. 7 trends."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import ndsweep
+from ndsweep._study import load_study
+from ndsweep._sweep import TRACE_COUNT, parts_dir, run_study
+from ndsweep.cli import main
+
+from .conftest import ROOT
+
+CLIMB = """
+kind = "climb_map"
+title = "test climb map"
+[base]
+cart = "{cart}"
+[grid]
+h_r = [0.1, 0.2, 0.3]
+T_ratio = [0.6, 0.95, 1.2]
+[solver]
+horizon_s = 3.0
+[run]
+chunk_size = 4
+"""
+
+
+@pytest.fixture
+def climb_study(tmp_path):
+    f = tmp_path / "climb.toml"
+    f.write_text(CLIMB.format(cart=ROOT / "studies" / "paper_cart.toml"))
+    return f
+
+
+@pytest.fixture(scope="session")
+def fig7_small(tmp_path_factory):
+    """A reduced Fig. 7 study: min step torque vs h/r for a soft, the paper's and a hard K."""
+    text = (ROOT / "studies" / "fig7.toml").read_text()
+    text = text.replace('cart = "paper_cart.toml"', f'cart = "{ROOT}/studies/paper_cart.toml"')
+    text = text.replace("h_r = {linspace = [0.04, 0.44, 11]}", "h_r = [0.06, 0.15, 0.3, 0.44]")
+    text = text.replace("K = [40, 146, 500, 2000]", "K = [80, 146, 1000]")
+    d = tmp_path_factory.mktemp("fig7")
+    f = d / "fig7.toml"
+    f.write_text(text)
+    study = load_study(f)
+    before = TRACE_COUNT["min_torque"]
+    df = run_study(study, d / "fig7.parquet", progress=False)
+    return df, TRACE_COUNT["min_torque"] - before, d / "fig7.parquet"
+
+
+def test_fig7_trends_match_the_paper(fig7_small):
+    df, _, _ = fig7_small
+    ok = df[df.status.isin(["ok", "corner_separation"])]
+    assert len(ok) >= 10
+    # dynamic minimum torque below the static one everywhere
+    assert (ok.min_torque_mgb < ok.static_torque_mgb).all()
+    red = ok.assign(reduction=1 - ok.min_torque_mgb / ok.static_torque_mgb)
+    table = red.pivot_table(index="h_r", columns="K", values="reduction")
+    # largest reduction at the smallest h/r and the softest K
+    assert table.stack().idxmax() == (table.index.min(), table.columns.min())
+    # the reduction shrinks with h/r for every K, and grows as the tire softens
+    for k in table.columns:
+        assert table[k].is_monotonic_decreasing
+    for h in table.index:
+        assert table.loc[h].is_monotonic_decreasing
+    # at the largest h/r the curves approach the static curve from below
+    top = table.loc[table.index.max()]
+    assert (top > 0).all() and (top < 0.15).all()
+    assert (top < table.loc[table.index.min()]).all()
+
+
+def test_study_compiles_once_for_many_chunks(climb_study, tmp_path):
+    study = load_study(climb_study)
+    assert study.n_points == 9 and study.chunk_size == 4  # 3 chunks
+    before = TRACE_COUNT["climb_map"]
+    df = run_study(study, tmp_path / "a.parquet", progress=False)
+    assert TRACE_COUNT["climb_map"] - before <= 1  # 0 if an earlier test compiled it
+    run_study(study, tmp_path / "b.parquet", progress=False)
+    assert TRACE_COUNT["climb_map"] - before <= 1
+    assert len(df) == 9
+
+
+def test_min_torque_study_traced_once(fig7_small):
+    _, traces, _ = fig7_small
+    assert traces == 1
+
+
+def test_climb_map_matches_single_runs(climb_study, tmp_path, cart):
+    df = run_study(load_study(climb_study), tmp_path / "c.parquet", progress=False)
+    horizon = 3.0 / cart.time_unit
+    for _, row in df.iterrows():
+        p = ndsweep.to_groups(cart, row.step_height_m)
+        r = ndsweep.simulate_jit(p, ndsweep.step_input(row.T_mgb), horizon)
+        assert bool(r.climbed) == row.climbed
+        assert row.torque_Nm == pytest.approx(row.T_ratio * row.static_torque_Nm, rel=1e-12)
+    # more torque never climbs less
+    for _, g in df.groupby("h_r"):
+        assert g.sort_values("T_ratio").climbed.is_monotonic_increasing
+    assert df.climbed.any() and not df.climbed.all()
+
+
+def test_interrupted_sweep_resumes_to_the_same_result(climb_study, tmp_path):
+    study = load_study(climb_study)
+    full = run_study(study, tmp_path / "full.parquet", progress=False)
+    out = tmp_path / "cut.parquet"
+
+    def stop_after_first(i):
+        if i == 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_study(study, out, progress=False, on_chunk=stop_after_first)
+    assert not out.exists()
+    assert len(list(parts_dir(out).glob("chunk_*.parquet"))) == 1
+    # without --resume the saved work is not thrown away silently
+    with pytest.raises(ndsweep.UserError, match="--resume"):
+        run_study(study, out, progress=False)
+    done = []
+    resumed = run_study(study, out, resume=True, progress=False, on_chunk=done.append)
+    assert done == [1, 2]  # only the unfinished chunks
+    pd.testing.assert_frame_equal(resumed, full)
+    assert not parts_dir(out).exists()
+
+
+def test_parquet_schema_and_metadata(climb_study, tmp_path):
+    out = tmp_path / "r.parquet"
+    run_study(load_study(climb_study), out, progress=False)
+    df = pd.read_parquet(out)  # plain pandas works
+    for col in (
+        *ndsweep.GROUP_NAMES,
+        "T_mgb",
+        "T_ratio",
+        "static_torque_mgb",
+        "status",
+        "climbed",
+        "t_liftoff",
+        "t_top",
+        "n_switches",
+        "max_compression",
+        "max_mu_c",
+        "min_F_N",
+        "steps",
+        "step_height_m",
+        "torque_Nm",
+        "static_torque_Nm",
+        "t_liftoff_s",
+        "t_top_s",
+        "min_F_N_N",
+        "k_radial_N_m",
+    ):
+        assert col in df.columns, col
+    assert set(df.status) <= set(ndsweep.STATUS_NAMES)
+    meta = ndsweep.load(out).attrs["ndsweep"]
+    assert meta["kind"] == "climb_map" and "T_ratio" in meta["study"]
+    assert {"jax", "diffrax", "ndsweep"} <= set(meta["versions"])
+    assert meta["solver"]["rtol"] == 1e-7
+    # dimensional columns follow from the groups and the cart
+    c = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
+    np.testing.assert_allclose(df.step_height_m, df.h_r * c.wheel_radius, rtol=1e-12)
+    np.testing.assert_allclose(df.t_top_s, df.t_top * c.time_unit, rtol=1e-12)
+
+
+def test_static_study_is_the_closed_form(tmp_path):
+    out = tmp_path / "fig2.parquet"
+    df = run_study(load_study(ROOT / "studies" / "fig2.toml"), out, progress=False)
+    s = np.sqrt(df.h_r * (2 - df.h_r))
+    expected = s / df.b_r * (1 - 0.5) / (1 + s / df.b_r)
+    np.testing.assert_allclose(df.static_torque_mgb, expected, rtol=1e-12)
+    # Fig. 2's trends: up with h/r, down with b/r
+    for _, g in df.groupby("b_r"):
+        assert g.sort_values("h_r").static_torque_mgb.is_monotonic_increasing
+    for _, g in df.groupby("h_r"):
+        assert g.sort_values("b_r").static_torque_mgb.is_monotonic_decreasing
+
+
+def test_cli_run_and_plot(tmp_path, capsys, fig7_small):
+    _, _, result = fig7_small
+    png = tmp_path / "fig7.png"
+    assert main(["plot", str(result), "--out", str(png)]) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    out = tmp_path / "s.parquet"
+    assert (
+        main(
+            [
+                "run",
+                str(ROOT / "studies" / "fig2.toml"),
+                "--out",
+                str(out),
+                "--no-progress",
+                "--plot",
+                str(tmp_path / "s.png"),
+            ]
+        )
+        == 0
+    )
+    assert (tmp_path / "s.png").stat().st_size > 10_000
+    capsys.readouterr()
+
+
+GOOD = """kind = "min_torque"
+[base]
+cart = "{cart}"
+step_height = 0.016
+[grid]
+K = [100, 200]
+"""
+
+
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        (lambda t: t.replace("K = [100, 200]", "Kappa = [1, 2]"), "unknown grid axis 'Kappa'"),
+        (lambda t: t.replace("K = [100, 200]", "K = []"), "empty"),
+        (lambda t: t.replace("K = [100, 200]", "K = {linspace = [1, 2, 0]}"), "empty"),
+        (lambda t: t.replace("K = [100, 200]", "h_r = [0.5, 1.2]"), "h_r must lie in (0, 1)"),
+        (lambda t: t.replace('kind = "min_torque"', 'kind = "maximum"'), "'kind'"),
+        (lambda t: t + "colour = 3\n", "unknown key 'colour'"),
+        (lambda t: t + "[solver]\nrtoll = 1e-6\n", "unknown key 'rtoll'"),
+        (lambda t: t.replace("K = [100, 200]", "K = [100, 'x']"), "not a finite number"),
+        (lambda t: t + "[input]\ntype = 'ramp'\n", "ramp_rate"),
+        (lambda t: t.replace("K = [100, 200]", "T_mgb = [0.03]"), "climb_map"),
+        (lambda t: "kind = [", "not valid TOML"),
+    ],
+)
+def test_bad_study_one_line_exit_2(tmp_path, capsys, edit, needle):
+    f = tmp_path / "bad.toml"
+    f.write_text(edit(GOOD.format(cart=ROOT / "studies" / "paper_cart.toml")))
+    code = main(["run", str(f), "--out", str(tmp_path / "x.parquet"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+
+
+def test_not_an_ndsweep_result(tmp_path, capsys):
+    f = tmp_path / "other.parquet"
+    pd.DataFrame({"a": [1, 2]}).to_parquet(f)
+    assert main(["plot", str(f)]) == 2
+    assert "not an ndsweep result" in capsys.readouterr().err
+    g = tmp_path / "junk.parquet"
+    g.write_text("hello")
+    assert main(["plot", str(g)]) == 2
+    assert "not a Parquet file" in capsys.readouterr().err
+
+
+def test_failed_points_are_rows(tmp_path):
+    """A point without a rest state (the preload alone climbs the soft tire) is a row with
+    its status, and the sweep goes on."""
+    f = tmp_path / "s.toml"
+    f.write_text(
+        GOOD.format(cart=ROOT / "studies" / "paper_cart.toml")
+        .replace("step_height = 0.016", "step_height = 0.003")
+        .replace("K = [100, 200]", "K = [40, 146]")
+        + "[run]\nchunk_size = 2\n"
+    )
+    df = run_study(load_study(f), tmp_path / "s.parquet", progress=False)
+    assert list(df.status) == ["no_equilibrium", "ok"]
+    assert np.isnan(df.min_torque_mgb[0]) and np.isfinite(df.min_torque_mgb[1])
+    json.dumps(df.attrs)  # nothing odd in the frame
