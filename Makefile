@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint clean
+.PHONY: demo test bench studies lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,9 +15,20 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	$(VENV)/bin/ndsweep run studies/fig7.toml --out results/fig7.parquet --plot results/fig7.png
 	$(VENV)/bin/ndsweep torque --cart studies/paper_cart.toml --step-height 0.016
 	$(VENV)/bin/ndsweep simulate --cart studies/paper_cart.toml --step-height 0.016 \
 		--torque 3.93 --t-offset 3.0 --out results/demo_run.parquet --plot results/demo_run.png
+
+# Every shipped study, results and pictures under results/.
+studies: $(STAMP)
+	for s in fig2 fig7 table2 design_map climb_map; do \
+		$(VENV)/bin/ndsweep run studies/$$s.toml --out results/$$s.parquet \
+			--plot results/$$s.png --no-progress || exit 1; done
+
+# Speed and memory against a scipy baseline in the same run; writes results/benchmarks.json.
+bench: $(STAMP)
+	$(PY) -m benchmarks.bench_sweep
 
 test: $(STAMP)
 	$(PY) -m pytest -q

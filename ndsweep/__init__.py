@@ -4,7 +4,19 @@ Wheels"), with event-based floor contact, thresholds and parametric sweeps."""
 
 import os
 
-import jax
+# Equinox's runtime checks (inside diffrax) become NaN, not host callbacks: failure is data
+# (a NaN state is a row with status "nonfinite"), and executables without host callbacks
+# can be kept in JAX's persistent compilation cache. Must precede the first equinox import.
+os.environ.setdefault("EQX_ON_ERROR", "nan")
+# One XLA CPU device per core, so that a sweep's chunk runs its lanes on every core (the
+# sweep shards chunks over the devices). Only takes effect if jax is not initialised yet.
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    ).strip()
+
+import jax  # noqa: E402
 
 # 64-bit floats everywhere: thresholds are found to 1e-4 of the static torque and events
 # to 1e-9 of the wheelbase.

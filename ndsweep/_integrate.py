@@ -95,6 +95,25 @@ class RunResult(eqx.Module):
     max_switch_delta: jax.Array
 
 
+def empty_result() -> RunResult:
+    """A placeholder RunResult (zeros) with the right structure, for loop carries."""
+    i, f = jnp.array(0, jnp.int32), jnp.array(0.0)
+    return RunResult(
+        climbed=jnp.array(False),
+        status=i,
+        t_end=f,
+        t_liftoff=f,
+        t_top=f,
+        n_switches=i,
+        max_compression=f,
+        max_mu_c=f,
+        min_F_N=f,
+        steps=i,
+        liftoff_torque=f,
+        max_switch_delta=f,
+    )
+
+
 # ----------------------------------------------------------------------------- solver
 def _diagnostics(t, y, args):
     p, torque_input, _ = args

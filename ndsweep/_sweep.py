@@ -44,7 +44,7 @@ _RUN_FIELDS = (
 )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def chunk_function(kind: str, input_type: str, settings, rel_tol: float, bracket: float):
     """The jitted, vmapped function that computes one chunk of a study."""
 
@@ -59,7 +59,22 @@ def chunk_function(kind: str, input_type: str, settings, rel_tol: float, bracket
         run = simulate(p, step_input(torque), horizon, settings)
         return dict(status=run.status, run=run)
 
-    return jax.jit(jax.vmap(one))
+    batched = jax.vmap(one)
+    devices = jax.devices()
+    if len(devices) == 1:
+        return jax.jit(batched)
+    # Each device (a CPU core) runs its share of the lanes with its own loops, so a slow
+    # lane holds up only its own half of the chunk.
+    mesh = jax.sharding.Mesh(np.array(devices), ("lanes",))
+    spec = jax.sharding.PartitionSpec("lanes")
+    return jax.jit(
+        jax.shard_map(batched, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    )
+
+
+def lane_multiple() -> int:
+    """Chunks are padded to a multiple of the number of devices the lanes are split over."""
+    return len(jax.devices())
 
 
 def _horizons(study: Study, p, input_type):

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from ._groups import Groups
 from ._inputs import ramp_input, step_input
-from ._integrate import RunResult, SolverSettings, Status, simulate
+from ._integrate import RunResult, SolverSettings, Status, empty_result, simulate
 from ._static import static_torque
 
 
@@ -62,20 +62,22 @@ def min_climb_torque(
     def run(level):
         return simulate(p, step_input(level), horizon, settings)
 
-    top = run(hi)
-
-    def halve(_, bounds):
-        lo, hi, best = bounds
-        mid = 0.5 * (lo + hi)
+    # One loop, one traced simulation: pass 0 tries the bracket's top, then the halvings.
+    def halve(i, carry):
+        lo, hi, best, top_climbed = carry
+        mid = jnp.where(i == 0, hi, 0.5 * (lo + hi))
         r = run(mid)
         up = r.climbed
-        lo = jnp.where(up, lo, mid)
+        top_climbed = jnp.where(i == 0, up, top_climbed)
+        lo = jnp.where(up | (i == 0), lo, mid)
         hi = jnp.where(up, mid, hi)
-        best = jax.tree.map(lambda a, b: jnp.where(up, a, b), r, best)
-        return lo, hi, best
+        best = jax.tree.map(lambda a, b: jnp.where(up | (i == 0), a, b), r, best)
+        return lo, hi, best, top_climbed
 
-    lo, hi, best = jax.lax.fori_loop(0, n_iter, halve, (lo, hi, top))
-    found = top.climbed
+    lo, hi, best, found = jax.lax.fori_loop(
+        0, n_iter + 1, halve, (lo, hi, empty_result(), jnp.array(False))
+    )
+    top = best  # when the top did not climb, `best` is that run (it is never replaced)
     # Not found: say why (e.g. no equilibrium), or that the bracket's top did not climb.
     why = jnp.where(top.status == Status.OK, Status.NO_CLIMB_IN_BRACKET, top.status)
     status = jnp.where(found, best.status, why).astype(jnp.int32)

@@ -103,7 +103,7 @@ def equilibrium(P, h):
     return np.array([q[0], q[1], 0.0, 0.0])
 
 
-def simulate(P, h, torque_fn, horizon, rtol=1e-9, atol=1e-12, max_switches=200):
+def simulate(P, h, torque_fn, horizon, rtol=1e-9, atol=1e-12, max_switches=200, method="DOP853"):
     """Returns dict(climbed, t_top, t_liftoff, switches)."""
     y = equilibrium(P, h)
     t, contact, switches, t_lift = 0.0, True, 0, math.nan

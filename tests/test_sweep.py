@@ -218,7 +218,7 @@ K = [100, 200]
         (lambda t: t.replace("K = [100, 200]", "K = {linspace = [1, 2, 0]}"), "empty"),
         (lambda t: t.replace("K = [100, 200]", "h_r = [0.5, 1.2]"), "h_r must lie in (0, 1)"),
         (lambda t: t.replace('kind = "min_torque"', 'kind = "maximum"'), "'kind'"),
-        (lambda t: t + "colour = 3\n", "unknown key 'colour'"),
+        (lambda t: "colour = 3\n" + t, "unknown key 'colour'"),
         (lambda t: t + "[solver]\nrtoll = 1e-6\n", "unknown key 'rtoll'"),
         (lambda t: t.replace("K = [100, 200]", "K = [100, 'x']"), "not a finite number"),
         (lambda t: t + "[input]\ntype = 'ramp'\n", "ramp_rate"),

@@ -1,0 +1,223 @@
+"""Benchmarks of the sweep engine (run with `make bench`; not part of the tests).
+
+1. Throughput: trajectories per second of the vmapped engine at several batch sizes, against
+   a scipy `solve_ivp` (RK45) loop over the same equations (tests/reference.py, SI units,
+   written separately in numpy), same tolerances, same events, same torques, in this run.
+2. The fig7 study's wall time in a fresh process, cold (empty compilation cache) and warm.
+3. Peak memory (max RSS) of a 10^5-point climb map, against a 10^4-point one.
+
+Writes results/benchmarks.json and prints a Markdown table.
+
+    .venv/bin/python -m benchmarks.bench_sweep [--quick]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ndsweep
+from tests import reference as ref
+
+ROOT = Path(__file__).resolve().parents[1]
+RTOL, ATOL = 1e-6, 1e-9  # both integrators, on the non-dimensional state
+
+
+def throughput(batches, n_scipy):
+    cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
+    h, horizon_s = 0.016, 3.0
+    p = ndsweep.to_groups(cart, h)
+    settings = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL)
+    horizon = horizon_s / cart.time_unit
+    rng = np.random.default_rng(0)
+    fn = jax.jit(
+        jax.vmap(lambda lv: ndsweep.simulate(p, ndsweep.step_input(lv), horizon, settings))
+    )
+    # The scipy loop on the same distribution of torques: 3 to 6 N m, about half climb.
+    P = ref.Cart(
+        cart.mass,
+        cart.wheelbase,
+        cart.wheel_radius,
+        cart.cm_behind,
+        cart.cm_above,
+        cart.pitch_inertia,
+        cart.k_radial,
+        cart.k_vertical,
+        cart.damping,
+        cart.preload,
+        cart.gravity,
+    )
+    b, tu = cart.wheelbase, cart.time_unit
+    atol_si = ATOL * np.array([1.0, b, 1 / tu, b / tu])  # the same atol, in SI units
+    levels = rng.uniform(3.0, 6.0, n_scipy)
+    t0 = time.perf_counter()
+    climbed_scipy = [
+        ref.simulate(P, h, lambda t, lv=lv: lv, horizon_s, rtol=RTOL, atol=atol_si, method="RK45")[
+            "climbed"
+        ]
+        for lv in levels
+    ]
+    scipy_per = (time.perf_counter() - t0) / n_scipy
+    ours = jax.device_get(fn(jnp.asarray(levels / cart.torque_unit)))
+    agree = float(np.mean(np.asarray(ours.climbed) == np.asarray(climbed_scipy)))
+    rows = []
+    for n in batches:
+        lv = jnp.asarray(rng.uniform(3.0, 6.0, n) / cart.torque_unit)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(lv))
+        first = time.perf_counter() - t0
+        reps = max(1, int(2048 / n))
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            jax.block_until_ready(fn(lv))
+        per = (time.perf_counter() - t0) / (reps * n)
+        rows.append(
+            dict(
+                batch=n,
+                seconds_per_trajectory=per,
+                trajectories_per_second=1 / per,
+                speedup_vs_scipy=scipy_per / per,
+                first_call_seconds=first,
+            )
+        )
+        print(f"batch {n:5d}: {per * 1e3:8.3f} ms/trajectory, {scipy_per / per:7.1f}x scipy")
+    return dict(
+        scipy_rk45_seconds_per_trajectory=scipy_per,
+        scipy_runs=n_scipy,
+        climbed_agreement_with_scipy=agree,
+        rtol=RTOL,
+        atol=ATOL,
+        torque_range_Nm=[3.0, 6.0],
+        step_height_m=h,
+        horizon_s=horizon_s,
+        rows=rows,
+    )
+
+
+def run_cli(args, env):
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "ndsweep.cli", *args], env=env, capture_output=True, text=True
+    )
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr)
+    return wall
+
+
+def child_peak_rss_mb(args, env):
+    """Peak RSS of a child process, measured by a wrapper so that children don't mix."""
+    code = (
+        "import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True); "
+        "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
+    )
+    t0 = time.perf_counter()
+    out = subprocess.run(
+        [sys.executable, "-c", code, sys.executable, "-m", "ndsweep.cli", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return int(out.stdout.strip().splitlines()[-1]) / 1024, time.perf_counter() - t0
+
+
+def fig7_times(tmp):
+    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp / "cache")}
+    args = [
+        "run",
+        str(ROOT / "studies" / "fig7.toml"),
+        "--out",
+        str(tmp / "fig7.parquet"),
+        "--no-progress",
+    ]
+    cold = run_cli(args, env)
+    warm = run_cli(args, env)
+    print(f"fig7: cold {cold:.1f} s, warm {warm:.1f} s")
+    return dict(cold_seconds=cold, warm_seconds=warm)
+
+
+CLIMB = """kind = "climb_map"
+title = "memory benchmark"
+[base]
+cart = "{cart}"
+[grid]
+h_r = {{linspace = [0.04, 0.44, {nh}]}}
+T_ratio = {{linspace = [0.5, 1.1, 250]}}
+[solver]
+horizon_s = 3.0
+[run]
+chunk_size = 1024
+"""
+
+
+def memory(tmp, sizes):
+    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp / "cache")}
+    out = []
+    for n in sizes:
+        f = tmp / f"climb_{n}.toml"
+        f.write_text(CLIMB.format(cart=ROOT / "studies" / "paper_cart.toml", nh=n // 250))
+        rss, wall = child_peak_rss_mb(
+            ["run", str(f), "--out", str(tmp / f"c{n}.parquet"), "--no-progress"], env
+        )
+        out.append(dict(points=n, peak_rss_MB=rss, wall_seconds=wall, seconds_per_point=wall / n))
+        print(f"climb map {n} points: peak RSS {rss:.0f} MB, {wall:.0f} s")
+    return out
+
+
+def main():
+    quick = "--quick" in sys.argv
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        result = dict(
+            machine=dict(
+                cpus=os.cpu_count(),
+                platform=platform.platform(),
+                jax=jax.__version__,
+                device=str(jax.devices()[0]),
+            ),
+            throughput=throughput(
+                [1, 16, 256, 2048] if not quick else [1, 64], 24 if not quick else 6
+            ),
+            fig7=fig7_times(tmp),
+            memory=memory(tmp, [10_000, 100_000] if not quick else [2_500]),
+        )
+    path = ROOT / "results" / "benchmarks.json"
+    path.write_text(json.dumps(result, indent=2))
+    t = result["throughput"]
+    print(
+        f"\n| batch | ms / trajectory | trajectories / s | vs scipy RK45 loop "
+        f"({t['scipy_rk45_seconds_per_trajectory'] * 1e3:.1f} ms / trajectory) |"
+    )
+    print("|---|---|---|---|")
+    for r in t["rows"]:
+        print(
+            f"| {r['batch']} | {r['seconds_per_trajectory'] * 1e3:.3f} | "
+            f"{r['trajectories_per_second']:.0f} | {r['speedup_vs_scipy']:.0f}x |"
+        )
+    print(
+        f"\nfig7 study: cold {result['fig7']['cold_seconds']:.1f} s, warm "
+        f"{result['fig7']['warm_seconds']:.1f} s"
+    )
+    for m in result["memory"]:
+        print(
+            f"climb map, {m['points']} points: peak RSS {m['peak_rss_MB']:.0f} MB, "
+            f"{m['wall_seconds']:.0f} s"
+        )
+    print(f"wrote {path}")
+    _ = resource  # (used by the child wrapper)
+
+
+if __name__ == "__main__":
+    main()
