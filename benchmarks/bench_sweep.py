@@ -34,17 +34,10 @@ ROOT = Path(__file__).resolve().parents[1]
 RTOL, ATOL = 1e-6, 1e-9  # both integrators, on the non-dimensional state
 
 
-def throughput(batches, n_scipy):
+def scipy_loop(levels):
+    """The baseline: scipy solve_ivp (RK45) on tests/reference.py's equations, one run per
+    torque [N m], with the same tolerances (atol converted to SI) and the same events."""
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
-    h, horizon_s = 0.016, 3.0
-    p = ndsweep.to_groups(cart, h)
-    settings = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL)
-    horizon = horizon_s / cart.time_unit
-    rng = np.random.default_rng(0)
-    fn = jax.jit(
-        jax.vmap(lambda lv: ndsweep.simulate(p, ndsweep.step_input(lv), horizon, settings))
-    )
-    # The scipy loop on the same distribution of torques: 3 to 6 N m, about half climb.
     P = ref.Cart(
         cart.mass,
         cart.wheelbase,
@@ -59,16 +52,55 @@ def throughput(batches, n_scipy):
         cart.gravity,
     )
     b, tu = cart.wheelbase, cart.time_unit
-    atol_si = ATOL * np.array([1.0, b, 1 / tu, b / tu])  # the same atol, in SI units
-    levels = rng.uniform(3.0, 6.0, n_scipy)
+    atol_si = ATOL * np.array([1.0, b, 1 / tu, b / tu])
     t0 = time.perf_counter()
-    climbed_scipy = [
-        ref.simulate(P, h, lambda t, lv=lv: lv, horizon_s, rtol=RTOL, atol=atol_si, method="RK45")[
-            "climbed"
-        ]
+    climbed = [
+        bool(
+            ref.simulate(
+                P, 0.016, lambda t, lv=lv: lv, 3.0, rtol=RTOL, atol=atol_si, method="RK45"
+            )["climbed"]
+        )
         for lv in levels
     ]
-    scipy_per = (time.perf_counter() - t0) / n_scipy
+    return dict(seconds_per_trajectory=(time.perf_counter() - t0) / len(levels), climbed=climbed)
+
+
+def throughput(batches, n_scipy):
+    cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
+    h, horizon_s = 0.016, 3.0
+    p = ndsweep.to_groups(cart, h)
+    settings = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL)
+    horizon = horizon_s / cart.time_unit
+    rng = np.random.default_rng(0)
+    # The engine's own chunk function (a climb map chunk), sharded over the CPU cores.
+    from ndsweep._sweep import chunk_function, lane_multiple
+
+    chunk = chunk_function("climb_map", "step", settings, 1e-4, 1.5)
+
+    def fn(levels):
+        n = levels.shape[0]
+        m = -(-n // lane_multiple()) * lane_multiple()
+        lv = jnp.concatenate([levels, jnp.full(m - n, levels[-1])])
+        batch = jax.tree.map(lambda x: jnp.full(m, x), p)
+        out = chunk(batch, lv, jnp.zeros(m), jnp.full(m, horizon))
+        return jax.tree.map(lambda x: x[:n], out["run"])
+
+    # The scipy loop on the same torques, in a child process: run in this process it leaves
+    # the XLA engine measurably slower afterwards (about 2x, cause not yet known).
+    levels = rng.uniform(3.0, 6.0, n_scipy)
+    code = (
+        "import json, sys; from benchmarks.bench_sweep import scipy_loop; "
+        "print(json.dumps(scipy_loop(json.loads(sys.argv[1]))))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(levels.tolist())],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    base = json.loads(proc.stdout.strip().splitlines()[-1])
+    scipy_per, climbed_scipy = base["seconds_per_trajectory"], base["climbed"]
     ours = jax.device_get(fn(jnp.asarray(levels / cart.torque_unit)))
     agree = float(np.mean(np.asarray(ours.climbed) == np.asarray(climbed_scipy)))
     rows = []
