@@ -38,19 +38,7 @@ def scipy_loop(levels):
     """The baseline: scipy solve_ivp (RK45) on tests/reference.py's equations, one run per
     torque [N m], with the same tolerances (atol converted to SI) and the same events."""
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
-    P = ref.Cart(
-        cart.mass,
-        cart.wheelbase,
-        cart.wheel_radius,
-        cart.cm_behind,
-        cart.cm_above,
-        cart.pitch_inertia,
-        cart.k_radial,
-        cart.k_vertical,
-        cart.damping,
-        cart.preload,
-        cart.gravity,
-    )
+    P = ref.Cart.of(cart)
     b, tu = cart.wheelbase, cart.time_unit
     atol_si = ATOL * np.array([1.0, b, 1 / tu, b / tu])
     t0 = time.perf_counter()

@@ -26,6 +26,24 @@ class Cart:
         self.m, self.b, self.r, self.cx, self.cy, self.I = m, b, r, cx, cy, inertia
         self.kc, self.kv, self.kd, self.pre, self.g, self.clamp = kc, kv, kd, pre, g, clamp
 
+    @classmethod
+    def of(cls, cart, clamp=False):
+        """The same cart as an `ndsweep.Cart` (any object with its SI attributes)."""
+        return cls(
+            cart.mass,
+            cart.wheelbase,
+            cart.wheel_radius,
+            cart.cm_behind,
+            cart.cm_above,
+            cart.pitch_inertia,
+            cart.k_radial,
+            cart.k_vertical,
+            cart.damping,
+            cart.preload,
+            cart.gravity,
+            clamp=clamp,
+        )
+
 
 def _kin(y, P, h):
     th, c, thd, cd = y

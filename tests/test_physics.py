@@ -20,20 +20,7 @@ _acc = jax.jit(lambda y, p, torque, contact: accelerations(0.0, y, p, torque, co
 
 
 def ref_cart(cart, clamp=False):
-    return ref.Cart(
-        cart.mass,
-        cart.wheelbase,
-        cart.wheel_radius,
-        cart.cm_behind,
-        cart.cm_above,
-        cart.pitch_inertia,
-        cart.k_radial,
-        cart.k_vertical,
-        cart.damping,
-        cart.preload,
-        cart.gravity,
-        clamp=clamp,
-    )
+    return ref.Cart.of(cart, clamp=clamp)
 
 
 def to_nd(y, cart):
