@@ -7,6 +7,7 @@ User mistakes (bad files, impossible carts, bad arguments) print one line, `ndsw
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -302,7 +303,7 @@ def cmd_simulate(args) -> int:
         "torque_Nm": args.torque,
         "ramp_rate_Nm_s": args.ramp_rate,
         "groups": p.as_dict(),
-        "settings": vars(settings) if hasattr(settings, "__dict__") else {},
+        "settings": dataclasses.asdict(settings),
         "climbed": bool(run.climbed),
         "status": STATUS_NAMES[int(run.status)],
     }
