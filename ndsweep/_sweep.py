@@ -8,6 +8,7 @@ chunks it has; `TRACE_COUNT` counts the traces (tests assert it).
 from __future__ import annotations
 
 import collections
+import dataclasses
 import functools
 import json
 import shutil
@@ -158,8 +159,6 @@ def add_dimensional_columns(df: pd.DataFrame, cart) -> pd.DataFrame:
 
 
 def _meta(study: Study) -> dict:
-    import dataclasses
-
     return {
         "kind": study.kind,
         "title": study.title,

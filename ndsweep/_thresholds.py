@@ -77,9 +77,9 @@ def min_climb_torque(
     lo, hi, best, found = jax.lax.fori_loop(
         0, n_iter + 1, halve, (lo, hi, empty_result(), jnp.array(False))
     )
-    top = best  # when the top did not climb, `best` is that run (it is never replaced)
     # Not found: say why (e.g. no equilibrium), or that the bracket's top did not climb.
-    why = jnp.where(top.status == Status.OK, Status.NO_CLIMB_IN_BRACKET, top.status)
+    # (When the top did not climb, `best` is still that first run.)
+    why = jnp.where(best.status == Status.OK, Status.NO_CLIMB_IN_BRACKET, best.status)
     status = jnp.where(found, best.status, why).astype(jnp.int32)
     return Threshold(
         torque=jnp.where(found, hi, jnp.nan),
