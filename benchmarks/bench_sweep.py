@@ -57,15 +57,17 @@ def throughput(batches, n_scipy):
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
     h, horizon_s = 0.016, 3.0
     p = ndsweep.to_groups(cart, h)
-    settings = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL)
     horizon = horizon_s / cart.time_unit
     rng = np.random.default_rng(0)
-    # The engine's own chunk function (a climb map chunk), sharded over the CPU cores.
+    # The engine's own chunk function (a climb map chunk), sharded over the CPU cores; also
+    # without the energy stop, which the scipy loop does not have (a like-for-like row).
     from ndsweep._sweep import chunk_function, lane_multiple
 
-    chunk = chunk_function("climb_map", "step", settings, 1e-4, 1.5)
+    def engine(energy_stop):
+        settings = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL, energy_stop=energy_stop)
+        return chunk_function("climb_map", "step", settings, 1e-4, 1.5)
 
-    def fn(levels):
+    def fn(levels, chunk=engine(True)):
         n = levels.shape[0]
         m = -(-n // lane_multiple()) * lane_multiple()
         lv = jnp.concatenate([levels, jnp.full(m - n, levels[-1])])
@@ -92,26 +94,32 @@ def throughput(batches, n_scipy):
     ours = jax.device_get(fn(jnp.asarray(levels / cart.torque_unit)))
     agree = float(np.mean(np.asarray(ours.climbed) == np.asarray(climbed_scipy)))
     rows = []
-    for n in batches:
+    runs = [(n, True) for n in batches] + [(batches[-1], False)]
+    for n, energy_stop in runs:
         lv = jnp.asarray(rng.uniform(3.0, 6.0, n) / cart.torque_unit)
+        chunk = engine(energy_stop)
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(lv))
+        jax.block_until_ready(fn(lv, chunk))
         first = time.perf_counter() - t0
         reps = max(1, int(2048 / n))
         t0 = time.perf_counter()
         for _ in range(reps):
-            jax.block_until_ready(fn(lv))
+            jax.block_until_ready(fn(lv, chunk))
         per = (time.perf_counter() - t0) / (reps * n)
         rows.append(
             dict(
                 batch=n,
+                energy_stop=energy_stop,
                 seconds_per_trajectory=per,
                 trajectories_per_second=1 / per,
                 speedup_vs_scipy=scipy_per / per,
                 first_call_seconds=first,
             )
         )
-        print(f"batch {n:5d}: {per * 1e3:8.3f} ms/trajectory, {scipy_per / per:7.1f}x scipy")
+        print(
+            f"batch {n:5d}{'' if energy_stop else ' (no energy stop)'}: "
+            f"{per * 1e3:8.3f} ms/trajectory, {scipy_per / per:7.1f}x scipy"
+        )
     return dict(
         scipy_rk45_seconds_per_trajectory=scipy_per,
         scipy_runs=n_scipy,
@@ -217,13 +225,14 @@ def main():
     path.write_text(json.dumps(result, indent=2))
     t = result["throughput"]
     print(
-        f"\n| batch | ms / trajectory | trajectories / s | vs scipy RK45 loop "
+        f"\n| batch | energy stop | ms / trajectory | trajectories / s | vs scipy RK45 loop "
         f"({t['scipy_rk45_seconds_per_trajectory'] * 1e3:.1f} ms / trajectory) |"
     )
-    print("|---|---|---|---|")
+    print("|---|---|---|---|---|")
     for r in t["rows"]:
         print(
-            f"| {r['batch']} | {r['seconds_per_trajectory'] * 1e3:.3f} | "
+            f"| {r['batch']} | {'on' if r['energy_stop'] else 'off'} | "
+            f"{r['seconds_per_trajectory'] * 1e3:.3f} | "
             f"{r['trajectories_per_second']:.0f} | {r['speedup_vs_scipy']:.0f}x |"
         )
     print(

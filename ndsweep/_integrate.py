@@ -26,7 +26,8 @@ import jax.numpy as jnp
 import optimistix as optx
 
 from ._groups import Groups
-from ._physics import corner_forces, equilibrium, floor_penetration, vector_field
+from ._inputs import TorqueInput
+from ._physics import barrier, corner_forces, energy, equilibrium, floor_penetration, vector_field
 
 
 class Status(enum.IntEnum):
@@ -61,6 +62,12 @@ class SolverSettings:
         contact_hysteresis: the floor contact switches at |delta| = this (in b), not at
             exactly 0, so that round-off cannot put a restart on the wrong side; it must
             exceed event_tol and round-off, and is far below anything physical.
+        energy_stop: end a run early, as not climbed, once it provably cannot climb: its
+            energy (non-increasing while the torque is constant) is below the lowest
+            potential on a line theta = const that it would have to cross (see
+            `_physics.barrier`). Only for step inputs (and ramps past their cap).
+        energy_margin: how far below that barrier the energy must be (over m g b), to
+            cover the integration error in the energy and the barrier's minimisation.
     """
 
     rtol: float = 1e-7
@@ -71,6 +78,8 @@ class SolverSettings:
     dtmax_fraction: float = 0.1
     event_tol: float = 1e-13
     contact_hysteresis: float = 1e-11
+    energy_stop: bool = True
+    energy_margin: float = 1e-6
 
 
 class RunResult(eqx.Module):
@@ -79,6 +88,8 @@ class RunResult(eqx.Module):
     `t_liftoff` is the first loss of floor contact, `liftoff_torque` the applied torque at
     the last loss of floor contact (the ramp threshold when `climbed`), NaN if none.
     `max_switch_delta` is the largest |delta| at a switch (a check on the event location).
+    `energy_stop` says the run ended before the horizon because it provably could not climb
+    (`SolverSettings.energy_stop`).
     """
 
     climbed: jax.Array
@@ -93,6 +104,7 @@ class RunResult(eqx.Module):
     steps: jax.Array
     liftoff_torque: jax.Array
     max_switch_delta: jax.Array
+    energy_stop: jax.Array
 
 
 def empty_result() -> RunResult:
@@ -111,6 +123,7 @@ def empty_result() -> RunResult:
         steps=i,
         liftoff_torque=f,
         max_switch_delta=f,
+        energy_stop=jnp.array(False),
     )
 
 
@@ -318,12 +331,42 @@ class _State(eqx.Module):
     steps: jax.Array
     liftoff_torque: jax.Array
     max_switch_delta: jax.Array
+    energy_stop: jax.Array
+    # the energy-stop test: from time `const_from` the torque is `const_torque`, and a run
+    # with theta > walls_theta[i] and energy below walls[i] cannot climb
+    const_from: jax.Array
+    const_torque: jax.Array
+    walls_theta: jax.Array
+    walls: jax.Array
     # integrator carry between chunks
     dt: jax.Array
     restart: jax.Array
     regime_steps: jax.Array
     solver_state: tuple
     controller_state: tuple
+
+
+def _constant_torque(torque_input):
+    """(time from which the input is constant, that constant), or (inf, 0) if never."""
+    if not isinstance(torque_input, TorqueInput):
+        return jnp.array(jnp.inf), jnp.array(0.0)
+    ti = torque_input
+    capped = (ti.rate > 0) & jnp.isfinite(ti.cap)
+    never = jnp.array(jnp.inf)
+    t_from = jnp.where(
+        ti.rate == 0, 0.0, jnp.where(capped, jnp.maximum((ti.cap - ti.start) / ti.rate, 0.0), never)
+    )
+    level = jnp.where(ti.rate == 0, jnp.minimum(ti.start, ti.cap), jnp.where(capped, ti.cap, 0.0))
+    return t_from, level
+
+
+def _cannot_climb(s, p, settings: SolverSettings):
+    """True where the run provably cannot climb any more (see SolverSettings.energy_stop)."""
+    if not settings.energy_stop:
+        return jnp.array(False)
+    e = energy(s.y, p, s.const_torque, s.contact)
+    barrier_ahead = jnp.max(jnp.where(s.walls_theta < s.y[0], s.walls, -jnp.inf))
+    return (s.t >= s.const_from) & (e < barrier_ahead - settings.energy_margin)
 
 
 def _initial_state(p: Groups, torque_input, settings: SolverSettings):
@@ -342,7 +385,12 @@ def _initial_state(p: Groups, torque_input, settings: SolverSettings):
     t0 = jnp.array(0.0)
     args = (p, torque_input, jnp.array(True))
     solver_state = jax.tree.map(jnp.asarray, _SOLVER.init(_TERM, t0, t0 + _DT_FIRST, y0, args))
-    return _State(
+    const_from, const_torque = _constant_torque(torque_input)
+    if settings.energy_stop:
+        walls_theta, walls = barrier(p, const_torque, q0)
+    else:
+        walls_theta = walls = jnp.full(1, -jnp.inf)
+    s = _State(
         t=t0,
         y=y0,
         contact=jnp.array(True),
@@ -356,12 +404,19 @@ def _initial_state(p: Groups, torque_input, settings: SolverSettings):
         steps=jnp.array(0, jnp.int32),
         liftoff_torque=nan,
         max_switch_delta=jnp.array(0.0),
+        energy_stop=jnp.array(False),
+        const_from=const_from,
+        const_torque=const_torque,
+        walls_theta=walls_theta,
+        walls=walls,
         dt=jnp.array(_DT_FIRST),
         restart=jnp.array(True),
         regime_steps=jnp.array(0, jnp.int32),
         solver_state=solver_state,
         controller_state=_fresh_controller_state(p, settings, t0, y0, args),
     )
+    stop = ok & _cannot_climb(s, p, settings)
+    return eqx.tree_at(lambda s: (s.done, s.energy_stop), s, (s.done | stop, stop))
 
 
 def _advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
@@ -405,12 +460,19 @@ def _advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
         max_switch_delta=jnp.where(
             switch, jnp.maximum(s.max_switch_delta, delta), s.max_switch_delta
         ),
+        energy_stop=s.energy_stop,
+        const_from=s.const_from,
+        const_torque=s.const_torque,
+        walls_theta=s.walls_theta,
+        walls=s.walls,
         dt=track.dt,
         restart=switch,
         regime_steps=jnp.where(switch, 0, regime_steps).astype(jnp.int32),
         solver_state=seg["solver_state"],
         controller_state=seg["controller_state"],
     )
+    stop = ~new.done & _cannot_climb(new, p, settings)
+    new = eqx.tree_at(lambda s: (s.done, s.energy_stop), new, (new.done | stop, stop))
     # A lane that was already done keeps its state unchanged.
     new = jax.tree.map(lambda a, b: jnp.where(s.done, a, b), s, new)
     return new, seg["traj"]
@@ -432,6 +494,7 @@ def _result(s: _State) -> RunResult:
         steps=s.steps,
         liftoff_torque=s.liftoff_torque,
         max_switch_delta=s.max_switch_delta,
+        energy_stop=s.energy_stop,
     )
 
 

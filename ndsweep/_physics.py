@@ -209,5 +209,104 @@ def equilibrium(p: Groups, torque, iterations: int = 60):
     q0 = jnp.stack(
         [jnp.pi - jnp.arcsin(jnp.clip((p.e - sink) / p.r, -1.0, 1.0)), jnp.zeros_like(p.h_r)]
     )
-    q = jax.lax.fori_loop(0, iterations, newton, q0)
+
+    # Until converged (a handful of steps as a rule; `iterations` at most).
+    def more(carry):
+        i, _, r = carry
+        return (i < iterations) & (r > 1e-13)
+
+    def step(carry):
+        i, q, _ = carry
+        q = newton(i, q)
+        return i + 1, q, jnp.linalg.norm(residual(q))
+
+    _, q, _ = jax.lax.while_loop(more, step, (0, q0, jnp.linalg.norm(residual(q0))))
+    # Two more steps settle q on the floating-point fixed point, so that a run's start does
+    # not depend on the round-off of the step where it crossed the tolerance.
+    q = jax.lax.fori_loop(0, 2, newton, q)
     return q, jnp.linalg.norm(residual(q))
+
+
+def potential(q, p: Groups, torque):
+    """Potential energy under a constant torque, over m g b: radial spring, floor spring
+    (where the undeformed tire would sink into the floor, delta > 0), gravity, and the
+    motor's work -T (alpha - theta) (its generalized force is T (dalpha/dq - (1, 0))).
+
+    With the torque constant, kinetic energy + potential never grows: the only other
+    forces are the dampers (radial and floor, clamped or not), which only dissipate.
+    """
+    delta = floor_penetration(q, p)
+    y = jnp.concatenate([q, jnp.zeros(2)])
+    return (
+        0.5 * p.K * q[1] ** 2
+        + 0.5 * p.K_v * jnp.maximum(delta, 0.0) ** 2
+        + gravity_energy(y, p)
+        + torque * (q[0] - platform_angle(q, p))
+    )
+
+
+def energy(y, p: Groups, torque, contact):
+    """Kinetic energy + `potential` at state y (the floor spring counts only in contact)."""
+    delta = floor_penetration(y[:2], p)
+    floor = jnp.where(contact, 0.0, -0.5 * p.K_v * jnp.maximum(delta, 0.0) ** 2)
+    return kinetic_energy(y, p) + potential(y[:2], p, torque) + floor
+
+
+_BACKTRACK = 0.5 ** jnp.arange(6)
+
+
+def barrier(p: Groups, torque, q_start, n_theta: int = 16, newton_steps: int = 4):
+    """The lowest potential on lines theta = const between the top and the start.
+
+    Returns (thetas, walls): walls[i] = min over c of `potential` at theta = thetas[i], for
+    thetas spaced from pi/2 (excluded) to the start angle. Every path from theta > thetas[i]
+    to the top crosses that line, so a run whose energy (non-increasing under a constant
+    torque) is below walls[i] while theta > thetas[i] can never climb.
+
+    The minimum over c is followed from the start state q_start down the lines by Newton
+    steps on dV/dc with backtracking, each kept only where it lowers V. V is convex in c
+    for a physical tire (the radial spring dominates its c-curvature, the floor term is
+    convex), so this is the minimum; tests check it against a dense grid in c.
+    """
+    theta0, c0 = q_start[0], q_start[1]
+    thetas = jnp.pi / 2 + (theta0 - jnp.pi / 2) * jnp.arange(1, n_theta + 1) / n_theta
+
+    def line(c, theta):
+        # `potential` on the line, with its first two c-derivatives in closed form
+        # (sin alpha = sa, cos alpha = ca; tests check V against `potential`).
+        s = jnp.sin(theta)
+
+        def f(c):
+            sa = (p.r - c) * s - p.e
+            ca = jnp.sqrt(1.0 - sa * sa)
+            delta = -sa
+            v = (
+                0.5 * p.K * c * c
+                + 0.5 * p.K_v * jnp.maximum(delta, 0.0) ** 2
+                + (p.r - c) * s
+                - p.cx_b * sa
+                + p.cy_b * ca
+                + torque * (theta - jnp.arctan2(sa, ca))
+            )
+            g = p.K * c + p.K_v * jnp.maximum(delta, 0.0) * s - s + p.cx_b * s
+            g = g + (p.cy_b * sa + torque) * s / ca
+            h = p.K + jnp.where(delta > 0, p.K_v * s * s, 0.0)
+            h = h - (p.cy_b + torque * sa) * s * s / ca**3
+            return v, g, h
+
+        def newton(_, cv):
+            c, v = cv
+            _, g, h = f(c)
+            step = jnp.clip(jnp.where(h > 0, g / h, g / p.K), -0.1 * p.r, 0.1 * p.r)
+            # Backtracking: the floor term's curvature jumps at delta = 0, where a full
+            # Newton step can overshoot; the best of the halved steps always lowers V.
+            trial = c - step * _BACKTRACK
+            v_trial = jax.vmap(f)(trial)[0]
+            k = jnp.argmin(v_trial)
+            better = v_trial[k] < v
+            return jnp.where(better, trial[k], c), jnp.where(better, v_trial[k], v)
+
+        return jax.lax.fori_loop(0, newton_steps, newton, (c, f(c)[0]))
+
+    _, walls = jax.lax.scan(line, c0, thetas[::-1])
+    return thetas, walls[::-1]

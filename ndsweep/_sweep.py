@@ -42,6 +42,7 @@ _RUN_FIELDS = (
     "min_F_N",
     "steps",
     "t_end",
+    "energy_stop",
 )
 
 

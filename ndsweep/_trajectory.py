@@ -6,6 +6,7 @@ the accepted steps saved; derived quantities are then evaluated at every saved s
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -88,11 +89,22 @@ def _derived(t, y, contact, p, torque_input):
 
 
 def trajectory(
-    p: Groups, torque_input, horizon, settings: SolverSettings = SolverSettings()
+    p: Groups,
+    torque_input,
+    horizon,
+    settings: SolverSettings = SolverSettings(),
+    *,
+    to_horizon: bool = True,
 ) -> tuple[pd.DataFrame, RunResult]:
     """Integrate one design and return its time series (non-dimensional columns, see
     `TRAJECTORY_COLUMNS`) with the run's summary. At a floor-contact switch the series has
-    two rows at the same time, the end of one regime and the start of the next."""
+    two rows at the same time, the end of one regime and the start of the next.
+
+    With `to_horizon` (the default) a run that provably cannot climb still goes on to the
+    horizon (`settings.energy_stop` is turned off), so the series shows the whole motion.
+    """
+    if to_horizon:
+        settings = dataclasses.replace(settings, energy_stop=False)
     state = _initial_state(p, torque_input, settings)
     ts, ys, flags = [], [], []
     while not bool(state.done):

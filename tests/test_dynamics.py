@@ -46,10 +46,15 @@ def test_switches_are_located_on_the_floor(undamped_trajectory, groups, horizon,
 
 def test_bouncing_case_switches_many_times(groups, horizon, cart):
     p = groups[H_HIGH].replace(D=0.0)
-    run = simulate_jit(p, step_input(3.3 / cart.torque_unit), horizon)
+    full = SolverSettings(energy_stop=False)
+    run = simulate_jit(p, step_input(3.3 / cart.torque_unit), horizon, full)
     assert int(run.status) == Status.OK and not bool(run.climbed)
     assert int(run.n_switches) > 2
     assert float(run.max_switch_delta) < 1e-9
+    # Undamped, its energy stays below the barrier: the energy stop ends it at once.
+    stopped = simulate_jit(p, step_input(3.3 / cart.torque_unit), horizon)
+    assert bool(stopped.energy_stop) and not bool(stopped.climbed)
+    assert float(stopped.t_end) < float(run.t_end)
 
 
 def test_preload_step_stays_at_rest(groups, horizon):
@@ -107,7 +112,9 @@ def test_vmap_equals_loop(groups, horizon):
             np.testing.assert_allclose(
                 float(getattr(batched, field)[i]),
                 float(getattr(one, field)),
-                rtol=1e-9,
+                # Same steps (checked above); the values differ only by the round-off of
+                # the vectorised evaluation, grown over the run (seen up to ~2e-9).
+                rtol=1e-8,
                 err_msg=field,
             )
     assert bool(batched.climbed.any()) and not bool(batched.climbed.all())
@@ -199,7 +206,7 @@ def test_status_reports(groups, horizon, cart):
     assert ndsweep.STATUS_NAMES[int(run.status)] == "corner_separation"
     assert float(run.min_F_N) < 0
     # switch budget
-    few = SolverSettings(max_switches=2)
+    few = SolverSettings(max_switches=2, energy_stop=False)
     run = simulate_jit(p.replace(D=0.0), step_input(3.3 / cart.torque_unit), horizon, settings=few)
     assert ndsweep.STATUS_NAMES[int(run.status)] == "too_many_switches"
 

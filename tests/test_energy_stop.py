@@ -1,0 +1,100 @@
+"""The energy stop: a run under a constant torque whose energy is below the potential
+barrier ahead of it is ended as not climbed. Checked against its premises (the energy never
+grows; the barrier is the minimum over c, by a dense grid) and against runs to the horizon."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ndsweep
+from ndsweep import SolverSettings, simulate_jit, step_input
+from ndsweep._physics import barrier, energy, equilibrium, potential
+
+from .conftest import H_HIGH, H_LOW
+
+FULL = SolverSettings(energy_stop=False)
+
+
+@jax.jit
+def _grid_minimum(p, torque, thetas, cs):
+    """min over the grid cs of `potential` on each line theta = thetas[i]."""
+    v = jax.vmap(lambda th: jax.vmap(lambda c: potential(jnp.stack([th, c]), p, torque))(cs))
+    return jnp.min(v(thetas), axis=1)
+
+
+@pytest.mark.parametrize("h", [0.004, 0.016, 0.03])
+@pytest.mark.parametrize("K", [20.0, 146.0, 1000.0])
+def test_barrier_is_the_minimum_over_c(cart, h, K):
+    """Each wall equals the minimum of `potential` over a dense grid of c (never above it:
+    a wall above the true minimum could stop a run that would climb)."""
+    p = ndsweep.to_groups(cart, h).replace(K=K)
+    q0, _ = equilibrium(p, p.preload_mgb)
+    t_static = float(ndsweep.static_torque(p.h_r, p.b_r, p.cx_b))
+    cs = jnp.linspace(-0.6 * p.r, 0.95 * p.r, 20001)
+    for ratio in (0.5, 1.0):
+        torque = ratio * t_static
+        thetas, walls = barrier(p, torque, q0)
+        grid = _grid_minimum(p, torque, thetas, cs)
+        assert float(jnp.max(walls - grid)) <= 1e-12
+        # the grid's spacing in c bounds how far below it the true minimum can be
+        assert float(jnp.min(walls - grid)) > -1e-6
+
+
+def test_energy_never_grows_under_a_constant_torque(cart, groups, horizon):
+    """The premise: with the dampers on, kinetic + potential energy only falls."""
+    p = groups[H_HIGH]
+    torque = 3.5 / cart.torque_unit
+    df, run = ndsweep.trajectory(p, step_input(torque), horizon)
+    assert not bool(run.climbed) and float(run.t_end) == pytest.approx(horizon)
+    e = (df.E_kinetic + df.E_spring + df.E_gravity + torque * (df.theta - df.alpha)).to_numpy()
+    assert np.all(np.diff(e) < 1e-9)
+    assert e[0] - e[-1] > 1e-5  # the dampers did take energy out
+    # `energy` is the same sum
+    ys = np.column_stack([df.theta, df.c, np.zeros(len(df)), np.zeros(len(df))])
+    e_pot = jax.vmap(lambda y, k: energy(y, p, torque, k))(jnp.asarray(ys), jnp.asarray(df.contact))
+    np.testing.assert_allclose(e_pot + df.E_kinetic.to_numpy(), e, atol=1e-12)
+
+
+def test_stop_agrees_with_runs_to_the_horizon(cart, groups, horizon):
+    """Random designs and levels around the threshold: the same climbed flag with and
+    without the stop, and a stopped run never climbs when run to the horizon."""
+    rng = np.random.default_rng(7)
+    stopped = 0
+    for _ in range(16):
+        h = rng.choice([H_LOW, H_HIGH])
+        p = groups[h].replace(K=float(rng.uniform(40.0, 600.0)), D=float(rng.uniform(0.0, 1.0)))
+        level = float(rng.uniform(0.6, 1.05)) * float(ndsweep.static_torque(p.h_r, p.b_r, p.cx_b))
+        fast = simulate_jit(p, step_input(level), horizon)
+        full = simulate_jit(p, step_input(level), horizon, FULL)
+        assert bool(fast.climbed) == bool(full.climbed)
+        if bool(fast.energy_stop):
+            stopped += 1
+            assert float(fast.t_end) < float(full.t_end)
+            assert int(fast.steps) < int(full.steps)
+        else:
+            assert int(fast.steps) == int(full.steps)
+    assert stopped >= 3
+
+
+@pytest.mark.parametrize("h", [H_LOW, H_HIGH])
+def test_thresholds_found_with_the_stop_hold_without_it(cart, groups, horizon, min_torques, h):
+    """The bisection's bracket, found with the stop, is a bracket for runs to the horizon."""
+    th = min_torques[h]
+    p = groups[h]
+    assert bool(simulate_jit(p, step_input(float(th.torque)), horizon, FULL).climbed)
+    assert not bool(simulate_jit(p, step_input(float(th.lower)), horizon, FULL).climbed)
+
+
+def test_ramps_are_not_stopped(groups, horizon):
+    """A rising torque has no fixed potential: no energy stop while it rises, and one once
+    it levels off at a cap below what climbs."""
+    p = groups[H_HIGH]
+    run = simulate_jit(p, ndsweep.ramp_input(p.preload_mgb, 1e-4), horizon)
+    assert not bool(run.climbed) and not bool(run.energy_stop)
+    cap = 0.5 * float(ndsweep.static_torque(p.h_r, p.b_r, p.cx_b))
+    t_cap = (cap - float(p.preload_mgb)) / 1e-2
+    assert 0 < t_cap < horizon
+    capped = simulate_jit(p, ndsweep.TorqueInput(p.preload_mgb, 1e-2, cap), horizon)
+    assert bool(capped.energy_stop) and not bool(capped.climbed)
+    assert float(capped.t_end) >= t_cap
