@@ -73,7 +73,7 @@ class SolverSettings:
     rtol: float = 1e-7
     atol: float = 1e-9
     max_steps: int = 20_000
-    chunk_steps: int = 64
+    chunk_steps: int = 16
     max_switches: int = 200
     dtmax_fraction: float = 0.1
     event_tol: float = 1e-13
@@ -514,3 +514,51 @@ def simulate(p: Groups, torque_input, horizon, settings: SolverSettings = Solver
 
 
 simulate_jit = jax.jit(simulate, static_argnames="settings")
+
+
+def simulate_pool(
+    p: Groups, torque_input, horizon, settings: SolverSettings = SolverSettings(), lanes=64
+):
+    """`simulate` for a batch of N runs (every leaf of p, torque_input and horizon has a
+    leading axis N) on a pool of `lanes` vmapped lanes: a lane whose run has ended takes
+    the next run of the queue at once, so the batch waits for its slowest run only at the
+    end of the queue, not at every run. Results are those of `simulate`, run by run.
+    """
+    n = jax.tree.leaves(p)[0].shape[0]
+    lanes = min(lanes, n)
+    init = jax.vmap(lambda p, ti: _initial_state(p, ti, settings))(p, torque_input)
+    results = jax.vmap(lambda _: empty_result())(jnp.arange(n))
+
+    def take(tree, idx):
+        return jax.tree.map(lambda x: x[idx], tree)
+
+    advance = jax.vmap(lambda s, p, ti, h: _advance(s, p, ti, h, settings, False)[0])
+    first = jnp.arange(lanes)
+
+    def more(carry):
+        return jnp.any(carry[2])
+
+    def round_(carry):
+        state, task, active, results, queued = carry
+        state = advance(state, take(p, task), take(torque_input, task), horizon[task])
+        finished = active & state.done
+        results = jax.tree.map(
+            lambda r, x: r.at[jnp.where(finished, task, n)].set(x, mode="drop"),
+            results,
+            jax.vmap(_result)(state),
+        )
+        # Each finished lane takes the next queued run, in lane order.
+        new_task = queued + jnp.cumsum(finished) - 1
+        refill = finished & (new_task < n)
+        task = jnp.where(refill, new_task, task)
+        fresh = take(init, jnp.minimum(new_task, n - 1))
+        state = jax.tree.map(
+            lambda a, b: jnp.where(refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+            fresh,
+            state,
+        )
+        active = jnp.where(finished, refill, active)
+        return state, task, active, results, queued + jnp.sum(finished)
+
+    carry = (take(init, first), first, jnp.ones(lanes, bool), results, jnp.array(lanes))
+    return jax.lax.while_loop(more, round_, carry)[3]

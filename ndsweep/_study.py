@@ -59,6 +59,8 @@ _SOLVER_KEYS = {
     "tol",
     "bracket",
     "clamp_floor",
+    "energy_stop",
+    "energy_margin",
 }
 _INPUT_KEYS = {"type", "ramp_rate", "ramp_rate_Nm_s"}
 _RUN_KEYS = {"chunk_size"}

@@ -22,8 +22,8 @@ from tqdm.auto import tqdm
 
 from ._errors import UserError
 from ._groups import GROUP_NAMES
-from ._inputs import step_input
-from ._integrate import STATUS_NAMES, simulate
+from ._inputs import TorqueInput
+from ._integrate import STATUS_NAMES, simulate_pool
 from ._io import write_parquet
 from ._static import static_torque
 from ._study import DEFAULT_HORIZON, Study, groups_of
@@ -52,16 +52,21 @@ def chunk_function(kind: str, input_type: str, settings, rel_tol: float, bracket
 
     def one(p, torque, rate, horizon):
         TRACE_COUNT[kind] += 1  # Python side effect: runs once per trace, not per call
-        if kind == "min_torque":
-            if input_type == "step":
-                th = min_climb_torque(p, horizon, settings, rel_tol, bracket)
-            else:
-                th = ramp_threshold(p, rate, horizon, settings)
-            return dict(min_torque=th.torque, lower=th.lower, status=th.status, run=th.run)
-        run = simulate(p, step_input(torque), horizon, settings)
+        if input_type == "step":
+            th = min_climb_torque(p, horizon, settings, rel_tol, bracket)
+        else:
+            th = ramp_threshold(p, rate, horizon, settings)
+        return dict(min_torque=th.torque, lower=th.lower, status=th.status, run=th.run)
+
+    def pool(p, torque, rate, horizon):
+        TRACE_COUNT[kind] += 1
+        levels = TorqueInput(torque, jnp.zeros_like(torque), jnp.full_like(torque, jnp.inf))
+        run = simulate_pool(p, levels, horizon, settings)
         return dict(status=run.status, run=run)
 
-    batched = jax.vmap(one)
+    # Threshold searches run lane by lane (vmap); single runs go through a lane pool, which
+    # refills a finished lane with the next run instead of waiting for the slowest.
+    batched = jax.vmap(one) if kind == "min_torque" else pool
     devices = jax.devices()
     if len(devices) == 1:
         return jax.jit(batched)

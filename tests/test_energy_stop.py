@@ -98,3 +98,29 @@ def test_ramps_are_not_stopped(groups, horizon):
     capped = simulate_jit(p, ndsweep.TorqueInput(p.preload_mgb, 1e-2, cap), horizon)
     assert bool(capped.energy_stop) and not bool(capped.climbed)
     assert float(capped.t_end) >= t_cap
+
+
+def test_lane_pool_equals_vmapped_runs(cart, groups, horizon):
+    """The lane pool (more runs than lanes, so lanes are refilled) gives each run's result."""
+    from ndsweep._integrate import simulate_pool
+
+    rng = np.random.default_rng(3)
+    n = 24
+    p = groups[H_HIGH]
+    designs = jax.tree.map(lambda x: jnp.full(n, x), p).replace(
+        K=jnp.asarray(rng.uniform(60, 400, n))
+    )
+    levels = jnp.asarray(rng.uniform(0.5, 1.1, n)) * float(
+        ndsweep.static_torque(p.h_r, p.b_r, p.cx_b)
+    )
+    inputs = ndsweep.TorqueInput(levels, jnp.zeros(n), jnp.full(n, jnp.inf))
+    hz = jnp.full(n, horizon)
+    pooled = jax.jit(lambda d, i, h: simulate_pool(d, i, h, lanes=5))(designs, inputs, hz)
+    lanes = jax.jit(jax.vmap(ndsweep.simulate))(designs, inputs, hz)
+    for field in ("climbed", "status", "n_switches", "steps", "energy_stop"):
+        np.testing.assert_array_equal(getattr(pooled, field), getattr(lanes, field), err_msg=field)
+    for field in ("t_end", "t_liftoff", "t_top", "max_compression", "max_mu_c", "min_F_N"):
+        np.testing.assert_allclose(
+            getattr(pooled, field), getattr(lanes, field), rtol=1e-8, err_msg=field
+        )
+    assert bool(pooled.climbed.any()) and not bool(pooled.climbed.all())
