@@ -23,6 +23,19 @@ CART_KEYS = {
     "damping": ("N s/m", "damping of both tire dampers, k_d"),
     "preload": ("N m", "preload torque T_pre before the input starts"),
     "gravity": ("m/s^2", "gravitational acceleration g"),
+    # optional effects (ndsweep.effects); the defaults are neutral: the paper's model
+    "friction_torque": ("N m", "Coulomb friction torque of the drive T_c (drivetrain_friction)"),
+    "drive_efficiency": ("-", "drivetrain efficiency eta, 0 < eta <= 1 (drivetrain_efficiency)"),
+    "motor_lag": ("s", "first-order lag tau of the applied torque (motor_lag)"),
+    "tire_stiffening": ("-", "tire stiffening beta: k_c c (1 + beta c/r) (tire_stiffening)"),
+}
+#: Keys that may be left out, with their defaults.
+OPTIONAL_DEFAULTS = {
+    "gravity": 9.81,
+    "friction_torque": 0.0,
+    "drive_efficiency": 1.0,
+    "motor_lag": 0.0,
+    "tire_stiffening": 0.0,
 }
 _OPTIONAL_TEXT_KEYS = ("name",)
 
@@ -43,6 +56,10 @@ class Cart:
     damping: float
     preload: float
     gravity: float = 9.81
+    friction_torque: float = 0.0
+    drive_efficiency: float = 1.0
+    motor_lag: float = 0.0
+    tire_stiffening: float = 0.0
     name: str = ""
 
     def __post_init__(self):
@@ -62,7 +79,11 @@ class Cart:
         ):
             if getattr(self, key) <= 0:
                 raise UserError(f"cart key '{key}' must be positive, got {getattr(self, key)}")
-        for key in ("damping", "preload"):
+        if not 0 < self.drive_efficiency <= 1:
+            raise UserError(
+                f"cart key 'drive_efficiency' must lie in (0, 1], got {self.drive_efficiency}"
+            )
+        for key in ("damping", "preload", "friction_torque", "motor_lag", "tire_stiffening"):
             if getattr(self, key) < 0:
                 raise UserError(f"cart key '{key}' must be >= 0, got {getattr(self, key)}")
         if self.wheelbase <= 2 * self.wheel_radius:
@@ -119,6 +140,10 @@ def to_groups(cart: Cart, step_height: float, clamp_floor: bool = False) -> Grou
         D=cart.damping * math.sqrt(b / g) / m,
         I_mb2=cart.pitch_inertia / (m * b**2),
         preload_mgb=cart.preload / (m * g * b),
+        friction_mgb=cart.friction_torque / (m * g * b),
+        stiffening=cart.tire_stiffening,
+        efficiency=cart.drive_efficiency,
+        lag=cart.motor_lag / math.sqrt(b / g),
         clamp_floor=1.0 if clamp_floor else 0.0,
     )
 
@@ -144,6 +169,10 @@ def from_groups(groups: Groups, mass: float, wheelbase: float, gravity: float = 
         damping=gd["D"] * m / math.sqrt(b / g),
         preload=gd["preload_mgb"] * m * g * b,
         gravity=g,
+        friction_torque=gd["friction_mgb"] * m * g * b,
+        drive_efficiency=gd["efficiency"],
+        motor_lag=gd["lag"] * math.sqrt(b / g),
+        tire_stiffening=gd["stiffening"],
     )
     return cart, gd["h_r"] * r
 
@@ -153,7 +182,7 @@ def parse_cart_dict(data: dict, source: str = "cart") -> Cart:
     for key in data:
         if key not in CART_KEYS and key not in _OPTIONAL_TEXT_KEYS:
             raise UserError(f"{source}: unknown cart key '{key}' (known: {', '.join(CART_KEYS)})")
-    missing = [k for k in CART_KEYS if k not in data and k != "gravity"]
+    missing = [k for k in CART_KEYS if k not in data and k not in OPTIONAL_DEFAULTS]
     if missing:
         raise UserError(f"{source}: missing cart key '{missing[0]}'")
     try:

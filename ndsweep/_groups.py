@@ -11,7 +11,24 @@ import jax
 import jax.numpy as jnp
 
 #: Names of the groups, in a fixed order (this is also their column order in results).
-GROUP_NAMES = ("h_r", "b_r", "cx_b", "cy_b", "K", "K_v", "D", "I_mb2", "preload_mgb")
+GROUP_NAMES = (
+    "h_r",
+    "b_r",
+    "cx_b",
+    "cy_b",
+    "K",
+    "K_v",
+    "D",
+    "I_mb2",
+    "preload_mgb",
+    "friction_mgb",
+    "stiffening",
+    "efficiency",
+    "lag",
+)
+#: The groups of the optional effects (ndsweep.effects), and their neutral values: at
+#: these the model is exactly the paper's.
+EFFECT_NEUTRAL = {"friction_mgb": 0.0, "stiffening": 0.0, "efficiency": 1.0, "lag": 0.0}
 
 
 class Groups(eqx.Module):
@@ -25,7 +42,11 @@ class Groups(eqx.Module):
         K_v: vertical (floor) tire stiffness k_v b/(m g).
         D: damping of both dampers k_d sqrt(b/g)/m.
         I_mb2: pitch inertia about the CM, I/(m b^2).
-        preload_mgb: preload torque T_pre/(m g b).
+        preload_mgb: preload torque T_pre/(m g b) (commanded).
+        friction_mgb: Coulomb friction torque of the drive T_c/(m g b), with stiction.
+        stiffening: tire stiffening beta: radial force k_c c (1 + beta c/r) for c > 0.
+        efficiency: drivetrain efficiency eta: the wheel gets eta times the commanded torque.
+        lag: first-order lag of the applied torque behind the commanded one, tau/sqrt(b/g).
         clamp_floor: 1.0 to clamp the floor spring-damper force at zero (it cannot pull),
             0.0 for the paper's unclamped spring-damper (the default).
     """
@@ -39,13 +60,35 @@ class Groups(eqx.Module):
     D: jax.Array
     I_mb2: jax.Array
     preload_mgb: jax.Array
+    friction_mgb: jax.Array
+    stiffening: jax.Array
+    efficiency: jax.Array
+    lag: jax.Array
     clamp_floor: jax.Array
 
-    def __init__(self, h_r, b_r, cx_b, cy_b, K, K_v, D, I_mb2, preload_mgb, clamp_floor=0.0):
+    def __init__(
+        self,
+        h_r,
+        b_r,
+        cx_b,
+        cy_b,
+        K,
+        K_v,
+        D,
+        I_mb2,
+        preload_mgb,
+        friction_mgb=0.0,
+        stiffening=0.0,
+        efficiency=1.0,
+        lag=0.0,
+        clamp_floor=0.0,
+    ):
         as_f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
         self.h_r, self.b_r, self.cx_b, self.cy_b = map(as_f, (h_r, b_r, cx_b, cy_b))
         self.K, self.K_v, self.D, self.I_mb2 = map(as_f, (K, K_v, D, I_mb2))
         self.preload_mgb = as_f(preload_mgb)
+        self.friction_mgb, self.stiffening = as_f(friction_mgb), as_f(stiffening)
+        self.efficiency, self.lag = as_f(efficiency), as_f(lag)
         self.clamp_floor = as_f(clamp_floor)
 
     # Derived lengths, in units of b.

@@ -27,7 +27,15 @@ import optimistix as optx
 
 from ._groups import Groups
 from ._inputs import TorqueInput
-from ._physics import barrier, corner_forces, energy, equilibrium, floor_penetration, vector_field
+from ._physics import (
+    applied_torque,
+    barrier,
+    corner_forces,
+    energy,
+    equilibrium,
+    floor_penetration,
+    vector_field,
+)
 
 
 class Status(enum.IntEnum):
@@ -130,7 +138,7 @@ def empty_result() -> RunResult:
 # ----------------------------------------------------------------------------- solver
 def _diagnostics(t, y, args):
     p, torque_input, _ = args
-    fn, _, mu = corner_forces(y, torque_input(t), p)
+    fn, _, mu = corner_forces(y, applied_torque(p, torque_input, t), p)
     return jnp.stack([y[1], jnp.where(fn > 0, mu, -jnp.inf), fn])
 
 
@@ -370,7 +378,7 @@ def _cannot_climb(s, p, settings: SolverSettings):
 
 
 def _initial_state(p: Groups, torque_input, settings: SolverSettings):
-    q0, residual = equilibrium(p, p.preload_mgb)
+    q0, residual = equilibrium(p, p.efficiency * p.preload_mgb)
     y0 = jnp.concatenate([q0, jnp.zeros(2)])
     delta0 = floor_penetration(q0, p)
     ok = (
@@ -386,6 +394,9 @@ def _initial_state(p: Groups, torque_input, settings: SolverSettings):
     args = (p, torque_input, jnp.array(True))
     solver_state = jax.tree.map(jnp.asarray, _SOLVER.init(_TERM, t0, t0 + _DT_FIRST, y0, args))
     const_from, const_torque = _constant_torque(torque_input)
+    # what the wheel gets; a lagged torque is never constant
+    const_from = jnp.where(p.lag > 0, jnp.inf, const_from)
+    const_torque = p.efficiency * const_torque
     if settings.energy_stop:
         walls_theta, walls = barrier(p, const_torque, q0)
     else:

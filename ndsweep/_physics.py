@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from ._groups import Groups
+from ._inputs import TorqueInput
 
 
 def wheel_centre(q, p: Groups):
@@ -74,9 +75,78 @@ def corner_forces(y, torque, p: Groups):
         and the friction factor needed to prevent slip F_T/F_N (all over m g).
     """
     c, cd = y[1], y[3]
-    fn = p.K * c + p.D * cd
+    fn = radial_spring(c, p) + p.D * cd
     ft = torque / (p.r - c)
     return fn, ft, ft / fn
+
+
+def radial_spring(c, p: Groups):
+    """Radial spring force over m g: K c, stiffened by (1 + beta c/r) in compression."""
+    return p.K * c * (1.0 + p.stiffening * jnp.maximum(c, 0.0) / p.r)
+
+
+def radial_spring_energy(c, p: Groups):
+    """The integral of `radial_spring` from 0 to c, over m g b."""
+    return 0.5 * p.K * c**2 + p.K * p.stiffening * jnp.maximum(c, 0.0) ** 3 / (3.0 * p.r)
+
+
+#: Relative rotation rate of wheel and platform below which the drive sticks (non-dim.).
+STICK_RATE = 1e-6
+
+
+def lagged(torque_input: TorqueInput, tau, initial, t):
+    """The commanded T(t) = min(start + rate t, cap) through a first-order lag tau
+    (tau u' = T - u, u(0) = initial), in closed form; exactly T(t) for tau = 0."""
+    ti = torque_input
+    ts = jnp.where(tau > 0, tau, 1.0)
+    capped = (ti.rate > 0) & jnp.isfinite(ti.cap)
+    t_cap = jnp.where(
+        capped, jnp.maximum((ti.cap - ti.start) / jnp.where(capped, ti.rate, 1.0), 0.0), jnp.inf
+    )
+    at_cap = ti.start >= ti.cap  # the command is the cap from t = 0
+    lin_start = jnp.where(at_cap, ti.cap, ti.start)
+    lin_rate = jnp.where(at_cap, 0.0, ti.rate)
+
+    def ramp_part(t):  # the response to start + rate t from u(0) = initial
+        return (
+            lin_start
+            + lin_rate * (t - ts)
+            + (initial - lin_start + lin_rate * ts) * jnp.exp(-t / ts)
+        )
+
+    t_c = jnp.where(at_cap, jnp.inf, t_cap)
+    t_c_safe = jnp.where(jnp.isfinite(t_c), t_c, 0.0)
+    after = ti.cap + (ramp_part(t_c_safe) - ti.cap) * jnp.exp(-(t - t_c_safe) / ts)
+    u = jnp.where(t < t_c, ramp_part(t), after)
+    return jnp.where(tau > 0, u, ti(t))
+
+
+def applied_torque(p: Groups, torque_input, t):
+    """The torque the drive applies to the wheel: efficiency times the commanded torque,
+    through the motor lag (which starts from the commanded preload)."""
+    if isinstance(torque_input, TorqueInput):
+        command = lagged(torque_input, p.lag, p.preload_mgb, t)
+    else:  # any other profile: no lag
+        command = torque_input(t)
+    return p.efficiency * command
+
+
+def drive_with_friction(applied, p: Groups, omega, jr, minv, f, bias):
+    """Torque on the wheel: the applied torque plus Coulomb friction of the drive.
+
+    Slipping (|omega| > STICK_RATE, omega the rotation rate of the wheel relative to the
+    platform) the friction is -T_c sign(omega). Sticking, it is whatever keeps omega
+    constant, T* - applied, as long as that is within +-T_c (Karnopp's model). T* follows
+    from the mass matrix: jr . M^-1 (f + T* jr) + bias = 0, with jr = d(omega)/d(q_dot),
+    f the other generalized forces and bias the velocity-squared part of omega's rate.
+    """
+    minv_f = minv(f)
+    minv_j = minv(jr)
+    hold = -(jr[0] * minv_f[0] + jr[1] * minv_f[1] + bias) / (jr[0] * minv_j[0] + jr[1] * minv_j[1])
+    stick = jnp.clip(hold - applied, -p.friction_mgb, p.friction_mgb)
+    slip = -p.friction_mgb * jnp.sign(omega)
+    friction = jnp.where(jnp.abs(omega) > STICK_RATE, slip, stick)
+    return applied + jnp.where(p.friction_mgb > 0, friction, 0.0)
 
 
 def kinetic_energy(y, p: Groups):
@@ -90,7 +160,7 @@ def spring_energy(y, p: Groups, contact):
     """Radial spring plus (in contact) floor spring energy, over m g b."""
     q = y[:2]
     delta = floor_penetration(q, p)
-    return 0.5 * p.K * y[1] ** 2 + jnp.where(contact, 0.5 * p.K_v * delta**2, 0.0)
+    return radial_spring_energy(y[1], p) + jnp.where(contact, 0.5 * p.K_v * delta**2, 0.0)
 
 
 def gravity_energy(y, p: Groups):
@@ -100,15 +170,25 @@ def gravity_energy(y, p: Groups):
 
 def generalized_forces(t, y, p: Groups, torque, contact):
     """Q = -dU/dq + damping + floor + motor torque, for q = (theta, c)."""
+    return passive_forces(y, p, contact) + torque * motor_direction(y[:2], p)
+
+
+def motor_direction(q, p: Groups):
+    """d(alpha - theta)/dq: the motor torque's generalized force per unit torque. The
+    wheel's rotation rate relative to the platform is omega = alpha_dot - theta_dot."""
+    grad_alpha = jax.grad(lambda qq: platform_angle(qq, p))(q)
+    return grad_alpha - jnp.array([1.0, 0.0])
+
+
+def passive_forces(y, p: Groups, contact):
+    """Generalized forces of gravity, the radial spring-damper and the floor."""
     q, qd = y[:2], y[2:]
     grad_yb = jax.grad(lambda qq: centre_of_mass(qq, p)[1])(q)
-    grad_alpha = jax.grad(lambda qq: platform_angle(qq, p))(q)
     grad_yf = jax.grad(lambda qq: wheel_centre(qq, p)[1])(q)
-    radial = jnp.stack([0.0, -p.K * q[1] - p.D * qd[1]])
-    motor = torque * (grad_alpha - jnp.array([1.0, 0.0]))
+    radial = jnp.stack([0.0, -radial_spring(q[1], p) - p.D * qd[1]])
     # The floor pushes F up with force n: generalized force n dy_F/dq.
     floor = floor_force(q, qd, p, contact) * grad_yf
-    return -grad_yb + radial + motor + floor
+    return -grad_yb + radial + floor
 
 
 def accelerations_lagrange(t, y, p: Groups, torque, contact):
@@ -120,7 +200,12 @@ def accelerations_lagrange(t, y, p: Groups, torque, contact):
     bb = _bias(centre_of_mass, q, qd, p)
     ba = _bias(platform_angle, q, qd, p)
     mass = jb.T @ jb + p.I_mb2 * jnp.outer(ja, ja)
-    rhs = generalized_forces(t, y, p, torque, contact) - jb.T @ bb - p.I_mb2 * ja * ba
+    rhs = passive_forces(y, p, contact) - jb.T @ bb - p.I_mb2 * ja * ba
+    jr = motor_direction(q, p)
+    drive = drive_with_friction(
+        torque, p, jr @ qd, jr, lambda v: jnp.linalg.solve(mass, v), rhs, ba
+    )
+    rhs = rhs + drive * jr
     det = mass[0, 0] * mass[1, 1] - mass[0, 1] * mass[1, 0]
     return jnp.stack(
         [
@@ -162,21 +247,30 @@ def accelerations(t, y, p: Groups, torque, contact):
     n = p.K_v * (p.e - rho * s) - p.D * yf_dot
     n = jnp.where(p.clamp_floor > 0.5, jnp.maximum(n, 0.0), n)
     n = jnp.where(contact, n, 0.0)
-    q0 = -jb10 + torque * (ja0 - 1.0) + n * jf10
-    q1 = -jb11 - p.K * c - p.D * cd + torque * ja1 + n * jf11
+    q0 = -jb10 + n * jf10
+    q1 = -jb11 - radial_spring(c, p) - p.D * cd + n * jf11
     f0 = q0 - (jb00 * bb0 + jb10 * bb1) - p.I_mb2 * ja0 * ba
     f1 = q1 - (jb01 * bb0 + jb11 * bb1) - p.I_mb2 * ja1 * ba
     m00 = jb00 * jb00 + jb10 * jb10 + p.I_mb2 * ja0 * ja0
     m01 = jb00 * jb01 + jb10 * jb11 + p.I_mb2 * ja0 * ja1
     m11 = jb01 * jb01 + jb11 * jb11 + p.I_mb2 * ja1 * ja1
     det = m00 * m11 - m01 * m01
+    # Motor (with the drive's friction): generalized force drive * (ja0 - 1, ja1).
+    jr0, jr1 = ja0 - 1.0, ja1
+
+    def minv(v):
+        return ((m11 * v[0] - m01 * v[1]) / det, (m00 * v[1] - m01 * v[0]) / det)
+
+    drive = drive_with_friction(torque, p, ad - thd, (jr0, jr1), minv, (f0, f1), ba)
+    f0 = f0 + drive * jr0
+    f1 = f1 + drive * jr1
     return jnp.stack([(m11 * f0 - m01 * f1) / det, (m00 * f1 - m01 * f0) / det])
 
 
 def vector_field(t, y, args):
     """dy/dt for diffrax. args = (groups, torque_input, contact)."""
     p, torque_input, contact = args
-    acc = accelerations(t, y, p, torque_input(t), contact)
+    acc = accelerations(t, y, p, applied_torque(p, torque_input, t), contact)
     return jnp.concatenate([y[2:], acc])
 
 
@@ -233,12 +327,13 @@ def potential(q, p: Groups, torque):
     motor's work -T (alpha - theta) (its generalized force is T (dalpha/dq - (1, 0))).
 
     With the torque constant, kinetic energy + potential never grows: the only other
-    forces are the dampers (radial and floor, clamped or not), which only dissipate.
+    forces are the dampers (radial and floor, clamped or not) and the drive's Coulomb
+    friction, which only dissipate.
     """
     delta = floor_penetration(q, p)
     y = jnp.concatenate([q, jnp.zeros(2)])
     return (
-        0.5 * p.K * q[1] ** 2
+        radial_spring_energy(q[1], p)
         + 0.5 * p.K_v * jnp.maximum(delta, 0.0) ** 2
         + gravity_energy(y, p)
         + torque * (q[0] - platform_angle(q, p))
@@ -281,16 +376,17 @@ def barrier(p: Groups, torque, q_start, n_theta: int = 16, newton_steps: int = 4
             ca = jnp.sqrt(1.0 - sa * sa)
             delta = -sa
             v = (
-                0.5 * p.K * c * c
+                radial_spring_energy(c, p)
                 + 0.5 * p.K_v * jnp.maximum(delta, 0.0) ** 2
                 + (p.r - c) * s
                 - p.cx_b * sa
                 + p.cy_b * ca
                 + torque * (theta - jnp.arctan2(sa, ca))
             )
-            g = p.K * c + p.K_v * jnp.maximum(delta, 0.0) * s - s + p.cx_b * s
+            stiff = p.stiffening * jnp.maximum(c, 0.0) / p.r
+            g = p.K * c * (1.0 + stiff) + p.K_v * jnp.maximum(delta, 0.0) * s - s + p.cx_b * s
             g = g + (p.cy_b * sa + torque) * s / ca
-            h = p.K + jnp.where(delta > 0, p.K_v * s * s, 0.0)
+            h = p.K * (1.0 + 2.0 * stiff) + jnp.where(delta > 0, p.K_v * s * s, 0.0)
             h = h - (p.cy_b + torque * sa) * s * s / ca**3
             return v, g, h
 

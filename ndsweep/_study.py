@@ -38,7 +38,7 @@ import numpy as np
 
 from ._cart import Cart, load_cart, to_groups
 from ._errors import UserError
-from ._groups import GROUP_NAMES, Groups
+from ._groups import EFFECT_NEUTRAL, GROUP_NAMES, Groups
 from ._integrate import SolverSettings
 
 KINDS = ("min_torque", "climb_map", "static")
@@ -162,7 +162,9 @@ def check_group_values(name, values, source):
         raise UserError(f"{where} must exceed 2 (wheels of radius r, b > 2r), got {v[v <= 2][0]:g}")
     if name in ("K", "K_v", "I_mb2") and np.any(v <= 0):
         raise UserError(f"{where} must be positive, got {v[v <= 0][0]:g}")
-    if name in ("D", "preload_mgb") and np.any(v < 0):
+    if name == "efficiency" and np.any((v <= 0) | (v > 1)):
+        raise UserError(f"{where} must lie in (0, 1], got {v[(v <= 0) | (v > 1)][0]:g}")
+    if name in ("D", "preload_mgb", "friction_mgb", "stiffening", "lag") and np.any(v < 0):
         raise UserError(f"{where} must be >= 0, got {v[v < 0][0]:g}")
     if name == "cx_b" and np.any(v >= 1):
         raise UserError(f"{where} must be < 1 (centre of mass ahead of the rear wheel)")
@@ -238,6 +240,8 @@ def load_study(path: str | Path) -> Study:
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
                     raise UserError(f"{source}: [base.groups] {name} must be a number")
                 base[name] = float(v)
+            elif name in EFFECT_NEUTRAL and name not in axes:
+                base[name] = EFFECT_NEUTRAL[name]  # an effect not named is off
             elif name not in axes and name in needed:
                 raise UserError(
                     f"{source}: group '{name}' is neither in [base.groups] nor a grid axis"

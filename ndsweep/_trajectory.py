@@ -18,6 +18,7 @@ from ._cart import Cart
 from ._groups import Groups
 from ._integrate import RunResult, SolverSettings, _advance, _initial_state, _result
 from ._physics import (
+    applied_torque,
     centre_of_mass,
     corner_forces,
     floor_force,
@@ -60,7 +61,7 @@ def _segment_with_steps(state, p, torque_input, horizon, settings):
 def _derived(t, y, contact, p, torque_input):
     def one(t, y, contact):
         q, qd = y[:2], y[2:]
-        torque = torque_input(t)
+        torque = applied_torque(p, torque_input, t)
         fn, ft, mu = corner_forces(y, torque, p)
         theta = y[0]
         b = centre_of_mass(q, p)

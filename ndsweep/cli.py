@@ -151,7 +151,121 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--y", help="column on the y axis (value for curves, axis for maps)")
     p.add_argument("--hue", help="one curve per value of this column")
     p.add_argument("--out", help="output PNG (default: the result's name with .png)")
+
+    for name, help_, desc in (
+        (
+            "calibrate",
+            "fit cart parameters to measured thresholds",
+            "Fit the --free cart parameters (bounded weighted least squares, from a coarse "
+            "grid) to a measured-data file and write the fitted cart with 1-sigma "
+            "uncertainties as comments.",
+        ),
+        (
+            "discover",
+            "find, name and add the effect missing from the model",
+            "Calibrate the baseline, report where it disagrees with the data, fit every "
+            "candidate effect, decide (none / the effect's name / ambiguous), write the "
+            "augmented cart and a report (report.json, report.md, before_after.png).",
+        ),
+    ):
+        p = sub.add_parser(name, help=help_, description=desc)
+        p.add_argument("data", help="measured data (CSV or Parquet, one row per condition)")
+        p.add_argument("--cart", required=True, help="cart file (TOML, SI units)")
+        p.add_argument(
+            "--free",
+            default="k_vertical" if name == "discover" else None,
+            required=name == "calibrate",
+            help="comma-separated cart keys to fit"
+            + (" (default: k_vertical)" if name == "discover" else ", e.g. k_vertical,k_radial"),
+        )
+        p.add_argument("--sd", type=_positive, help="torque sd [N m] for rows without one")
+        if name == "discover":
+            p.add_argument(
+                "--effects",
+                help="comma-separated candidate effects (default: the whole library)",
+            )
+            p.add_argument("--out", required=True, help="output folder")
+        else:
+            p.add_argument("--out", required=True, help="output cart file (TOML)")
     return parser
+
+
+def _keys(text, what):
+    keys = [k.strip() for k in text.split(",") if k.strip()]
+    if not keys:
+        raise UserError(f"{what}: give at least one name")
+    if len(set(keys)) != len(keys):
+        raise UserError(f"{what}: a name is given twice")
+    return keys
+
+
+def _fit_table(fit) -> str:
+    return ", ".join(
+        f"{k} = {fit.values[k]:.5g} +- {fit.sigmas[k]:.2g} {p.unit}"
+        for k, p in zip(fit.values, fit.params, strict=True)
+    )
+
+
+def cmd_calibrate(args) -> int:
+    from ._cart import load_cart
+    from ._data import read_measurements
+    from ._discover import fit, make_param
+    from ._report import write_cart
+
+    cart = load_cart(args.cart)
+    free = _keys(args.free, "--free")
+    for k in free:
+        make_param(cart, k)  # names a bad key before anything runs
+    rows = read_measurements(args.data, cart, args.sd)
+    f = fit(rows, cart, free)
+    fitted = cart.replace(**f.values)
+    header = [
+        f"Calibrated by `ndsweep calibrate {args.data}` from {args.cart}: {', '.join(free)}",
+        f"fitted to {f.n} rows; chi2 {f.chi2:.2f} on {f.dof} dof; RMS z {f.gap:.2f}.",
+    ]
+    write_cart(args.out, fitted, f.sigmas, header)
+    print(f"{_fit_table(f)}; chi2 {f.chi2:.2f} on {f.dof} dof, RMS z {f.gap:.2f}")
+    for r, sim, z in zip(rows.itertuples(), f.simulated, f.z, strict=True):
+        print(f"  {r.label:28s} measured {r.torque_Nm:7.3f}  simulated {sim:7.3f}  z {z:+6.2f}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_discover(args) -> int:
+    from pathlib import Path
+
+    from ._cart import load_cart
+    from ._data import read_measurements
+    from ._discover import discover, make_param
+    from ._report import write_cart, write_report
+    from .effects import get_effect
+
+    cart = load_cart(args.cart)
+    free = _keys(args.free, "--free")
+    for k in free:
+        make_param(cart, k)
+    effects = _keys(args.effects, "--effects") if args.effects else None
+    for e in effects or []:
+        get_effect(e)
+    rows = read_measurements(args.data, cart, args.sd)
+    rep, base, after = discover(rows, cart, free, effects, log=lambda m: print(m, flush=True))
+    out = Path(args.out)
+    name = Path(args.data).name
+    write_report(out, rep, name)
+    header = [f"Calibrated baseline by `ndsweep discover {args.data}` from {args.cart}."]
+    write_cart(out / "cart_baseline.toml", cart.replace(**base.values), base.sigmas, header)
+    header = [
+        f"Augmented by `ndsweep discover {args.data}` from {args.cart}: "
+        f"named effect {rep['named_effect']} ({rep['reason']})."
+    ]
+    write_cart(out / "cart_augmented.toml", cart.replace(**after.values), after.sigmas, header)
+    print(f"named effect: {rep['named_effect']} ({rep['reason']})")
+    print(
+        f"gap (RMS z): {rep['gap_before']:.2f} -> {rep['gap_after']:.2f}; "
+        f"cross-validated: {rep['gap_before_cv']:.2f} -> {rep['gap_after_cv']:.2f}"
+    )
+    print(f"wrote {out}/report.json, report.md, before_after.png, cart_augmented.toml")
+    return 0
 
 
 def cmd_run(args) -> int:
@@ -339,6 +453,8 @@ def main(argv=None) -> int:
             "simulate": cmd_simulate,
             "run": cmd_run,
             "plot": cmd_plot,
+            "calibrate": cmd_calibrate,
+            "discover": cmd_discover,
         }
         return commands[args.command](args)
     except KeyboardInterrupt:
