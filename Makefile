@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench studies lint clean
+.PHONY: demo test bench bench-discover studies lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,11 @@ studies: $(STAMP)
 # Speed and memory against a scipy baseline in the same run; writes results/benchmarks.json.
 bench: $(STAMP)
 	$(PY) -m benchmarks.bench_sweep
+
+# Confusion matrix of `ndsweep discover` on synthetic campaigns; writes
+# results/discover_confusion.json (about 40 s per campaign).
+bench-discover: $(STAMP)
+	$(PY) -m benchmarks.bench_discover
 
 test: $(STAMP)
 	$(PY) -m pytest -q

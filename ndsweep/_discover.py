@@ -35,6 +35,9 @@ from .effects import EFFECTS, Effect
 BLOCK = 16  # lanes per compiled call: one shape, so one compile per input type
 STEP_HORIZON_S = 3.0
 REL_TOL = 2e-4  # bisection tolerance, of the static torque
+#: Solver settings of calibration and discovery: thresholds to ~1e-3 N m, far inside any
+#: measurement's sd, at a looser rtol than the studies' default.
+FIT_SETTINGS = SolverSettings(rtol=1e-6)
 MISS_Z = 50.0  # the residual of a row that does not climb within the bracket
 _FIT_KEYS = {k for k, (unit, _) in CART_KEYS.items() if k not in ("gravity",)}
 _EFFECT_KEYS = {e.key: e for e in EFFECTS.values()}
@@ -58,7 +61,7 @@ def _run_blocks(kind_input: str, groups: list, rates: np.ndarray, horizons: np.n
     return out
 
 
-def predict(rows: pd.DataFrame, variants: list[dict], settings=SolverSettings()) -> np.ndarray:
+def predict(rows: pd.DataFrame, variants: list[dict], settings=FIT_SETTINGS) -> np.ndarray:
     """Simulated commanded thresholds [N m], shape (len(variants), len(rows)): each variant
     (cart key -> value) applied on top of each row's cart. NaN where it did not climb."""
     carts, heights, kinds, rates = [], [], [], []
@@ -206,7 +209,7 @@ def fit(
     cart: Cart,
     keys: list[str],
     name="baseline",
-    settings=SolverSettings(),
+    settings=FIT_SETTINGS,
     around: Fit | None = None,
 ):
     """Bounded weighted least squares of the cart keys `keys` to the rows' thresholds."""
@@ -223,21 +226,16 @@ def fit(
     def residuals(us):
         return [_z(rows, s) for s in predict(rows, [variant(u) for u in us], settings)]
 
-    # Coarse grid first: over every parameter, or, given `around` (a fit of the other
-    # parameters), over the new ones with the others at their fitted values and 0.6x / 1.6x.
-    if around is None:
-        axes = [p.grid for p in params]
-    else:
-        fixed = {p.key: u for p, u in zip(around.params, around.u, strict=True)}
-        axes = [
-            (fixed[p.key] + np.log(0.6), fixed[p.key], fixed[p.key] + np.log(1.6))
-            if p.key in fixed
-            else p.grid
-            for p in params
-        ]
+    # Coarse grid first, over every parameter; given `around` (a fit of some of them), its
+    # fitted values join their grids. (A narrower grid around them is not enough: the
+    # thresholds have several local minima in k_v.)
+    fixed = {} if around is None else dict(zip(around.params, around.u, strict=True))
+    fixed = {p.key: u for p, u in fixed.items()}
+    axes = [tuple(p.grid) + ((fixed[p.key],) if p.key in fixed else ()) for p in params]
     grid = [np.array(u) for u in itertools.product(*axes)]
     zs = residuals(grid)
-    best = int(np.argmin([np.sum(z**2) for z in zs]))
+    chi2_grid = np.array([np.sum(z**2) for z in zs])
+    order = np.argsort(chi2_grid)
     lo = np.array([p.lo for p in params])
     hi = np.array([p.hi for p in params])
     steps = np.array([p.step for p in params])
@@ -262,10 +260,21 @@ def fit(
     def jac(u):
         return evaluate(u)[1]
 
-    u0 = np.clip(grid[best], lo, hi)
-    sol = optimize.least_squares(
-        fun, u0, jac=jac, bounds=(lo, hi), x_scale=steps, max_nfev=8, method="trf"
-    )
+    # From the two best grid points (the landscape has local minima), keep the better.
+    sols = [
+        optimize.least_squares(
+            fun,
+            np.clip(grid[i], lo, hi),
+            jac=jac,
+            bounds=(lo, hi),
+            x_scale=steps,
+            max_nfev=10,
+            method="trf",
+        )
+        for i in order[:2]
+        if i == order[0] or chi2_grid[i] < 3 * chi2_grid[order[0]]
+    ]
+    sol = min(sols, key=lambda r: float(np.sum(r.fun**2)))
     u = sol.x
     z = fun(u)
     J = jac(u)
@@ -331,7 +340,6 @@ def decide(base: Fit, candidates: list[Fit]):
     leaders = [c.name for c in ranked if score(c) - score(best) < BEATS_RUNNER_UP]
     margin_base = score(base) - score(best)
     margin_next = score(ranked[1]) - score(best) if len(ranked) > 1 else math.inf
-    cv_best = min(ranked, key=lambda f: f.gap_cv)
     if margin_base < BEATS_BASELINE:
         return (
             "ambiguous",
@@ -342,15 +350,24 @@ def decide(base: Fit, candidates: list[Fit]):
                 f"{margin_base:.1f}, needs {BEATS_BASELINE:g})"
             ),
         )
-    if margin_next < BEATS_RUNNER_UP or cv_best is not best:
+    if margin_next < BEATS_RUNNER_UP:
         return (
             "ambiguous",
             crit,
             leaders if len(leaders) > 1 else [best.name, ranked[1].name],
             (
                 f"{best.name} leads but not clearly ({crit} margin over {ranked[1].name} "
-                f"{margin_next:.1f}, needs {BEATS_RUNNER_UP:g}; "
-                f"best cross-validated: {cv_best.name})"
+                f"{margin_next:.1f}, needs {BEATS_RUNNER_UP:g})"
+            ),
+        )
+    if not best.gap_cv < base.gap_cv:
+        return (
+            "ambiguous",
+            crit,
+            [best.name],
+            (
+                f"{best.name} fits best but predicts left-out conditions no better than the "
+                f"baseline (cv error {best.gap_cv:.2f} vs {base.gap_cv:.2f})"
             ),
         )
     return (
@@ -359,12 +376,13 @@ def decide(base: Fit, candidates: list[Fit]):
         [best.name],
         (
             f"{best.name} beats the baseline by {margin_base:.1f} and {ranked[1].name} by "
-            f"{margin_next:.1f} in {crit}, and has the least cross-validated error"
+            f"{margin_next:.1f} in {crit}, and predicts left-out conditions better than the "
+            f"baseline (cv error {best.gap_cv:.2f} vs {base.gap_cv:.2f})"
         ),
     )
 
 
-def discover(rows, cart, free=("k_vertical",), effects=None, settings=SolverSettings(), log=None):
+def discover(rows, cart, free=("k_vertical",), effects=None, settings=FIT_SETTINGS, log=None):
     """Calibrate the baseline, fit every candidate effect, decide, and report (a dict)."""
     effects = list(EFFECTS) if effects is None else list(effects)
     if len(rows) < len(free) + 1:
@@ -429,7 +447,7 @@ def synthetic_campaign(
     value: float | None = None,
     heights_r=HEIGHTS_R,
     rates=RAMP_RATES,
-    settings=SolverSettings(),
+    settings=FIT_SETTINGS,
 ):
     """A measured-data table made by the model with one effect switched on (None: none),
     at `value` or at a value drawn from the effect's realistic range, plus noise of sd
