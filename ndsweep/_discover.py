@@ -10,7 +10,7 @@ z = (simulated - measured)/sd, started from the best point of a coarse grid (the
 are not smooth in every parameter, MODEL.md), with Jacobians from batched forward
 differences. Leave-one-condition-out prediction errors use the leverage of the linearised
 fit at the optimum (the PRESS residual z_i/(1 - h_ii), exact for a linear model), which
-costs no refits.
+costs no refits; the leverages carry a weak prior on the parameters (see `fit`).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from .effects import EFFECTS, Effect
 
 BLOCK = 16  # lanes per compiled call: one shape, so one compile per input type
 STEP_HORIZON_S = 3.0
-REL_TOL = 2e-4  # bisection tolerance, of the static torque
+REL_TOL = 1e-4  # bisection tolerance, of the static torque
 #: Solver settings of calibration and discovery: thresholds to ~1e-3 N m, far inside any
 #: measurement's sd, at a looser rtol than the studies' default.
 FIT_SETTINGS = SolverSettings(rtol=1e-6)
@@ -126,7 +126,8 @@ def make_param(cart: Cart, key: str) -> Param:
     if not v0 > 0:
         raise UserError(f"--free: '{key}' is {v0} in the cart; only positive keys can be fitted")
     g = tuple(np.log(np.geomspace(0.4, 2.5, 5)))
-    return Param(key, v0, math.log(0.2), math.log(5.0), True, g, 0.05)
+    # a wide difference step: k_v moves thresholds little, and bisection quantises them
+    return Param(key, v0, math.log(0.2), math.log(5.0), True, g, 0.25)
 
 
 @dataclasses.dataclass
@@ -284,7 +285,11 @@ def fit(
     dof = n - len(params)
     scale = max(1.0, chi2 / dof) if dof > 0 else 1.0  # widen by the misfit, never narrow
     sigma_u = np.sqrt(np.maximum(np.diag(cov), 0.0) * scale)
-    lev = np.clip(np.einsum("ij,jk,ik->i", J, cov, J), 0.0, 0.999)
+    # Leverages for the leave-one-out errors, with a weak prior (a quarter of each
+    # parameter's bounds as 1 sigma): a parameter that one row alone determines (k_v often
+    # is) would otherwise give that row a leverage of 1 and an infinite PRESS residual.
+    prior = np.diag(1.0 / (0.25 * (hi - lo)) ** 2)
+    lev = np.clip(np.einsum("ij,jk,ik->i", J, np.linalg.inv(jtj + prior), J), 0.0, 0.999)
     sim = rows.torque_Nm.to_numpy() + z * rows.torque_sd_Nm.to_numpy()
     return Fit(name, params, u, sigma_u, sim, z, z / (1.0 - lev), chi2, n)
 

@@ -87,7 +87,7 @@ def test_calibrate_recovers_k_vertical(tmp_path, capsys, cart):
     finds it again within its uncertainty, and writes a loadable cart with the sigma."""
     true_kv = 2.0 * cart.k_vertical
     df, _ = synthetic_campaign(
-        cart.replace(k_vertical=true_kv), None, seed=11, rates=(2.0,), heights_r=(0.05, 0.3)
+        cart.replace(k_vertical=true_kv), None, seed=11, rates=(2.0,), heights_r=(0.05, 0.12, 0.3)
     )
     f = tmp_path / "kv.csv"
     df.to_csv(f, index=False)
