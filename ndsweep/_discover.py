@@ -235,8 +235,7 @@ def fit(
     axes = [tuple(p.grid) + ((fixed[p.key],) if p.key in fixed else ()) for p in params]
     grid = [np.array(u) for u in itertools.product(*axes)]
     zs = residuals(grid)
-    chi2_grid = np.array([np.sum(z**2) for z in zs])
-    order = np.argsort(chi2_grid)
+    order = np.argsort([np.sum(z**2) for z in zs])
     lo = np.array([p.lo for p in params])
     hi = np.array([p.hi for p in params])
     steps = np.array([p.step for p in params])
@@ -261,21 +260,30 @@ def fit(
     def jac(u):
         return evaluate(u)[1]
 
-    # From the two best grid points (the landscape has local minima), keep the better.
-    sols = [
-        optimize.least_squares(
+    def solve(u0, nfev):
+        return optimize.least_squares(
             fun,
-            np.clip(grid[i], lo, hi),
+            np.clip(u0, lo, hi),
             jac=jac,
             bounds=(lo, hi),
             x_scale=steps,
-            max_nfev=10,
+            max_nfev=nfev,
             method="trf",
         )
-        for i in order[:2]
-        if i == order[0] or chi2_grid[i] < 3 * chi2_grid[order[0]]
-    ]
-    sol = min(sols, key=lambda r: float(np.sum(r.fun**2)))
+
+    sol = solve(grid[order[0]], 10)
+    # The thresholds are rugged in the first parameter (k_v, MODEL.md): scan it on a finer
+    # line through the fit, the others held, and polish again from a clearly better point.
+    if params[0].log:
+        line = [sol.x.copy() for _ in range(9)]
+        for u, d in zip(line, np.log(np.geomspace(0.4, 2.5, 9)), strict=True):
+            u[0] = np.clip(sol.x[0] + d, lo[0], hi[0])
+        chi2_line = [float(np.sum(z**2)) for z in residuals(line)]
+        j = int(np.argmin(chi2_line))
+        if chi2_line[j] < float(np.sum(sol.fun**2)) - 0.5:
+            again = solve(line[j], 8)
+            if np.sum(again.fun**2) < np.sum(sol.fun**2):
+                sol = again
     u = sol.x
     z = fun(u)
     J = jac(u)
