@@ -25,6 +25,8 @@ studies: $(STAMP)
 	for s in fig2 fig7 table2 design_map climb_map; do \
 		$(VENV)/bin/ndsweep run studies/$$s.toml --out results/$$s.parquet \
 			--plot results/$$s.png --no-progress || exit 1; done
+	$(VENV)/bin/ndsweep discover studies/data/table2.csv --cart studies/paper_cart.toml \
+		--out results/discover_table2
 
 # Speed and memory against a scipy baseline in the same run; writes results/benchmarks.json.
 bench: $(STAMP)
