@@ -359,8 +359,13 @@ def decide(base: Fit, candidates: list[Fit]):
             crit,
             leaders or [best.name],
             (
-                f"no candidate beats the baseline clearly (best {best.name}: {crit} lower by "
-                f"{margin_base:.1f}, needs {BEATS_BASELINE:g})"
+                f"no candidate beats the baseline clearly (the best, {best.name}, has a {crit} "
+                + (
+                    f"{-margin_base:.1f} above the baseline's"
+                    if margin_base < 0
+                    else f"only {margin_base:.1f} below the baseline's"
+                )
+                + f"; naming an effect needs {BEATS_BASELINE:g} below)"
             ),
         )
     if margin_next < BEATS_RUNNER_UP:
