@@ -274,6 +274,24 @@ def vector_field(t, y, args):
     return jnp.concatenate([y[2:], acc])
 
 
+def static_forces(q, p: Groups, torque):
+    """`generalized_forces` at rest (q_dot = 0) in floor contact, unclamped, in closed form
+    (the terms of `accelerations` without velocities; cheaper to trace and differentiate)."""
+    th, c = q[0], q[1]
+    rho = p.r - c
+    s, co = jnp.sin(th), jnp.cos(th)
+    sa = rho * s - p.e
+    ca = jnp.sqrt(1.0 - sa * sa)
+    jf10, jf11 = rho * co, -s
+    ja0, ja1 = jf10 / ca, jf11 / ca
+    up1 = -p.cx_b * ca - p.cy_b * sa
+    jb10, jb11 = jf10 + up1 * ja0, jf11 + up1 * ja1
+    n = p.K_v * (p.e - rho * s)
+    q0 = -jb10 + n * jf10 + torque * (ja0 - 1.0)
+    q1 = -jb11 - radial_spring(c, p) + n * jf11 + torque * ja1
+    return jnp.stack([q0, q1])
+
+
 def equilibrium(p: Groups, torque, iterations: int = 60):
     """Static equilibrium in floor contact under a constant torque, by damped Newton from
     the unloaded rest state.
@@ -286,8 +304,7 @@ def equilibrium(p: Groups, torque, iterations: int = 60):
     p = p.replace(clamp_floor=0.0)
 
     def residual(q):
-        y = jnp.concatenate([q, jnp.zeros(2)])
-        return generalized_forces(0.0, y, p, torque, True)
+        return static_forces(q, p, torque)
 
     def newton(_, q):
         jac = jax.jacfwd(residual)(q)

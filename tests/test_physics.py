@@ -88,3 +88,17 @@ def test_equilibrium_is_at_rest_in_contact(cart, groups):
         q_ref = ref.equilibrium(ref_cart(cart), h)
         np.testing.assert_allclose(float(q[0]), q_ref[0], rtol=1e-9)
         np.testing.assert_allclose(float(q[1]) * cart.wheelbase, q_ref[1], rtol=1e-6)
+
+
+def test_static_forces_closed_form(cart):
+    """The closed-form rest forces used by the equilibrium equal the autodiff ones."""
+    from ndsweep._physics import generalized_forces, static_forces
+
+    p = ndsweep.to_groups(cart, H_HIGH).replace(stiffening=20.0)
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        q = jnp.array([rng.uniform(1.7, 2.4), rng.uniform(-1e-3, 5e-3)])
+        y = jnp.concatenate([q, jnp.zeros(2)])
+        np.testing.assert_allclose(
+            static_forces(q, p, 0.03), generalized_forces(0.0, y, p, 0.03, True), atol=1e-12
+        )
