@@ -13,10 +13,12 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import tempfile
 import time
 from pathlib import Path
 
 import ndsweep
+from ndsweep._data import read_measurements
 from ndsweep._discover import discover, synthetic_campaign
 from ndsweep.effects import EFFECTS
 
@@ -38,12 +40,10 @@ def main():
             for seed in range(args.seeds):
                 s = 1000 * (1 + cases.index(hidden)) + 10 * seed + int(100 * sd)
                 df, truth = synthetic_campaign(cart, None if hidden == "none" else hidden, s, sd)
-                from ndsweep._data import read_measurements
-
-                path = ROOT / "results" / ".campaign.csv"
-                df.to_csv(path, index=False)
-                rep = discover(read_measurements(path, cart), cart)[0]
-                path.unlink()
+                with tempfile.TemporaryDirectory() as tmp:
+                    path = Path(tmp) / "campaign.csv"
+                    df.to_csv(path, index=False)
+                    rep = discover(read_measurements(path, cart), cart)[0]
                 runs.append(
                     dict(
                         hidden=hidden,

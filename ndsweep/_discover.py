@@ -359,7 +359,7 @@ def decide(base: Fit, candidates: list[Fit]):
             crit,
             leaders or [best.name],
             (
-                f"no candidate beats the baseline clearly (the best, {best.name}, has a {crit} "
+                f"no candidate beats the baseline clearly (the best, {best.name}, has an {crit} "
                 + (
                     f"{-margin_base:.1f} above the baseline's"
                     if margin_base < 0
