@@ -230,8 +230,7 @@ def fit(
     # Coarse grid first, over every parameter; given `around` (a fit of some of them), its
     # fitted values join their grids. (A narrower grid around them is not enough: the
     # thresholds have several local minima in k_v.)
-    fixed = {} if around is None else dict(zip(around.params, around.u, strict=True))
-    fixed = {p.key: u for p, u in fixed.items()}
+    fixed = {} if around is None else dict(zip(around.values, around.u, strict=True))
     axes = [tuple(p.grid) + ((fixed[p.key],) if p.key in fixed else ()) for p in params]
     grid = [np.array(u) for u in itertools.product(*axes)]
     zs = residuals(grid)

@@ -455,7 +455,8 @@ def _advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
     delta = jnp.abs(floor_penetration(seg["y"][:2], p))
     horizon_reached = ~chunk_full & ~seg["floor_hit"] & ~seg["top_hit"]
     track = seg["solver_state"][1]
-    new = _State(
+    new = dataclasses.replace(
+        s,
         t=seg["t"],
         y=seg["y"],
         contact=jnp.where(switch, ~s.contact, s.contact),
@@ -471,11 +472,6 @@ def _advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
         max_switch_delta=jnp.where(
             switch, jnp.maximum(s.max_switch_delta, delta), s.max_switch_delta
         ),
-        energy_stop=s.energy_stop,
-        const_from=s.const_from,
-        const_torque=s.const_torque,
-        walls_theta=s.walls_theta,
-        walls=s.walls,
         dt=track.dt,
         restart=switch,
         regime_steps=jnp.where(switch, 0, regime_steps).astype(jnp.int32),

@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from ._errors import UserError
+
 
 @dataclasses.dataclass(frozen=True)
 class Effect:
@@ -94,8 +96,6 @@ EFFECTS: dict[str, Effect] = {
 
 
 def get_effect(name: str) -> Effect:
-    from ._errors import UserError
-
     if name not in EFFECTS:
         raise UserError(f"unknown effect '{name}' (known: {', '.join(EFFECTS)})")
     return EFFECTS[name]

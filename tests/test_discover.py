@@ -21,6 +21,12 @@ GOOD = (
 )
 
 
+def _calibrate(data, out):
+    """`ndsweep calibrate DATA` of k_vertical on the paper's cart."""
+    args = ["calibrate", str(data), "--cart", str(PAPER_CART), "--free", "k_vertical"]
+    return main([*args, "--out", str(out)])
+
+
 @pytest.mark.parametrize(
     "text, needle",
     [
@@ -36,18 +42,7 @@ GOOD = (
 def test_bad_data_one_line_exit_2(tmp_path, capsys, text, needle):
     f = tmp_path / "d.csv"
     f.write_text(text)
-    rc = main(
-        [
-            "calibrate",
-            str(f),
-            "--cart",
-            str(PAPER_CART),
-            "--free",
-            "k_vertical",
-            "--out",
-            str(tmp_path / "c.toml"),
-        ]
-    )
+    rc = _calibrate(f, tmp_path / "c.toml")
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and needle in err, err
 
@@ -92,21 +87,7 @@ def test_calibrate_recovers_k_vertical(tmp_path, capsys, cart):
     f = tmp_path / "kv.csv"
     df.to_csv(f, index=False)
     out = tmp_path / "fit.toml"
-    assert (
-        main(
-            [
-                "calibrate",
-                str(f),
-                "--cart",
-                str(PAPER_CART),
-                "--free",
-                "k_vertical",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    assert _calibrate(f, out) == 0
     fitted = ndsweep.load_cart(out)
     text = out.read_text()
     assert "k_vertical" in text and "+-" in text and "(1 sigma)" in text
