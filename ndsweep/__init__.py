@@ -1,74 +1,143 @@
 """ndsweep: JAX-accelerated dynamics of a wheeled robot climbing a small step on a
 deformable tire (the elastic-wheel model of "Dynamics of Step-climbing with Deformable
-Wheels"), with event-based floor contact, thresholds and parametric sweeps."""
+Wheels", docs/model.md), with event-based floor contact, thresholds, parametric sweeps and
+calibration against measurements.
 
-import os
+The package is layered: `ndsweep.model` (groups, carts and units, effects, physics),
+`ndsweep.engine` (integration, thresholds, batching), `ndsweep.study` (study files, sweeps,
+Parquet, plots), `ndsweep.calibrate` (data, fits, discovery, reports) and `ndsweep.cli`.
+This module re-exports the public API, lazily: `import ndsweep` loads no JAX and changes
+no global state. The first use of a name of the JAX layer applies `ndsweep.configure()`'s
+defaults, unless you have called it already (see `configure`).
+"""
 
-# Equinox's runtime checks (inside diffrax) become NaN, not host callbacks: failure is data
-# (a NaN state is a row with status "nonfinite"), and executables without host callbacks
-# can be kept in JAX's persistent compilation cache. Must precede the first equinox import.
-os.environ.setdefault("EQX_ON_ERROR", "nan")
-# One XLA CPU device per core, so that a sweep's chunk runs its lanes on every core (the
-# sweep shards chunks over the devices). Only takes effect if jax is not initialised yet.
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "")
-        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
-    ).strip()
+from __future__ import annotations
 
-import jax  # noqa: E402
+import importlib
+from typing import TYPE_CHECKING, Any
 
-# 64-bit floats everywhere: thresholds are found to 1e-4 of the static torque and events
-# to 1e-9 of the wheelbase.
-jax.config.update("jax_enable_x64", True)
-
-
-def _enable_compilation_cache():
-    """JAX's persistent compilation cache, on by default in the user's cache folder, so a
-    second run of a study does not pay the compile again. NDSWEEP_CACHE_DIR moves it;
-    NDSWEEP_NO_CACHE=1 turns it off."""
-    if os.environ.get("NDSWEEP_NO_CACHE"):
-        return
-    path = os.environ.get("NDSWEEP_CACHE_DIR")
-    if not path:
-        import platformdirs
-
-        path = os.path.join(platformdirs.user_cache_dir("ndsweep"), "jax")
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-
-_enable_compilation_cache()
-
-from ._cart import Cart as Cart  # noqa: E402
-from ._cart import from_groups as from_groups  # noqa: E402
-from ._cart import load_cart as load_cart  # noqa: E402
-from ._cart import to_groups as to_groups  # noqa: E402
-from ._errors import UserError as UserError  # noqa: E402
-from ._groups import GROUP_NAMES as GROUP_NAMES  # noqa: E402
-from ._groups import Groups as Groups  # noqa: E402
-from ._inputs import TorqueInput as TorqueInput  # noqa: E402
-from ._inputs import ramp_input as ramp_input  # noqa: E402
-from ._inputs import step_input as step_input  # noqa: E402
-from ._integrate import STATUS_NAMES as STATUS_NAMES  # noqa: E402
-from ._integrate import RunResult as RunResult  # noqa: E402
-from ._integrate import SolverSettings as SolverSettings  # noqa: E402
-from ._integrate import Status as Status  # noqa: E402
-from ._integrate import simulate as simulate  # noqa: E402
-from ._integrate import simulate_jit as simulate_jit  # noqa: E402
-from ._io import load as load  # noqa: E402
-from ._io import read_metadata as read_metadata  # noqa: E402
-from ._static import start_angle as start_angle  # noqa: E402
-from ._static import static_torque as static_torque  # noqa: E402
-from ._static import static_torque_along_climb as static_torque_along_climb  # noqa: E402
-from ._thresholds import Threshold as Threshold  # noqa: E402
-from ._thresholds import min_climb_torque as min_climb_torque  # noqa: E402
-from ._thresholds import min_climb_torque_jit as min_climb_torque_jit  # noqa: E402
-from ._thresholds import ramp_horizon as ramp_horizon  # noqa: E402
-from ._thresholds import ramp_threshold as ramp_threshold  # noqa: E402
-from ._thresholds import ramp_threshold_jit as ramp_threshold_jit  # noqa: E402
-from ._trajectory import trajectory as trajectory  # noqa: E402
-from ._trajectory import trajectory_to_si as trajectory_to_si  # noqa: E402
+from .config import configure as configure
+from .errors import UserError as UserError
 
 __version__ = "0.1.0"
+
+#: Public name -> the module that defines it.
+_EXPORTS = {
+    # model
+    "Cart": "model.cart",
+    "load_cart": "model.cart",
+    "to_groups": "model.cart",
+    "from_groups": "model.cart",
+    "CART_KEYS": "model.cart",
+    "Units": "model.units",
+    "Groups": "model.groups",
+    "GROUP_NAMES": "model.groups",
+    "EFFECTS": "model.effects",
+    "Effect": "model.effects",
+    "TorqueInput": "model.inputs",
+    "step_input": "model.inputs",
+    "ramp_input": "model.inputs",
+    "start_angle": "model.static",
+    "static_torque": "model.static",
+    "static_torque_along_climb": "model.static",
+    # engine
+    "SolverSettings": "engine.settings",
+    "ThresholdSettings": "engine.settings",
+    "DEFAULT_HORIZON": "engine.settings",
+    "Status": "engine.status",
+    "STATUS_NAMES": "engine.status",
+    "RunResult": "engine.integrate",
+    "Extremes": "engine.integrate",
+    "simulate": "engine.integrate",
+    "simulate_jit": "engine.integrate",
+    "Threshold": "engine.thresholds",
+    "min_climb_torque": "engine.thresholds",
+    "min_climb_torque_jit": "engine.thresholds",
+    "ramp_threshold": "engine.thresholds",
+    "ramp_threshold_jit": "engine.thresholds",
+    "step_thresholds": "engine.batch",
+    "ramp_thresholds": "engine.batch",
+    "run_batch": "engine.batch",
+    "trajectory": "engine.trajectory",
+    "trajectory_to_si": "engine.trajectory",
+    # study
+    "Study": "study.spec",
+    "load_study": "study.spec",
+    "run_study": "study.sweep",
+    "load": "study.io",
+    "read_metadata": "study.io",
+    "plot_result": "study.plot",
+    # calibrate
+    "read_measurements": "calibrate.data",
+    "calibrate": "calibrate.discover",
+    "discover": "calibrate.discover",
+    "CalibrationReport": "calibrate.discover",
+    "DiscoveryReport": "calibrate.discover",
+    "Fit": "calibrate.fitting",
+}
+__all__ = ["configure", "UserError", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'ndsweep' has no attribute {name!r}")
+    from .config import ensure_configured
+
+    ensure_configured()  # before the JAX layer loads (equinox reads its mode at import)
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
+
+
+if TYPE_CHECKING:  # the same names, for type checkers and editors
+    from .calibrate.data import read_measurements as read_measurements
+    from .calibrate.discover import CalibrationReport as CalibrationReport
+    from .calibrate.discover import DiscoveryReport as DiscoveryReport
+    from .calibrate.discover import calibrate as calibrate
+    from .calibrate.discover import discover as discover
+    from .calibrate.fitting import Fit as Fit
+    from .engine.batch import ramp_thresholds as ramp_thresholds
+    from .engine.batch import run_batch as run_batch
+    from .engine.batch import step_thresholds as step_thresholds
+    from .engine.integrate import Extremes as Extremes
+    from .engine.integrate import RunResult as RunResult
+    from .engine.integrate import simulate as simulate
+    from .engine.integrate import simulate_jit as simulate_jit
+    from .engine.settings import DEFAULT_HORIZON as DEFAULT_HORIZON
+    from .engine.settings import SolverSettings as SolverSettings
+    from .engine.settings import ThresholdSettings as ThresholdSettings
+    from .engine.status import STATUS_NAMES as STATUS_NAMES
+    from .engine.status import Status as Status
+    from .engine.thresholds import Threshold as Threshold
+    from .engine.thresholds import min_climb_torque as min_climb_torque
+    from .engine.thresholds import min_climb_torque_jit as min_climb_torque_jit
+    from .engine.thresholds import ramp_threshold as ramp_threshold
+    from .engine.thresholds import ramp_threshold_jit as ramp_threshold_jit
+    from .engine.trajectory import trajectory as trajectory
+    from .engine.trajectory import trajectory_to_si as trajectory_to_si
+    from .model.cart import CART_KEYS as CART_KEYS
+    from .model.cart import Cart as Cart
+    from .model.cart import from_groups as from_groups
+    from .model.cart import load_cart as load_cart
+    from .model.cart import to_groups as to_groups
+    from .model.effects import EFFECTS as EFFECTS
+    from .model.effects import Effect as Effect
+    from .model.groups import GROUP_NAMES as GROUP_NAMES
+    from .model.groups import Groups as Groups
+    from .model.inputs import TorqueInput as TorqueInput
+    from .model.inputs import ramp_input as ramp_input
+    from .model.inputs import step_input as step_input
+    from .model.static import start_angle as start_angle
+    from .model.static import static_torque as static_torque
+    from .model.static import static_torque_along_climb as static_torque_along_climb
+    from .model.units import Units as Units
+    from .study.io import load as load
+    from .study.io import read_metadata as read_metadata
+    from .study.plot import plot_result as plot_result
+    from .study.spec import Study as Study
+    from .study.spec import load_study as load_study
+    from .study.sweep import run_study as run_study

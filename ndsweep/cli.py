@@ -11,8 +11,11 @@ import dataclasses
 import json
 import math
 import sys
+from pathlib import Path
 
-from ._errors import UserError
+from .config import ensure_configured
+from .engine.settings import DEFAULT_HORIZON, ThresholdSettings
+from .errors import UserError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -59,7 +62,8 @@ def _add_design_args(p):
     p.add_argument(
         "--horizon",
         type=_positive,
-        help="simulated time after the input starts [s] (default: 3 s for a step; "
+        help="simulated time after the input starts [s] (default, as in studies: "
+        f"{DEFAULT_HORIZON:g} time units sqrt(b/g) for a step, 3 s on the paper's cart; "
         "for a ramp, until it passes 1.5x the static torque, plus settling)",
     )
     p.add_argument(
@@ -70,14 +74,7 @@ def _add_design_args(p):
     p.add_argument("--rtol", type=_positive, default=1e-7, help="solver rtol (default 1e-7)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog="ndsweep",
-        description="Step-climbing dynamics of a cart with deformable wheels (JAX/diffrax).",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    sub.required = True
-
+def _add_torque(sub) -> None:
     p = sub.add_parser(
         "torque",
         help="static and minimum climbing torque of one design",
@@ -89,8 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--tol",
         type=_positive,
-        default=1e-4,
-        help="bisection tolerance, relative to the static torque (default 1e-4)",
+        default=ThresholdSettings().tol,
+        help="bisection tolerance, relative to the static torque "
+        f"(default {ThresholdSettings().tol:g})",
     )
     p.add_argument(
         "--margin",
@@ -101,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
+
+def _add_simulate(sub) -> None:
     p = sub.add_parser(
         "simulate",
         help="one run, saved as a time series",
@@ -117,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="add this to the time axis [s] (the paper steps the torque at 3 s)",
     )
+
+
+def _add_run_and_plot(sub) -> None:
     p = sub.add_parser(
         "run",
         help="run a sweep study, write its Parquet results",
@@ -152,22 +155,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hue", help="one curve per value of this column")
     p.add_argument("--out", help="output PNG (default: the result's name with .png)")
 
-    for name, help_, desc in (
-        (
-            "calibrate",
-            "fit cart parameters to measured thresholds",
-            "Fit the --free cart parameters (bounded weighted least squares, from a coarse "
-            "grid) to a measured-data file and write the fitted cart with 1-sigma "
-            "uncertainties as comments.",
-        ),
-        (
-            "discover",
-            "find, name and add the effect missing from the model",
-            "Calibrate the baseline, report where it disagrees with the data, fit every "
-            "candidate effect, decide (none / the effect's name / ambiguous), write the "
-            "augmented cart and a report (report.json, report.md, before_after.png).",
-        ),
-    ):
+
+_FIT_COMMANDS = {
+    "calibrate": (
+        "fit cart parameters to measured thresholds",
+        "Fit the --free cart parameters (bounded weighted least squares, from a coarse "
+        "grid) to a measured-data file and write the fitted cart with 1-sigma "
+        "uncertainties as comments.",
+    ),
+    "discover": (
+        "find, name and add the effect missing from the model",
+        "Calibrate the baseline, report where it disagrees with the data, fit every "
+        "candidate effect, decide (none / the effect's name / ambiguous), write the "
+        "augmented cart and a report (report.json, report.md, before_after.png).",
+    ),
+}
+
+
+def _add_fit_commands(sub) -> None:
+    for name, (help_, desc) in _FIT_COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=desc)
         p.add_argument("data", help="measured data (CSV or Parquet, one row per condition)")
         p.add_argument("--cart", required=True, help="cart file (TOML, SI units)")
@@ -187,16 +193,49 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--out", required=True, help="output folder")
         else:
             p.add_argument("--out", required=True, help="output cart file (TOML)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `ndsweep` argument parser."""
+    parser = _Parser(
+        prog="ndsweep",
+        description="Step-climbing dynamics of a cart with deformable wheels (JAX/diffrax).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    _add_torque(sub)
+    _add_simulate(sub)
+    _add_run_and_plot(sub)
+    _add_fit_commands(sub)
     return parser
 
 
-def _keys(text, what):
+def _keys(text: str, what: str) -> list[str]:
     keys = [k.strip() for k in text.split(",") if k.strip()]
     if not keys:
         raise UserError(f"{what}: give at least one name")
     if len(set(keys)) != len(keys):
         raise UserError(f"{what}: a name is given twice")
     return keys
+
+
+def parse_set_options(items: list[str] | None) -> dict[str, float]:
+    """Parse `--set key=value` items into cart-key overrides."""
+    from .model.cart import CART_KEYS
+
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep:
+            raise UserError(f"--set expects key=value, got '{item}'")
+        if key not in CART_KEYS:
+            raise UserError(f"--set: unknown cart key '{key}' (known: {', '.join(CART_KEYS)})")
+        try:
+            out[key] = float(value)
+        except ValueError:
+            raise UserError(f"--set {key}: '{value}' is not a number") from None
+    return out
 
 
 def _fit_table(fit) -> str:
@@ -207,72 +246,62 @@ def _fit_table(fit) -> str:
 
 
 def cmd_calibrate(args) -> int:
-    from ._cart import load_cart
-    from ._data import read_measurements
-    from ._discover import fit, make_param
-    from ._report import write_cart
+    from .calibrate.discover import calibrate
+    from .calibrate.files import write_cart
+    from .model.cart import load_cart
 
     cart = load_cart(args.cart)
     free = _keys(args.free, "--free")
-    for k in free:
-        make_param(cart, k)  # names a bad key before anything runs
-    rows = read_measurements(args.data, cart, args.sd)
-    f = fit(rows, cart, free)
-    fitted = cart.replace(**f.values)
+    rep = calibrate(args.data, cart, free, sd=args.sd)
+    f = rep.fit
     header = [
         f"Calibrated by `ndsweep calibrate {args.data}` from {args.cart}: {', '.join(free)}",
         f"fitted to {f.n} rows; chi2 {f.chi2:.2f} on {f.dof} dof; RMS z {f.gap:.2f}.",
     ]
-    write_cart(args.out, fitted, f.sigmas, header)
+    write_cart(args.out, rep.cart, f.sigmas, header)
     print(f"{_fit_table(f)}; chi2 {f.chi2:.2f} on {f.dof} dof, RMS z {f.gap:.2f}")
-    for r, sim, z in zip(rows.itertuples(), f.simulated, f.z, strict=True):
-        print(f"  {r.label:28s} measured {r.torque_Nm:7.3f}  simulated {sim:7.3f}  z {z:+6.2f}")
+    for r in rep.rows:
+        print(
+            f"  {r['label']:28s} measured {r['measured_Nm']:7.3f}  "
+            f"simulated {r['simulated_Nm']:7.3f}  z {r['z']:+6.2f}"
+        )
     print(f"wrote {args.out}")
     return 0
 
 
 def cmd_discover(args) -> int:
-    from pathlib import Path
-
-    from ._cart import load_cart
-    from ._data import read_measurements
-    from ._discover import discover, make_param
-    from ._report import write_cart, write_report
-    from .effects import get_effect
+    from .calibrate.discover import discover
+    from .calibrate.files import write_cart, write_report
+    from .model.cart import load_cart
+    from .model.effects import get_effect
 
     cart = load_cart(args.cart)
     free = _keys(args.free, "--free")
-    for k in free:
-        make_param(cart, k)
     effects = _keys(args.effects, "--effects") if args.effects else None
     for e in effects or []:
         get_effect(e)
-    rows = read_measurements(args.data, cart, args.sd)
-    rep, base, after = discover(rows, cart, free, effects, log=lambda m: print(m, flush=True))
+    rep = discover(args.data, cart, free, effects, sd=args.sd, log=lambda m: print(m, flush=True))
     out = Path(args.out)
-    name = Path(args.data).name
-    write_report(out, rep, name)
+    write_report(out, rep, Path(args.data).name)
     header = [f"Calibrated baseline by `ndsweep discover {args.data}` from {args.cart}."]
-    write_cart(out / "cart_baseline.toml", cart.replace(**base.values), base.sigmas, header)
+    write_cart(out / "cart_baseline.toml", rep.baseline_cart, rep.baseline_fit.sigmas, header)
     header = [
         f"Augmented by `ndsweep discover {args.data}` from {args.cart}: "
-        f"named effect {rep['named_effect']} ({rep['reason']})."
+        f"named effect {rep.named_effect} ({rep.reason})."
     ]
-    write_cart(out / "cart_augmented.toml", cart.replace(**after.values), after.sigmas, header)
-    print(f"named effect: {rep['named_effect']} ({rep['reason']})")
+    write_cart(out / "cart_augmented.toml", rep.augmented_cart, rep.augmented_fit.sigmas, header)
+    print(f"named effect: {rep.named_effect} ({rep.reason})")
     print(
-        f"gap (RMS z): {rep['gap_before']:.2f} -> {rep['gap_after']:.2f}; "
-        f"cross-validated: {rep['gap_before_cv']:.2f} -> {rep['gap_after_cv']:.2f}"
+        f"gap (RMS z): {rep.gap_before:.2f} -> {rep.gap_after:.2f}; "
+        f"cross-validated: {rep.gap_before_cv:.2f} -> {rep.gap_after_cv:.2f}"
     )
     print(f"wrote {out}/report.json, report.md, before_after.png, cart_augmented.toml")
     return 0
 
 
 def cmd_run(args) -> int:
-    from pathlib import Path
-
-    from ._study import load_study
-    from ._sweep import run_study
+    from .study.spec import load_study
+    from .study.sweep import run_study
 
     study = load_study(args.study)
     out = Path(args.out) if args.out else Path("results") / (Path(args.study).stem + ".parquet")
@@ -282,8 +311,8 @@ def cmd_run(args) -> int:
     counts = df["status"].value_counts().to_dict() if "status" in df else {}
     print(f"wrote {out} ({len(df)} rows" + (f"; status {counts}" if counts else "") + ")")
     if args.plot:
-        from ._io import read_metadata
-        from ._plot import plot_result
+        from .study.io import read_metadata
+        from .study.plot import plot_result
 
         plot_result(df, read_metadata(out), args.plot)
         print(f"wrote {args.plot}")
@@ -291,14 +320,13 @@ def cmd_run(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from pathlib import Path
-
-    from ._io import load
-    from ._plot import plot_result
+    from .study.io import load
+    from .study.plot import plot_result
+    from .study.spec import KINDS
 
     df = load(args.result)
     meta = df.attrs["ndsweep"]
-    if meta.get("kind") not in ("min_torque", "climb_map", "static"):
+    if meta.get("kind") not in KINDS:
         raise UserError(f"{args.result}: not a study result (kind {meta.get('kind')!r})")
     out = args.out or str(Path(args.result).with_suffix(".png"))
     plot_result(df, meta, out, x=args.x, y=args.y, hue=args.hue)
@@ -307,50 +335,42 @@ def cmd_plot(args) -> int:
 
 
 def _design(args):
-    from ._cart import load_cart, parse_set_options, to_groups
-    from ._integrate import SolverSettings
+    """(cart, groups, solver settings, threshold settings, ramp rate or None) of the args."""
+    from .engine.settings import SolverSettings, ThresholdSettings
+    from .model.cart import load_cart, to_groups
 
     cart = load_cart(args.cart, parse_set_options(args.set))
     groups = to_groups(cart, args.step_height, clamp_floor=args.clamp_floor)
     if args.input == "ramp" and args.ramp_rate is None:
         raise UserError("--input ramp needs --ramp-rate [N m/s]")
-    settings = SolverSettings(rtol=args.rtol, atol=args.rtol * 1e-2)
-    return cart, groups, settings
-
-
-def _horizon(args, cart, groups, rate_nd):
-    from ._thresholds import ramp_horizon
-
-    if args.horizon is not None:
-        return args.horizon / cart.time_unit
-    if args.input == "ramp":
-        return float(ramp_horizon(groups, rate_nd))
-    return 3.0 / cart.time_unit
-
-
-def _ramp_rate_nd(args, cart):
-    return None if args.ramp_rate is None else args.ramp_rate * cart.time_unit / cart.torque_unit
+    solver = SolverSettings(rtol=args.rtol, atol=args.rtol * 1e-2)
+    horizon = None if args.horizon is None else cart.units.to_nd(args.horizon, "time")
+    thresholds = ThresholdSettings(
+        tol=getattr(args, "tol", ThresholdSettings().tol), horizon=horizon
+    )
+    rate = None if args.ramp_rate is None else cart.units.to_nd(args.ramp_rate, "torque_rate")
+    return cart, groups, solver, thresholds, rate
 
 
 def cmd_torque(args) -> int:
-    from ._inputs import step_input
-    from ._integrate import STATUS_NAMES, simulate_jit
-    from ._static import static_torque
-    from ._thresholds import min_climb_torque_jit, ramp_threshold_jit
+    from .engine.integrate import simulate_jit
+    from .engine.status import STATUS_NAMES
+    from .engine.thresholds import min_climb_torque_jit, ramp_threshold_jit
+    from .model.inputs import step_input
+    from .model.static import static_torque
 
-    cart, p, settings = _design(args)
-    tu, su = cart.torque_unit, cart.time_unit
-    rate = _ramp_rate_nd(args, cart)
-    horizon = _horizon(args, cart, p, rate)
-    t_static = float(static_torque(p.h_r, p.b_r, p.cx_b)) * tu
+    cart, p, solver, thresholds, rate = _design(args)
+    u = cart.units
+    t_static = u.to_si(float(static_torque(p.h_r, p.b_r, p.cx_b)), "torque")
     if args.input == "step":
-        th = min_climb_torque_jit(p, horizon, settings=settings, rel_tol=args.tol)
-        t_min = float(th.torque) * tu
+        th = min_climb_torque_jit(p, solver=solver, thresholds=thresholds)
+        t_min = u.to_si(float(th.torque), "torque")
         t_run = t_min + args.margin
-        run = simulate_jit(p, step_input(t_run / tu), horizon, settings=settings)
+        horizon = thresholds.step_horizon_for(p)
+        run = simulate_jit(p, step_input(u.to_nd(t_run, "torque")), horizon, settings=solver)
     else:
-        th = ramp_threshold_jit(p, rate, horizon, settings=settings)
-        t_min = float(th.torque) * tu
+        th = ramp_threshold_jit(p, rate, solver=solver, thresholds=thresholds)
+        t_min = u.to_si(float(th.torque), "torque")
         t_run = None
         run = th.run
     out = {
@@ -359,56 +379,59 @@ def cmd_torque(args) -> int:
         "static_torque_Nm": t_static,
         "min_torque_Nm": t_min,
         "torque_for_times_Nm": t_run,
-        "t_liftoff_s": float(run.t_liftoff) * su,
-        "t_top_s": float(run.t_top) * su,
+        "t_liftoff_s": u.to_si(float(run.t_liftoff), "time"),
+        "t_top_s": u.to_si(float(run.t_top), "time"),
         "max_mu_c": float(run.max_mu_c),
-        "min_F_N_N": float(run.min_F_N) * cart.mass * cart.gravity,
+        "min_F_N_N": u.to_si(float(run.min_F_N), "force"),
         "status": STATUS_NAMES[int(th.status)],
         "groups": p.as_dict(),
     }
     if args.input == "ramp":
         out["ramp_rate_Nm_s"] = args.ramp_rate
     if args.json:
-        print(
-            json.dumps(
-                {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
-            )
-        )
-        return 0
+        clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
+        print(json.dumps(clean))
+    else:
+        _print_torque(args, cart, p, out)
+    return 0
+
+
+def _print_torque(args, cart, p, out: dict) -> None:
     name = cart.name or args.cart
+    rate = f" at {args.ramp_rate} N m/s" if args.input == "ramp" else ""
     print(
         f"{name}: step {1e3 * args.step_height:.2f} mm (h/r = {p.as_dict()['h_r']:.4f}), "
-        f"{args.input} input" + (f" at {args.ramp_rate} N m/s" if rate else "")
+        f"{args.input} input{rate}"
     )
-    print(f"  static torque (rigid wheel)  {t_static:8.4f} N m")
+    print(f"  static torque (rigid wheel)  {out['static_torque_Nm']:8.4f} N m")
     label = "minimum step torque" if args.input == "step" else "ramp threshold"
-    print(f"  {label:<28} {t_min:8.4f} N m   status {out['status']}")
+    print(f"  {label:<28} {out['min_torque_Nm']:8.4f} N m   status {out['status']}")
+    t_run = out["torque_for_times_Nm"]
     at = f"at {t_run:.4f} N m" if t_run is not None else "in the ramp run"
     print(
         f"  {at}: lift-off {out['t_liftoff_s']:.3f} s, top {out['t_top_s']:.3f} s "
         f"after the input starts, max mu_c {out['max_mu_c']:.2f}"
     )
-    return 0
 
 
 def cmd_simulate(args) -> int:
-    from ._inputs import ramp_input, step_input
-    from ._integrate import STATUS_NAMES
-    from ._io import write_parquet
-    from ._trajectory import trajectory, trajectory_to_si
+    from .engine.status import STATUS_NAMES
+    from .engine.trajectory import trajectory, trajectory_to_si
+    from .model.inputs import ramp_input, step_input
+    from .study.io import write_parquet
 
-    cart, p, settings = _design(args)
-    tu = cart.torque_unit
-    rate = _ramp_rate_nd(args, cart)
+    cart, p, solver, thresholds, rate = _design(args)
+    u = cart.units
     if args.input == "step":
         if args.torque is None:
             raise UserError("--input step needs --torque [N m]")
-        inp = step_input(args.torque / tu)
+        inp = step_input(u.to_nd(args.torque, "torque"))
+        horizon = thresholds.step_horizon_for(p)
     else:
         inp = ramp_input(p.preload_mgb, rate)
-    horizon = _horizon(args, cart, p, rate)
-    df, run = trajectory(p, inp, horizon, settings)
-    si = trajectory_to_si(df, cart, t_offset=args.t_offset)
+        horizon = thresholds.ramp_horizon_for(p, rate)
+    df, run = trajectory(p, inp, horizon, solver)
+    si = trajectory_to_si(df, u, t_offset=args.t_offset)
     meta = {
         "kind": "trajectory",
         "cart": cart.to_dict(),
@@ -417,46 +440,45 @@ def cmd_simulate(args) -> int:
         "torque_Nm": args.torque,
         "ramp_rate_Nm_s": args.ramp_rate,
         "groups": p.as_dict(),
-        "settings": dataclasses.asdict(settings),
+        "settings": dataclasses.asdict(solver),
         "climbed": bool(run.climbed),
         "status": STATUS_NAMES[int(run.status)],
     }
     write_parquet(si, args.out, meta)
-    su = cart.time_unit
     print(
         f"wrote {args.out} ({len(si)} rows): climbed {bool(run.climbed)}, "
-        f"status {meta['status']}, lift-off {float(run.t_liftoff) * su:.3f} s, "
-        f"top {float(run.t_top) * su:.3f} s, switches {int(run.n_switches)}"
+        f"status {meta['status']}, lift-off {u.to_si(float(run.t_liftoff), 'time'):.3f} s, "
+        f"top {u.to_si(float(run.t_top), 'time'):.3f} s, switches {int(run.n_switches)}"
     )
     if args.plot:
-        from ._plot import plot_trajectory
+        from .study.plot import plot_trajectory
 
         what = (
             f"step {args.torque:.2f} N m"
             if args.input == "step"
             else f"ramp {args.ramp_rate} N m/s"
         )
-        plot_trajectory(
-            si,
-            args.plot,
-            title=f"{cart.name or args.cart}: h = {1e3 * args.step_height:.2f} mm, {what}",
-        )
+        title = f"{cart.name or args.cart}: h = {1e3 * args.step_height:.2f} mm, {what}"
+        plot_trajectory(si, args.plot, title=title)
         print(f"wrote {args.plot}")
     return 0
+
+
+_COMMANDS = {
+    "torque": cmd_torque,
+    "simulate": cmd_simulate,
+    "run": cmd_run,
+    "plot": cmd_plot,
+    "calibrate": cmd_calibrate,
+    "discover": cmd_discover,
+}
 
 
 def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        commands = {
-            "torque": cmd_torque,
-            "simulate": cmd_simulate,
-            "run": cmd_run,
-            "plot": cmd_plot,
-            "calibrate": cmd_calibrate,
-            "discover": cmd_discover,
-        }
-        return commands[args.command](args)
+        ensure_configured()
+        return _COMMANDS[args.command](args)
     except KeyboardInterrupt:
         print(
             "ndsweep: interrupted (finished chunks are kept; rerun with --resume)", file=sys.stderr

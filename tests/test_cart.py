@@ -82,7 +82,7 @@ def test_groups_round_trip():
     p = ndsweep.to_groups(cart, 0.016)
     back, h = ndsweep.from_groups(p, mass=cart.mass, wheelbase=cart.wheelbase)
     assert h == pytest.approx(0.016, rel=1e-12)
-    for k in ndsweep._cart.CART_KEYS:
+    for k in ndsweep.CART_KEYS:
         assert getattr(back, k) == pytest.approx(getattr(cart, k), rel=1e-12), k
     # A different mass and size with the same groups.
     other, h2 = ndsweep.from_groups(p, mass=3.0, wheelbase=0.2, gravity=1.62)

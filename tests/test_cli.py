@@ -8,8 +8,7 @@ import pytest
 import ndsweep
 from ndsweep.cli import main
 
-from .conftest import PAPER_CART
-from .test_cart import GOOD, toml
+from .helpers import GOOD, PAPER_CART, toml
 
 
 def run(capsys, *argv):
@@ -39,7 +38,7 @@ def test_torque_json(capsys, cart, min_torques):
     assert d["static_torque_Nm"] == pytest.approx(4.63, rel=0.01)
     # the CLI's answer is the library's (same bisection, dimensional)
     assert d["min_torque_Nm"] == pytest.approx(
-        float(min_torques[0.016].torque) * cart.torque_unit, rel=1e-12
+        float(min_torques[0.016].torque) * cart.units.torque, rel=1e-12
     )
     assert 0 < d["t_liftoff_s"] < d["t_top_s"]
     assert d["status"] == "ok"

@@ -7,12 +7,11 @@ import numpy as np
 import pytest
 
 import ndsweep
-from ndsweep._data import read_measurements
-from ndsweep._discover import discover, synthetic_campaign
+from ndsweep.calibrate.synthetic import synthetic_campaign
 from ndsweep.cli import main
-from ndsweep.effects import EFFECTS
+from ndsweep.model.effects import EFFECTS
 
-from .conftest import PAPER_CART, ROOT
+from .helpers import PAPER_CART, ROOT
 
 TABLE2 = ROOT / "studies" / "data" / "table2.csv"
 GOOD = (
@@ -72,7 +71,7 @@ def test_bad_arguments_one_line_exit_2(tmp_path, capsys, args, needle):
 
 
 def test_table2_file_is_the_paper(cart):
-    rows = read_measurements(TABLE2, cart)
+    rows = ndsweep.read_measurements(TABLE2, cart)
     assert list(rows.torque_Nm) == [2.67, 3.23, 3.89, 5.07]
     assert list(rows.torque_sd_Nm) == [0.05, 0.13, 0.06, 0.17]
 
@@ -115,7 +114,9 @@ def test_discover_names_the_hidden_effect(tmp_path, cart, hidden):
         aug = ndsweep.load_cart(out / "cart_augmented.toml")
         assert aug.motor_lag == pytest.approx(truth["motor_lag"], rel=0.25)
     else:
-        rep = discover(read_measurements(f, cart), cart)[0]
+        report = ndsweep.discover(ndsweep.read_measurements(f, cart), cart)
+        assert isinstance(report, ndsweep.DiscoveryReport)
+        rep = report.to_dict()
     for key in (
         "named_effect",
         "gap_before",

@@ -11,8 +11,7 @@ import ndsweep
 from ndsweep import SolverSettings, Status, simulate_jit, step_input
 
 from . import reference as ref
-from .conftest import H_HIGH, H_LOW, stack
-from .test_physics import ref_cart
+from .helpers import H_HIGH, H_LOW, ref_cart, stack
 
 TIGHT = SolverSettings(rtol=1e-11, atol=1e-13)
 
@@ -21,7 +20,7 @@ TIGHT = SolverSettings(rtol=1e-11, atol=1e-13)
 def undamped_trajectory(groups, horizon, cart):
     """16 mm, no damping, constant 3.9 N m: lifts off, lands, lifts off and climbs."""
     p = groups[H_HIGH].replace(D=0.0)
-    return ndsweep.trajectory(p, step_input(3.9 / cart.torque_unit), horizon, TIGHT)
+    return ndsweep.trajectory(p, step_input(3.9 / cart.units.torque), horizon, TIGHT)
 
 
 def test_energy_conserved_across_switches(undamped_trajectory):
@@ -47,12 +46,12 @@ def test_switches_are_located_on_the_floor(undamped_trajectory, groups, horizon,
 def test_bouncing_case_switches_many_times(groups, horizon, cart):
     p = groups[H_HIGH].replace(D=0.0)
     full = SolverSettings(energy_stop=False)
-    run = simulate_jit(p, step_input(3.3 / cart.torque_unit), horizon, full)
+    run = simulate_jit(p, step_input(3.3 / cart.units.torque), horizon, full)
     assert int(run.status) == Status.OK and not bool(run.climbed)
     assert int(run.n_switches) > 2
     assert float(run.max_switch_delta) < 1e-9
     # Undamped, its energy stays below the barrier: the energy stop ends it at once.
-    stopped = simulate_jit(p, step_input(3.3 / cart.torque_unit), horizon)
+    stopped = simulate_jit(p, step_input(3.3 / cart.units.torque), horizon)
     assert bool(stopped.energy_stop) and not bool(stopped.climbed)
     assert float(stopped.t_end) < float(run.t_end)
 
@@ -86,11 +85,11 @@ def test_equal_groups_give_equal_nondimensional_results(cart, groups, horizon):
     p1, p2 = groups[H_HIGH], ndsweep.to_groups(scaled, H_HIGH * L)
     for n in ndsweep.GROUP_NAMES:
         assert float(getattr(p2, n)) == pytest.approx(float(getattr(p1, n)), rel=1e-12), n
-    T = 4.2 / cart.torque_unit  # non-dimensional step level
+    T = 4.2 / cart.units.torque  # non-dimensional step level
     outs = []
     for c, h in [(cart, H_HIGH), (scaled, H_HIGH * L)]:
-        r = ref.simulate(ref_cart(c), h, lambda t, c=c: T * c.torque_unit, horizon * c.time_unit)
-        outs.append((r["t_liftoff"] / c.time_unit, r["t_top"] / c.time_unit))
+        r = ref.simulate(ref_cart(c), h, lambda t, c=c: T * c.units.torque, horizon * c.units.time)
+        outs.append((r["t_liftoff"] / c.units.time, r["t_top"] / c.units.time))
     ours = simulate_jit(p1, step_input(T), horizon)
     np.testing.assert_allclose(outs[0], outs[1], rtol=1e-6)
     np.testing.assert_allclose([float(ours.t_liftoff), float(ours.t_top)], outs[0], rtol=1e-4)
@@ -122,8 +121,8 @@ def test_vmap_equals_loop(groups, horizon):
 
 @pytest.mark.parametrize("h", [H_LOW, H_HIGH])
 def test_min_torque_matches_independent_integrator(cart, min_torques, h):
-    ours = float(min_torques[h].torque) * cart.torque_unit
-    static = cart.torque_unit * float(
+    ours = float(min_torques[h].torque) * cart.units.torque
+    static = cart.units.torque * float(
         ndsweep.static_torque(
             *(getattr(ndsweep.to_groups(cart, h), n) for n in ("h_r", "b_r", "cx_b"))
         )
@@ -138,7 +137,7 @@ def test_min_torque_matches_independent_integrator(cart, min_torques, h):
 def test_table_ii_step_rows(cart, min_torques, h, experiment):
     th = min_torques[h]
     assert int(th.status) == Status.OK
-    assert float(th.torque) * cart.torque_unit == pytest.approx(experiment, abs=0.06)
+    assert float(th.torque) * cart.units.torque == pytest.approx(experiment, abs=0.06)
     # the bracket really is tight: tolerance 1e-4 of the static torque
     assert float(th.torque - th.lower) < 1e-4 * 0.05
 
@@ -148,16 +147,16 @@ def test_fig5_lift_off_and_top_times(cart, groups, horizon, min_torques):
     0.66 s. Compared at the minimum torque + 0.01 N m; the top time diverges at the
     threshold."""
     p = groups[H_HIGH]
-    t_min = float(min_torques[H_HIGH].torque) * cart.torque_unit
+    t_min = float(min_torques[H_HIGH].torque) * cart.units.torque
     tops = []
     for margin in (0.1, 0.01):
-        run = simulate_jit(p, step_input((t_min + margin) / cart.torque_unit), horizon)
+        run = simulate_jit(p, step_input((t_min + margin) / cart.units.torque), horizon)
         assert bool(run.climbed)
-        tops.append(float(run.t_top) * cart.time_unit)
+        tops.append(float(run.t_top) * cart.units.time)
         if margin == 0.01:
-            assert float(run.t_liftoff) * cart.time_unit == pytest.approx(0.07, abs=0.02)
+            assert float(run.t_liftoff) * cart.units.time == pytest.approx(0.07, abs=0.02)
             assert tops[-1] == pytest.approx(0.66, abs=0.15)
-    at_threshold = float(min_torques[H_HIGH].run.t_top) * cart.time_unit
+    at_threshold = float(min_torques[H_HIGH].run.t_top) * cart.units.time
     assert tops[0] < tops[1] < at_threshold
     assert at_threshold > 1.3 * tops[1]
 
@@ -169,10 +168,10 @@ def test_step_torque_at_start_needs_high_friction(min_torques):
 
 def test_clamped_floor_changes_threshold_little(cart, groups, horizon, min_torques):
     p = groups[H_HIGH].replace(clamp_floor=1.0)
-    clamped = ndsweep.min_climb_torque_jit(p, horizon)
-    diff = abs(float(clamped.torque) - float(min_torques[H_HIGH].torque)) * cart.torque_unit
+    clamped = ndsweep.min_climb_torque_jit(p)
+    diff = abs(float(clamped.torque) - float(min_torques[H_HIGH].torque)) * cart.units.torque
     assert diff < 0.01
-    level = float(clamped.torque) + 0.01 / cart.torque_unit
+    level = float(clamped.torque) + 0.01 / cart.units.torque
     df_c, _ = ndsweep.trajectory(p, step_input(level), horizon)
     df_u, _ = ndsweep.trajectory(groups[H_HIGH], step_input(level), horizon)
     assert df_c.Fy_floor.min() >= 0.0
@@ -186,7 +185,7 @@ def test_slow_ramp_approaches_static_as_tire_stiffens(groups):
     gaps = []
     for k in (146.0, 2000.0, 20000.0):
         q = p.replace(K=k, K_v=k * 1.6)
-        th = ndsweep.ramp_threshold_jit(q, rate, ndsweep.ramp_horizon(q, rate))
+        th = ndsweep.ramp_threshold_jit(q, rate)
         assert int(th.status) == Status.OK
         gaps.append(abs(float(th.torque) - static) / static)
     assert gaps[0] > gaps[1] > gaps[2]
@@ -207,13 +206,13 @@ def test_status_reports(groups, horizon, cart):
     assert float(run.min_F_N) < 0
     # switch budget
     few = SolverSettings(max_switches=2, energy_stop=False)
-    run = simulate_jit(p.replace(D=0.0), step_input(3.3 / cart.torque_unit), horizon, settings=few)
+    run = simulate_jit(p.replace(D=0.0), step_input(3.3 / cart.units.torque), horizon, settings=few)
     assert ndsweep.STATUS_NAMES[int(run.status)] == "too_many_switches"
 
 
 def test_vmapped_threshold_equals_single(groups, horizon, min_torques):
     hs = sorted(groups)
-    batched = jax.jit(jax.vmap(lambda p: ndsweep.min_climb_torque(p, horizon)))(
+    batched = jax.jit(jax.vmap(lambda p: ndsweep.min_climb_torque(p)))(
         stack([groups[h] for h in hs])
     )
     for i, h in enumerate(hs):
@@ -222,7 +221,7 @@ def test_vmapped_threshold_equals_single(groups, horizon, min_torques):
 
 def test_custom_torque_profile(groups, horizon, cart):
     p = groups[H_HIGH]
-    level = 4.2 / cart.torque_unit
+    level = 4.2 / cart.units.torque
     a = simulate_jit(p, step_input(level), horizon)
     # any JAX function of time works, as a pytree callable
     custom = jax.tree_util.Partial(lambda lv, t: lv + 0.0 * t, level)

@@ -11,10 +11,11 @@ from scipy.integrate import solve_ivp
 
 import ndsweep
 from ndsweep import SolverSettings, simulate_jit, step_input
-from ndsweep._physics import accelerations, accelerations_lagrange, lagged
-from ndsweep.effects import EFFECTS
+from ndsweep.model.effects import EFFECTS
+from ndsweep.model.inputs import lagged
+from ndsweep.model.physics import accelerations, accelerations_lagrange
 
-from .conftest import H_HIGH
+from .helpers import H_HIGH
 
 FULL = SolverSettings(energy_stop=False)
 
@@ -25,8 +26,8 @@ def test_neutral_effects_are_the_baseline(cart, groups, horizon):
     assert ndsweep.to_groups(cart.replace(**neutral), H_HIGH) == p
     explicit = p.replace(friction_mgb=0.0, stiffening=0.0, efficiency=1.0, lag=0.0)
     for level in (3.5, 4.2):
-        a = simulate_jit(p, step_input(level / cart.torque_unit), horizon)
-        b = simulate_jit(explicit, step_input(level / cart.torque_unit), horizon)
+        a = simulate_jit(p, step_input(level / cart.units.torque), horizon)
+        b = simulate_jit(explicit, step_input(level / cart.units.torque), horizon)
         for f in dataclasses.fields(a):
             np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name), err_msg=f.name)
 
@@ -70,39 +71,38 @@ def test_efficiency_scales_the_commanded_threshold(cart, groups, horizon):
     baseline's with an eta-scaled preload, over eta."""
     eta = 0.8
     p = groups[H_HIGH]
-    with_eta = ndsweep.min_climb_torque_jit(p.replace(efficiency=eta), horizon)
-    scaled = ndsweep.min_climb_torque_jit(p.replace(preload_mgb=eta * p.preload_mgb), horizon)
+    with_eta = ndsweep.min_climb_torque_jit(p.replace(efficiency=eta))
+    scaled = ndsweep.min_climb_torque_jit(p.replace(preload_mgb=eta * p.preload_mgb))
     assert float(with_eta.torque) == pytest.approx(float(scaled.torque) / eta, rel=3e-4)
 
 
 def test_lag_delays_a_ramp_by_rate_times_tau(cart, groups):
     p = groups[H_HIGH]
-    rate = 1.0 / cart.torque_unit * cart.time_unit  # 1 N m/s
-    hz = float(ndsweep.ramp_horizon(p, rate))
-    base = ndsweep.ramp_threshold_jit(p, rate, hz)
-    tau = 0.1 / cart.time_unit  # 0.1 s
-    lag = ndsweep.ramp_threshold_jit(p.replace(lag=tau), rate, hz)
-    shift = (float(lag.torque) - float(base.torque)) * cart.torque_unit
+    rate = 1.0 / cart.units.torque * cart.units.time  # 1 N m/s
+    base = ndsweep.ramp_threshold_jit(p, rate)
+    tau = 0.1 / cart.units.time  # 0.1 s
+    lag = ndsweep.ramp_threshold_jit(p.replace(lag=tau), rate)
+    shift = (float(lag.torque) - float(base.torque)) * cart.units.torque
     assert shift == pytest.approx(0.1 * 1.0, rel=0.03)
 
 
 def test_friction_raises_the_threshold_by_about_t_c(cart, groups, horizon, min_torques):
     t_c = 0.3
-    p = groups[H_HIGH].replace(friction_mgb=t_c / cart.torque_unit)
-    th = ndsweep.min_climb_torque_jit(p, horizon)
-    rise = (float(th.torque) - float(min_torques[H_HIGH].torque)) * cart.torque_unit
+    p = groups[H_HIGH].replace(friction_mgb=t_c / cart.units.torque)
+    th = ndsweep.min_climb_torque_jit(p)
+    rise = (float(th.torque) - float(min_torques[H_HIGH].torque)) * cart.units.torque
     assert 0.8 * t_c < rise < 1.2 * t_c
 
 
 def test_friction_sticks_and_dissipates(cart, groups, horizon):
-    p = groups[H_HIGH].replace(D=0.0, friction_mgb=0.5 / cart.torque_unit)
+    p = groups[H_HIGH].replace(D=0.0, friction_mgb=0.5 / cart.units.torque)
     # below preload + T_c the drive sticks: nothing moves
-    held = float(p.preload_mgb) + 0.4 / cart.torque_unit
+    held = float(p.preload_mgb) + 0.4 / cart.units.torque
     df, run = ndsweep.trajectory(p, step_input(held), horizon)
     assert not bool(run.climbed)
     assert np.ptp(df.theta) < 1e-6
     # above it, the wheel moves, and (no dampers) only friction takes energy out
-    level = 3.6 / cart.torque_unit
+    level = 3.6 / cart.units.torque
     df, run = ndsweep.trajectory(p, step_input(level), horizon)
     e = (df.E_kinetic + df.E_spring + df.E_gravity + level * (df.theta - df.alpha)).to_numpy()
     assert np.ptp(df.theta) > 1e-3
@@ -111,7 +111,7 @@ def test_friction_sticks_and_dissipates(cart, groups, horizon):
 
 def test_stiffening_conserves_energy(cart, groups, horizon):
     p = groups[H_HIGH].replace(D=0.0, stiffening=50.0)
-    level = 3.9 / cart.torque_unit
+    level = 3.9 / cart.units.torque
     df, run = ndsweep.trajectory(
         p, step_input(level), horizon, SolverSettings(rtol=1e-10, atol=1e-12)
     )

@@ -9,9 +9,12 @@ import pytest
 
 import ndsweep
 from ndsweep import SolverSettings, simulate_jit, step_input
-from ndsweep._physics import barrier, energy, equilibrium, potential
+from ndsweep.engine.energy_stop import barrier
+from ndsweep.engine.pool import simulate_pool
+from ndsweep.model.energy import energy, potential
+from ndsweep.model.equilibrium import equilibrium
 
-from .conftest import H_HIGH, H_LOW
+from .helpers import H_HIGH, H_LOW
 
 FULL = SolverSettings(energy_stop=False)
 
@@ -44,7 +47,7 @@ def test_barrier_is_the_minimum_over_c(cart, h, K):
 def test_energy_never_grows_under_a_constant_torque(cart, groups, horizon):
     """The premise: with the dampers on, kinetic + potential energy only falls."""
     p = groups[H_HIGH]
-    torque = 3.5 / cart.torque_unit
+    torque = 3.5 / cart.units.torque
     df, run = ndsweep.trajectory(p, step_input(torque), horizon)
     assert not bool(run.climbed) and float(run.t_end) == pytest.approx(horizon)
     e = (df.E_kinetic + df.E_spring + df.E_gravity + torque * (df.theta - df.alpha)).to_numpy()
@@ -102,7 +105,6 @@ def test_ramps_are_not_stopped(groups, horizon):
 
 def test_lane_pool_equals_vmapped_runs(cart, groups, horizon):
     """The lane pool (more runs than lanes, so lanes are refilled) gives each run's result."""
-    from ndsweep._integrate import simulate_pool
 
     rng = np.random.default_rng(3)
     n = 24

@@ -6,25 +6,19 @@ import numpy as np
 import pytest
 
 import ndsweep
-from ndsweep._physics import (
-    accelerations,
-    accelerations_lagrange,
-    equilibrium,
-    floor_penetration,
-)
+from ndsweep.model.equilibrium import equilibrium, static_forces
+from ndsweep.model.geometry import floor_penetration
+from ndsweep.model.physics import accelerations, accelerations_lagrange, generalized_forces
 
 from . import reference as ref
-from .conftest import H_HIGH
+from .helpers import H_HIGH, ref_cart
 
 _acc = jax.jit(lambda y, p, torque, contact: accelerations(0.0, y, p, torque, contact))
 
 
-def ref_cart(cart, clamp=False):
-    return ref.Cart.of(cart, clamp=clamp)
-
 
 def to_nd(y, cart):
-    b, tu = cart.wheelbase, cart.time_unit
+    b, tu = cart.wheelbase, cart.units.time
     return jnp.asarray([y[0], y[1] / b, y[2] * tu, y[3] * tu / b])
 
 
@@ -40,8 +34,8 @@ def test_accelerations_match_hand_derivation(cart, contact, clamp):
         )
         torque = rng.uniform(0, 6)
         a_ref = ref.rhs(0.0, y, P, H_HIGH, lambda t, tq=torque: tq, contact)[2:]
-        a = np.asarray(_acc(to_nd(y, cart), p, torque / cart.torque_unit, contact))
-        tu = cart.time_unit
+        a = np.asarray(_acc(to_nd(y, cart), p, torque / cart.units.torque, contact))
+        tu = cart.units.time
         np.testing.assert_allclose(a[0] / tu**2, a_ref[0], rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(a[1] * cart.wheelbase / tu**2, a_ref[1], rtol=1e-10, atol=1e-9)
 
@@ -92,7 +86,6 @@ def test_equilibrium_is_at_rest_in_contact(cart, groups):
 
 def test_static_forces_closed_form(cart):
     """The closed-form rest forces used by the equilibrium equal the autodiff ones."""
-    from ndsweep._physics import generalized_forces, static_forces
 
     p = ndsweep.to_groups(cart, H_HIGH).replace(stiffening=20.0)
     rng = np.random.default_rng(4)

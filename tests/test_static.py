@@ -8,13 +8,13 @@ import pytest
 import ndsweep
 from ndsweep import static_torque, static_torque_along_climb
 
-from .conftest import H_HIGH, H_LOW
+from .helpers import H_HIGH, H_LOW
 
 
 @pytest.mark.parametrize("h, table", [(H_LOW, 3.53), (H_HIGH, 4.63)])
 def test_static_torque_matches_table_ii(cart, h, table):
     p = ndsweep.to_groups(cart, h)
-    t = float(static_torque(p.h_r, p.b_r, p.cx_b)) * cart.torque_unit
+    t = float(static_torque(p.h_r, p.b_r, p.cx_b)) * cart.units.torque
     assert abs(t - table) / table < 0.01
 
 
@@ -24,7 +24,7 @@ def test_nondimensional_formula_equals_dimensional(cart, h):
     s = math.sqrt(h * (2 * r - h)) / r
     dimensional = m * g * r * s * (b - cx) / (b + r * s)
     p = ndsweep.to_groups(cart, h)
-    assert float(static_torque(p.h_r, p.b_r, p.cx_b)) * cart.torque_unit == pytest.approx(
+    assert float(static_torque(p.h_r, p.b_r, p.cx_b)) * cart.units.torque == pytest.approx(
         dimensional, rel=1e-12
     )
 
@@ -33,7 +33,7 @@ def test_printed_eq1_with_half_wheelbase(cart):
     """MODEL.md: eq. (1) as printed (c_x = b/2) gives 3.23 / 4.24 N m."""
     for h, expect in [(H_LOW, 3.23), (H_HIGH, 4.24)]:
         p = ndsweep.to_groups(cart, h)
-        t = float(static_torque(p.h_r, p.b_r, 0.5)) * cart.torque_unit
+        t = float(static_torque(p.h_r, p.b_r, 0.5)) * cart.units.torque
         assert t == pytest.approx(expect, abs=0.02)
 
 

@@ -8,11 +8,12 @@ import pandas as pd
 import pytest
 
 import ndsweep
-from ndsweep._study import load_study
-from ndsweep._sweep import TRACE_COUNT, parts_dir, run_study
 from ndsweep.cli import main
+from ndsweep.engine.batch import TRACE_COUNT, clear_compiled
+from ndsweep.study.spec import load_study
+from ndsweep.study.sweep import parts_dir, run_study
 
-from .conftest import ROOT
+from .helpers import ROOT
 
 CLIMB = """
 kind = "climb_map"
@@ -47,9 +48,10 @@ def fig7_small(tmp_path_factory):
     f = d / "fig7.toml"
     f.write_text(text)
     study = load_study(f)
-    before = TRACE_COUNT["min_torque"]
+    clear_compiled()  # so that this run must trace, once
+    before = TRACE_COUNT["step_thresholds"]
     df = run_study(study, d / "fig7.parquet", progress=False)
-    return df, TRACE_COUNT["min_torque"] - before, d / "fig7.parquet"
+    return df, TRACE_COUNT["step_thresholds"] - before, d / "fig7.parquet"
 
 
 def test_fig7_trends_match_the_paper(fig7_small):
@@ -76,11 +78,12 @@ def test_fig7_trends_match_the_paper(fig7_small):
 def test_study_compiles_once_for_many_chunks(climb_study, tmp_path):
     study = load_study(climb_study)
     assert study.n_points == 9 and study.chunk_size == 4  # 3 chunks
-    before = TRACE_COUNT["climb_map"]
+    clear_compiled()  # so that the first run must trace
+    before = TRACE_COUNT["run_batch"]
     df = run_study(study, tmp_path / "a.parquet", progress=False)
-    assert TRACE_COUNT["climb_map"] - before <= 1  # 0 if an earlier test compiled it
+    assert TRACE_COUNT["run_batch"] - before == 1
     run_study(study, tmp_path / "b.parquet", progress=False)
-    assert TRACE_COUNT["climb_map"] - before <= 1
+    assert TRACE_COUNT["run_batch"] - before == 1
     assert len(df) == 9
 
 
@@ -91,7 +94,7 @@ def test_min_torque_study_traced_once(fig7_small):
 
 def test_climb_map_matches_single_runs(climb_study, tmp_path, cart):
     df = run_study(load_study(climb_study), tmp_path / "c.parquet", progress=False)
-    horizon = 3.0 / cart.time_unit
+    horizon = 3.0 / cart.units.time
     for _, row in df.iterrows():
         p = ndsweep.to_groups(cart, row.step_height_m)
         r = ndsweep.simulate_jit(p, ndsweep.step_input(row.T_mgb), horizon)
@@ -161,7 +164,7 @@ def test_parquet_schema_and_metadata(climb_study, tmp_path):
     # dimensional columns follow from the groups and the cart
     c = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
     np.testing.assert_allclose(df.step_height_m, df.h_r * c.wheel_radius, rtol=1e-12)
-    np.testing.assert_allclose(df.t_top_s, df.t_top * c.time_unit, rtol=1e-12)
+    np.testing.assert_allclose(df.t_top_s, df.t_top * c.units.time, rtol=1e-12)
 
 
 def test_static_study_is_the_closed_form(tmp_path):

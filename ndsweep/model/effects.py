@@ -1,9 +1,9 @@
-"""The library of named physical effects that `ndsweep discover` can add to the model.
+"""The library of named physical effects that `ndsweep discover` can add to the model
+(docs/model.md, "Effects").
 
-Each effect is one optional cart key (SI units) with a neutral value, at which the model is
-exactly the paper's, and bounds for fitting. In the non-dimensional model each is a group
-(`Groups.friction_mgb`, `efficiency`, `lag`, `stiffening`), so every study, threshold and
-trajectory can use it too.
+This registry is the one source of each effect's cart key, group, neutral value and
+fitting bounds: `Cart`'s and `Groups`' defaults, the fits and the synthetic campaigns all
+read them here. At the neutral values the model is exactly the paper's.
 
 - `drivetrain_friction` (cart key `friction_torque`, T_c [N m]): Coulomb friction in the
   drive (gearbox, bearings), a torque -T_c sign(omega) opposing the rotation of the wheel
@@ -30,21 +30,31 @@ from __future__ import annotations
 
 import dataclasses
 
-from ._errors import UserError
+from ..errors import UserError
 
 
 @dataclasses.dataclass(frozen=True)
 class Effect:
-    """One named effect: its cart key, unit, neutral value, bounds and what it means."""
+    """One named effect.
+
+    Attributes:
+        name: the effect's name (what `discover` reports).
+        key: its cart key (SI units; the unit is in `ndsweep.model.cart.CART_KEYS`).
+        group: its non-dimensional group (a field of `Groups`).
+        neutral: the value at which the model is the paper's (the same in SI and
+            non-dimensionally: 0 or a dimensionless 1).
+        bounds: the range a fit may explore, in SI units.
+        typical: a realistic range, from which synthetic campaigns draw.
+        grid: the coarse grid a fit starts from (neutral first).
+    """
 
     name: str
     key: str
-    unit: str
+    group: str
     neutral: float
     bounds: tuple[float, float]
-    typical: tuple[float, float]  # a realistic range (the synthetic campaigns draw from it)
-    grid: tuple[float, ...]  # the coarse grid a fit starts from (neutral first)
-    meaning: str
+    typical: tuple[float, float]
+    grid: tuple[float, ...]
 
 
 EFFECTS: dict[str, Effect] = {
@@ -53,49 +63,48 @@ EFFECTS: dict[str, Effect] = {
         Effect(
             "drivetrain_friction",
             "friction_torque",
-            "N m",
+            "friction_mgb",
             0.0,
             (0.0, 3.0),
             (0.2, 0.5),
             (0.0, 0.25, 0.5, 1.0, 2.0),
-            "Coulomb friction torque in the drive opposing the wheel's rotation on the "
-            "platform, sticking at rest",
         ),
         Effect(
             "drivetrain_efficiency",
             "drive_efficiency",
-            "-",
+            "efficiency",
             1.0,
             (0.3, 1.0),
             (0.75, 0.88),
             (1.0, 0.9, 0.8, 0.65, 0.5),
-            "the wheel receives eta times the commanded torque",
         ),
         Effect(
             "motor_lag",
             "motor_lag",
-            "s",
+            "lag",
             0.0,
             (0.0, 0.5),
             (0.06, 0.15),
             (0.0, 0.05, 0.1, 0.2, 0.35),
-            "the applied torque follows the command through a first-order lag tau",
         ),
         Effect(
             "tire_stiffening",
             "tire_stiffening",
-            "-",
+            "stiffening",
             0.0,
             (0.0, 200.0),
             (40.0, 80.0),
             (0.0, 25.0, 50.0, 100.0, 180.0),
-            "progressive tire: radial force k_c c (1 + beta c/r)",
         ),
     )
 }
+#: The effects by cart key and by group name.
+EFFECT_BY_KEY: dict[str, Effect] = {e.key: e for e in EFFECTS.values()}
+EFFECT_BY_GROUP: dict[str, Effect] = {e.group: e for e in EFFECTS.values()}
 
 
 def get_effect(name: str) -> Effect:
+    """The effect called `name` (UserError naming the known ones if there is none)."""
     if name not in EFFECTS:
         raise UserError(f"unknown effect '{name}' (known: {', '.join(EFFECTS)})")
     return EFFECTS[name]

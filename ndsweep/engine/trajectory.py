@@ -1,4 +1,4 @@
-"""Time series of one run (what the paper's Figs. 4-6 plot).
+"""Time series of one run (what the paper's Figs. 4-6 plot; docs/model.md, "Regimes and events").
 
 The same segment step as `simulate` runs here from Python, one jitted call per segment, with
 the accepted steps saved; derived quantities are then evaluated at every saved state.
@@ -14,22 +14,16 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from ._cart import Cart
-from ._groups import Groups
-from ._integrate import RunResult, SolverSettings, _advance, _initial_state, _result
-from ._physics import (
-    applied_torque,
-    centre_of_mass,
-    corner_forces,
-    floor_force,
-    floor_penetration,
-    gravity_energy,
-    kinetic_energy,
-    platform_angle,
-    spring_energy,
-)
+from ..model.energy import gravity_energy, kinetic_energy, spring_energy
+from ..model.geometry import centre_of_mass, floor_penetration, platform_angle
+from ..model.groups import Groups
+from ..model.inputs import applied_torque
+from ..model.physics import corner_forces, floor_force
+from ..model.units import Units
+from .integrate import RunResult, advance, final_result, initial_state
+from .settings import SolverSettings
 
-#: Non-dimensional trajectory columns and (unit kind, SI column name).
+#: Non-dimensional trajectory columns and (kind of quantity, SI column name).
 TRAJECTORY_COLUMNS = {
     "t": ("time", "t_s"),
     "theta": ("angle", "theta_rad"),
@@ -54,7 +48,7 @@ TRAJECTORY_COLUMNS = {
 
 @functools.partial(jax.jit, static_argnames="settings")
 def _segment_with_steps(state, p, torque_input, horizon, settings):
-    return _advance(state, p, torque_input, horizon, settings, save_steps=True)
+    return advance(state, p, torque_input, horizon, settings, save_steps=True)
 
 
 @jax.jit
@@ -106,7 +100,7 @@ def trajectory(
     """
     if to_horizon:
         settings = dataclasses.replace(settings, energy_stop=False)
-    state = _initial_state(p, torque_input, settings)
+    state = initial_state(p, torque_input, settings)
     ts, ys, flags = [], [], []
     while not bool(state.done):
         contact = bool(state.contact)
@@ -134,23 +128,19 @@ def trajectory(
     )
     df = pd.DataFrame({k: np.asarray(cols[k]) for k in TRAJECTORY_COLUMNS})
     df["contact"] = df["contact"].astype(bool)
-    return df, _result(state)
+    return df, final_result(state)
 
 
-def trajectory_to_si(df: pd.DataFrame, cart: Cart, t_offset: float = 0.0) -> pd.DataFrame:
-    """Convert a non-dimensional trajectory to SI units (column names carry the units).
-    `t_offset` [s] shifts time, e.g. 3.0 to match the paper's plots (step at 3 s)."""
-    scale = {
-        "time": cart.time_unit,
-        "angle": 1.0,
-        "length": cart.wheelbase,
-        "none": 1.0,
-        "torque": cart.torque_unit,
-        "force": cart.mass * cart.gravity,
-        "energy": cart.torque_unit,
-    }
+def trajectory_to_si(df: pd.DataFrame, units: Units, t_offset: float = 0.0) -> pd.DataFrame:
+    """A non-dimensional trajectory in SI units (column names carry the units).
+
+    **Arguments:**
+        df: the output of `trajectory`.
+        units: the cart's units (`cart.units`).
+        t_offset: shifts time [s], e.g. 3.0 to match the paper's plots (step at 3 s).
+    """
     out = pd.DataFrame()
     for col, (kind, si_name) in TRAJECTORY_COLUMNS.items():
-        out[si_name] = df[col] * scale[kind] if kind != "none" else df[col]
+        out[si_name] = units.to_si(df[col], kind)
     out["t_s"] += t_offset
     return out

@@ -1,4 +1,5 @@
-"""Integration of one design with event-based switching of the floor contact.
+"""Integration of one design with event-based switching of the floor contact
+(docs/model.md, "Regimes and events").
 
 A run is a sequence of diffrax solves ("segments"). Each segment integrates one regime
 (floor contact on or off) and stops at the first of: the floor event delta = 0 (lift-off or
@@ -17,7 +18,6 @@ are caught by capping the step at a fraction of the shortest natural period.
 from __future__ import annotations
 
 import dataclasses
-import enum
 
 import diffrax as dfx
 import equinox as eqx
@@ -25,69 +25,14 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from ._groups import Groups
-from ._inputs import TorqueInput
-from ._physics import (
-    applied_torque,
-    barrier,
-    corner_forces,
-    energy,
-    equilibrium,
-    floor_penetration,
-    vector_field,
-)
-
-
-class Status(enum.IntEnum):
-    """Why a run ended the way it did. OK covers both climbed and not climbed in time."""
-
-    OK = 0
-    STEP_LIMIT = 1  # a segment used up max_steps
-    NONFINITE = 2  # the state became NaN or infinite
-    TOO_MANY_SWITCHES = 3  # more floor-contact switches than max_switches
-    CORNER_SEPARATION = 4  # F_N < 0 at some step: the tire would pull on the corner
-    NO_EQUILIBRIUM = 5  # no rest state in floor contact under the preload
-    SOLVER_FAILURE = 6  # any other solver or root-finder failure
-    NO_CLIMB_IN_BRACKET = 7  # threshold search: even the bracket's top torque did not climb
-
-
-STATUS_NAMES = tuple(s.name.lower() for s in Status)
-
-
-@dataclasses.dataclass(frozen=True)
-class SolverSettings:
-    """Static solver settings (hashable, so jit specialises on them once).
-
-    Attributes:
-        rtol, atol: tolerances of the adaptive Tsit5 step (on the non-dimensional state).
-        max_steps: step budget of one regime (between two floor-contact switches).
-        chunk_steps: steps per diffrax solve; the run is a loop of such solves, so that the
-            lanes of a batch wait for each other at most this many steps.
-        max_switches: floor-contact switches allowed before the run is abandoned.
-        dtmax_fraction: step cap as a fraction of the shortest natural period
-            2 pi / sqrt(max(K, K_v)), so that a bounce cannot hide inside one step.
-        event_tol: tolerance of the root-find of event times (on t, and on delta in b).
-        contact_hysteresis: the floor contact switches at |delta| = this (in b), not at
-            exactly 0, so that round-off cannot put a restart on the wrong side; it must
-            exceed event_tol and round-off, and is far below anything physical.
-        energy_stop: end a run early, as not climbed, once it provably cannot climb: its
-            energy (non-increasing while the torque is constant) is below the lowest
-            potential on a line theta = const that it would have to cross (see
-            `_physics.barrier`). Only for step inputs (and ramps past their cap).
-        energy_margin: how far below that barrier the energy must be (over m g b), to
-            cover the integration error in the energy and the barrier's minimisation.
-    """
-
-    rtol: float = 1e-7
-    atol: float = 1e-9
-    max_steps: int = 20_000
-    chunk_steps: int = 16
-    max_switches: int = 200
-    dtmax_fraction: float = 0.1
-    event_tol: float = 1e-13
-    contact_hysteresis: float = 1e-11
-    energy_stop: bool = True
-    energy_margin: float = 1e-6
+from ..model.equilibrium import equilibrium
+from ..model.geometry import floor_penetration
+from ..model.groups import Groups
+from ..model.inputs import applied_torque
+from ..model.physics import corner_forces, vector_field
+from .energy_stop import EnergyStop, cannot_climb, energy_stop_setup
+from .settings import SolverSettings
+from .status import Status
 
 
 class RunResult(eqx.Module):
@@ -115,6 +60,27 @@ class RunResult(eqx.Module):
     energy_stop: jax.Array
 
 
+class Extremes(eqx.Module):
+    """Running extremes of a run at its accepted steps (non-dimensional)."""
+
+    max_compression: jax.Array  # largest radial compression c
+    max_mu_c: jax.Array  # largest friction factor needed at the corner, where F_N > 0
+    min_F_N: jax.Array  # smallest corner normal force F_N
+
+    def merge(self, other: Extremes) -> Extremes:
+        """The extremes over both."""
+        return Extremes(
+            max_compression=jnp.maximum(self.max_compression, other.max_compression),
+            max_mu_c=jnp.maximum(self.max_mu_c, other.max_mu_c),
+            min_F_N=jnp.minimum(self.min_F_N, other.min_F_N),
+        )
+
+    @staticmethod
+    def none() -> Extremes:
+        """The extremes of no step at all (the identity of `merge`)."""
+        return Extremes(jnp.array(-jnp.inf), jnp.array(-jnp.inf), jnp.array(jnp.inf))
+
+
 def empty_result() -> RunResult:
     """A placeholder RunResult (zeros) with the right structure, for loop carries."""
     i, f = jnp.array(0, jnp.int32), jnp.array(0.0)
@@ -136,15 +102,10 @@ def empty_result() -> RunResult:
 
 
 # ----------------------------------------------------------------------------- solver
-def _diagnostics(t, y, args):
+def _diagnostics(t, y, args) -> Extremes:
     p, torque_input, _ = args
     fn, _, mu = corner_forces(y, applied_torque(p, torque_input, t), p)
-    return jnp.stack([y[1], jnp.where(fn > 0, mu, -jnp.inf), fn])
-
-
-def _merge(a, b):
-    """Running (max c, max mu_c, min F_N)."""
-    return jnp.stack([jnp.maximum(a[0], b[0]), jnp.maximum(a[1], b[1]), jnp.minimum(a[2], b[2])])
+    return Extremes(max_compression=y[1], max_mu_c=jnp.where(fn > 0, mu, -jnp.inf), min_F_N=fn)
 
 
 class _Track(eqx.Module):
@@ -153,7 +114,7 @@ class _Track(eqx.Module):
     dt: jax.Array
     t: jax.Array
     y: jax.Array
-    extremes: jax.Array
+    extremes: Extremes
 
 
 class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
@@ -201,7 +162,7 @@ class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
             dt=t1 - t0,
             t=jnp.asarray(t1),
             y=y1,
-            extremes=_merge(track.extremes, _diagnostics(t1, y1, args)),
+            extremes=track.extremes.merge(_diagnostics(t1, y1, args)),
         )
         return y1, err, dense, (inner, track), result
 
@@ -246,7 +207,22 @@ def _fresh_controller_state(p, settings, t0, y0, args):
     return jax.tree.map(jnp.asarray, cs)
 
 
-def _chunk(s, t1, p, torque_input, settings: SolverSettings, save_steps: bool):
+class _Segment(eqx.Module):
+    """How one chunk ended: its end (the event time or the last accepted step), which event
+    ended it, diffrax's result code, the carried solver state, and (when saving) its steps."""
+
+    t: jax.Array
+    y: jax.Array
+    floor_hit: jax.Array
+    top_hit: jax.Array
+    result: dfx.RESULTS
+    solver_state: tuple
+    controller_state: tuple
+    steps: jax.Array
+    traj: tuple | None
+
+
+def _chunk(s, t1, p, torque_input, settings: SolverSettings, save_steps: bool) -> _Segment:
     """Integrate the current regime for at most `settings.chunk_steps` steps.
 
     The solver's and the step-size controller's states and the step size are carried from
@@ -311,7 +287,7 @@ def _chunk(s, t1, p, torque_input, settings: SolverSettings, save_steps: bool):
     t_end = jnp.where(hit, ts_end[-1], track.t)
     y_end = jnp.where(hit, ys_end[-1], track.y)
     top_first = jnp.abs(_top_value(y_end)) <= jnp.abs(_floor_value(y_end, p, s.contact))
-    return dict(
+    return _Segment(
         t=t_end,
         y=y_end,
         floor_hit=hit & ~top_first,
@@ -335,17 +311,12 @@ class _State(eqx.Module):
     n_switches: jax.Array
     t_liftoff: jax.Array
     t_top: jax.Array
-    extremes: jax.Array
+    extremes: Extremes
     steps: jax.Array
     liftoff_torque: jax.Array
     max_switch_delta: jax.Array
     energy_stop: jax.Array
-    # the energy-stop test: from time `const_from` the torque is `const_torque`, and a run
-    # with theta > walls_theta[i] and energy below walls[i] cannot climb
-    const_from: jax.Array
-    const_torque: jax.Array
-    walls_theta: jax.Array
-    walls: jax.Array
+    stop_test: EnergyStop
     # integrator carry between chunks
     dt: jax.Array
     restart: jax.Array
@@ -354,30 +325,20 @@ class _State(eqx.Module):
     controller_state: tuple
 
 
-def _constant_torque(torque_input):
-    """(time from which the input is constant, that constant), or (inf, 0) if never."""
-    if not isinstance(torque_input, TorqueInput):
-        return jnp.array(jnp.inf), jnp.array(0.0)
-    ti = torque_input
-    capped = (ti.rate > 0) & jnp.isfinite(ti.cap)
-    never = jnp.array(jnp.inf)
-    t_from = jnp.where(
-        ti.rate == 0, 0.0, jnp.where(capped, jnp.maximum((ti.cap - ti.start) / ti.rate, 0.0), never)
-    )
-    level = jnp.where(ti.rate == 0, jnp.minimum(ti.start, ti.cap), jnp.where(capped, ti.cap, 0.0))
-    return t_from, level
-
-
-def _cannot_climb(s, p, settings: SolverSettings):
+def _cannot_climb(s: _State, p: Groups, settings: SolverSettings) -> jax.Array:
     """True where the run provably cannot climb any more (see SolverSettings.energy_stop)."""
     if not settings.energy_stop:
         return jnp.array(False)
-    e = energy(s.y, p, s.const_torque, s.contact)
-    barrier_ahead = jnp.max(jnp.where(s.walls_theta < s.y[0], s.walls, -jnp.inf))
-    return (s.t >= s.const_from) & (e < barrier_ahead - settings.energy_margin)
+    return cannot_climb(s.stop_test, s.t, s.y, s.contact, p, settings.energy_margin)
 
 
-def _initial_state(p: Groups, torque_input, settings: SolverSettings):
+def _with_energy_stop(s: _State, p: Groups, settings: SolverSettings) -> _State:
+    """`s`, ended as not climbed if it is running and provably cannot climb."""
+    stop = ~s.done & _cannot_climb(s, p, settings)
+    return dataclasses.replace(s, done=s.done | stop, energy_stop=stop)
+
+
+def initial_state(p: Groups, torque_input, settings: SolverSettings) -> _State:
     q0, residual = equilibrium(p, p.efficiency * p.preload_mgb)
     y0 = jnp.concatenate([q0, jnp.zeros(2)])
     delta0 = floor_penetration(q0, p)
@@ -393,14 +354,6 @@ def _initial_state(p: Groups, torque_input, settings: SolverSettings):
     t0 = jnp.array(0.0)
     args = (p, torque_input, jnp.array(True))
     solver_state = jax.tree.map(jnp.asarray, _SOLVER.init(_TERM, t0, t0 + _DT_FIRST, y0, args))
-    const_from, const_torque = _constant_torque(torque_input)
-    # what the wheel gets; a lagged torque is never constant
-    const_from = jnp.where(p.lag > 0, jnp.inf, const_from)
-    const_torque = p.efficiency * const_torque
-    if settings.energy_stop:
-        walls_theta, walls = barrier(p, const_torque, q0)
-    else:
-        walls_theta = walls = jnp.full(1, -jnp.inf)
     s = _State(
         t=t0,
         y=y0,
@@ -411,82 +364,82 @@ def _initial_state(p: Groups, torque_input, settings: SolverSettings):
         n_switches=jnp.array(0, jnp.int32),
         t_liftoff=nan,
         t_top=nan,
-        extremes=jnp.array([-jnp.inf, -jnp.inf, jnp.inf]),
+        extremes=Extremes.none(),
         steps=jnp.array(0, jnp.int32),
         liftoff_torque=nan,
         max_switch_delta=jnp.array(0.0),
         energy_stop=jnp.array(False),
-        const_from=const_from,
-        const_torque=const_torque,
-        walls_theta=walls_theta,
-        walls=walls,
+        stop_test=energy_stop_setup(p, torque_input, q0, settings.energy_stop),
         dt=jnp.array(_DT_FIRST),
         restart=jnp.array(True),
         regime_steps=jnp.array(0, jnp.int32),
         solver_state=solver_state,
         controller_state=_fresh_controller_state(p, settings, t0, y0, args),
     )
-    stop = ok & _cannot_climb(s, p, settings)
-    return eqx.tree_at(lambda s: (s.done, s.energy_stop), s, (s.done | stop, stop))
+    return _with_energy_stop(s, p, settings)
 
 
-def _advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
-    """One chunk from the current state, and the bookkeeping of what ended it."""
-    t1 = jnp.where(s.done, s.t, horizon)  # a finished lane of a batch does no work
-    seg = _chunk(s, t1, p, torque_input, settings, save_steps)
+def _status(seg: _Segment, regime_steps, settings: SolverSettings) -> jax.Array:
+    """The status after a chunk (before the switch count is checked)."""
     R = dfx.RESULTS
-    finite = jnp.all(jnp.isfinite(seg["y"]))
-    chunk_full = seg["result"] == R.max_steps_reached
-    solved = (seg["result"] == R.successful) | (seg["result"] == R.event_occurred) | chunk_full
-    regime_steps = s.regime_steps + seg["steps"].astype(jnp.int32)
-    status = jnp.select(
+    finite = jnp.all(jnp.isfinite(seg.y))
+    chunk_full = seg.result == R.max_steps_reached
+    solved = (seg.result == R.successful) | (seg.result == R.event_occurred) | chunk_full
+    return jnp.select(
         [~finite, regime_steps > settings.max_steps, ~solved],
         [Status.NONFINITE, Status.STEP_LIMIT, Status.SOLVER_FAILURE],
         Status.OK,
     ).astype(jnp.int32)
+
+
+def advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
+    """One chunk from the current state, and the bookkeeping of what ended it."""
+    t1 = jnp.where(s.done, s.t, horizon)  # a finished lane of a batch does no work
+    seg = _chunk(s, t1, p, torque_input, settings, save_steps)
+    regime_steps = s.regime_steps + seg.steps.astype(jnp.int32)
+    status = _status(seg, regime_steps, settings)
     failed = status != Status.OK
-    top = seg["top_hit"] & ~failed
-    switch = seg["floor_hit"] & ~top & ~failed
+    top = seg.top_hit & ~failed
+    switch = seg.floor_hit & ~top & ~failed
     liftoff = switch & s.contact
     n_switches = s.n_switches + switch.astype(jnp.int32)
     too_many = n_switches > settings.max_switches
     status = jnp.where(too_many & ~failed, Status.TOO_MANY_SWITCHES, status).astype(jnp.int32)
-    torque_now = torque_input(seg["t"])
-    delta = jnp.abs(floor_penetration(seg["y"][:2], p))
-    horizon_reached = ~chunk_full & ~seg["floor_hit"] & ~seg["top_hit"]
-    track = seg["solver_state"][1]
+    delta = jnp.abs(floor_penetration(seg.y[:2], p))
+    chunk_full = seg.result == dfx.RESULTS.max_steps_reached
+    horizon_reached = ~chunk_full & ~seg.floor_hit & ~seg.top_hit
+    track = seg.solver_state[1]
     new = dataclasses.replace(
         s,
-        t=seg["t"],
-        y=seg["y"],
+        t=seg.t,
+        y=seg.y,
         contact=jnp.where(switch, ~s.contact, s.contact),
         done=top | failed | too_many | horizon_reached,
         climbed=top,
         status=status,
         n_switches=n_switches,
-        t_liftoff=jnp.where(liftoff & jnp.isnan(s.t_liftoff), seg["t"], s.t_liftoff),
-        t_top=jnp.where(top, seg["t"], s.t_top),
-        extremes=_merge(s.extremes, track.extremes),
-        steps=s.steps + seg["steps"].astype(jnp.int32),
-        liftoff_torque=jnp.where(liftoff, torque_now, s.liftoff_torque),
+        t_liftoff=jnp.where(liftoff & jnp.isnan(s.t_liftoff), seg.t, s.t_liftoff),
+        t_top=jnp.where(top, seg.t, s.t_top),
+        extremes=s.extremes.merge(track.extremes),
+        steps=s.steps + seg.steps.astype(jnp.int32),
+        liftoff_torque=jnp.where(liftoff, torque_input(seg.t), s.liftoff_torque),
         max_switch_delta=jnp.where(
             switch, jnp.maximum(s.max_switch_delta, delta), s.max_switch_delta
         ),
         dt=track.dt,
         restart=switch,
         regime_steps=jnp.where(switch, 0, regime_steps).astype(jnp.int32),
-        solver_state=seg["solver_state"],
-        controller_state=seg["controller_state"],
+        solver_state=seg.solver_state,
+        controller_state=seg.controller_state,
     )
-    stop = ~new.done & _cannot_climb(new, p, settings)
-    new = eqx.tree_at(lambda s: (s.done, s.energy_stop), new, (new.done | stop, stop))
+    new = _with_energy_stop(new, p, settings)
     # A lane that was already done keeps its state unchanged.
     new = jax.tree.map(lambda a, b: jnp.where(s.done, a, b), s, new)
-    return new, seg["traj"]
+    return new, seg.traj
 
 
-def _result(s: _State) -> RunResult:
-    sep = (s.status == Status.OK) & (s.extremes[2] < 0)
+def final_result(s: _State) -> RunResult:
+    sep = (s.status == Status.OK) & (s.extremes.min_F_N < 0)
     status = jnp.where(sep, Status.CORNER_SEPARATION, s.status).astype(jnp.int32)
     return RunResult(
         climbed=s.climbed,
@@ -495,9 +448,9 @@ def _result(s: _State) -> RunResult:
         t_liftoff=s.t_liftoff,
         t_top=s.t_top,
         n_switches=s.n_switches,
-        max_compression=s.extremes[0],
-        max_mu_c=s.extremes[1],
-        min_F_N=s.extremes[2],
+        max_compression=s.extremes.max_compression,
+        max_mu_c=s.extremes.max_mu_c,
+        min_F_N=s.extremes.min_F_N,
         steps=s.steps,
         liftoff_torque=s.liftoff_torque,
         max_switch_delta=s.max_switch_delta,
@@ -511,61 +464,13 @@ def simulate(p: Groups, torque_input, horizon, settings: SolverSettings = Solver
 
     Pure and traceable: wrap in `jax.jit` / `jax.vmap` (see `simulate_jit`).
     """
-    s0 = _initial_state(p, torque_input, settings)
+    s0 = initial_state(p, torque_input, settings)
     s = jax.lax.while_loop(
         lambda s: ~s.done,
-        lambda s: _advance(s, p, torque_input, horizon, settings, False)[0],
+        lambda s: advance(s, p, torque_input, horizon, settings, False)[0],
         s0,
     )
-    return _result(s)
+    return final_result(s)
 
 
 simulate_jit = jax.jit(simulate, static_argnames="settings")
-
-
-def simulate_pool(
-    p: Groups, torque_input, horizon, settings: SolverSettings = SolverSettings(), lanes=64
-):
-    """`simulate` for a batch of N runs (every leaf of p, torque_input and horizon has a
-    leading axis N) on a pool of `lanes` vmapped lanes: a lane whose run has ended takes
-    the next run of the queue at once, so the batch waits for its slowest run only at the
-    end of the queue, not at every run. Results are those of `simulate`, run by run.
-    """
-    n = jax.tree.leaves(p)[0].shape[0]
-    lanes = min(lanes, n)
-    init = jax.vmap(lambda p, ti: _initial_state(p, ti, settings))(p, torque_input)
-    results = jax.vmap(lambda _: empty_result())(jnp.arange(n))
-
-    def take(tree, idx):
-        return jax.tree.map(lambda x: x[idx], tree)
-
-    advance = jax.vmap(lambda s, p, ti, h: _advance(s, p, ti, h, settings, False)[0])
-    first = jnp.arange(lanes)
-
-    def more(carry):
-        return jnp.any(carry[2])
-
-    def round_(carry):
-        state, task, active, results, queued = carry
-        state = advance(state, take(p, task), take(torque_input, task), horizon[task])
-        finished = active & state.done
-        results = jax.tree.map(
-            lambda r, x: r.at[jnp.where(finished, task, n)].set(x, mode="drop"),
-            results,
-            jax.vmap(_result)(state),
-        )
-        # Each finished lane takes the next queued run, in lane order.
-        new_task = queued + jnp.cumsum(finished) - 1
-        refill = finished & (new_task < n)
-        task = jnp.where(refill, new_task, task)
-        fresh = take(init, jnp.minimum(new_task, n - 1))
-        state = jax.tree.map(
-            lambda a, b: jnp.where(refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-            fresh,
-            state,
-        )
-        active = jnp.where(finished, refill, active)
-        return state, task, active, results, queued + jnp.sum(finished)
-
-    carry = (take(init, first), first, jnp.ones(lanes, bool), results, jnp.array(lanes))
-    return jax.lax.while_loop(more, round_, carry)[3]

@@ -1,21 +1,22 @@
-"""Pictures. Headless (Agg): nothing here needs a display."""
+"""Pictures of results and time series. Figures are made without pyplot (no backend, no
+display, no global state); each function saves its figure and returns it."""
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import pandas as pd  # noqa: E402
-
-from ._io import atomic_write_bytes  # noqa: E402
+from ..errors import UserError
+from .io import atomic_write_bytes
 
 
-def plot_trajectory(si: pd.DataFrame, path, title: str = "") -> None:
+def plot_trajectory(si: pd.DataFrame, path, title: str = "") -> Figure:
     """A Fig. 4/5/6-style picture of an SI trajectory (`trajectory_to_si` output):
     compressions, vertical force components, energies, and the friction factor needed."""
     t = si["t_s"]
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
+    fig = Figure(figsize=(11, 7.5))
+    ax = fig.subplots(2, 2, sharex=True)
     a = ax[0, 0]
     a.plot(t, 1e3 * si["c_m"], label="radial compression $c$")
     a.plot(t, 1e3 * si["delta_m"].where(si["contact"]), label=r"floor compression $\delta$")
@@ -51,9 +52,7 @@ def plot_trajectory(si: pd.DataFrame, path, title: str = "") -> None:
         if len(off):
             a.axvline(t[off[0]], color="r", lw=0.8, ls=":")
     fig.suptitle(title)
-    fig.tight_layout()
-    atomic_write_bytes(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-    plt.close(fig)
+    return _save(fig, path)
 
 
 #: Axis labels in the paper's symbols.
@@ -85,15 +84,16 @@ def _fixed_title(meta, used):
     return meta.get("title", "") + ("\n" + ", ".join(fixed) if fixed else "")
 
 
-def _save(fig, path):
+def _save(fig: Figure, path) -> Figure:
     fig.tight_layout()
     atomic_write_bytes(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-    plt.close(fig)
+    return fig
 
 
-def plot_curves(df, meta, x, hue, y, path):
+def plot_curves(df, meta, x, hue, y, path) -> Figure:
     """Curves of y against x, one per hue value, with the static torque dashed."""
-    fig, ax = plt.subplots(figsize=(7.5, 5))
+    fig = Figure(figsize=(7.5, 5))
+    ax = fig.subplots()
     groups = [(None, df)] if hue is None else list(df.groupby(hue, sort=True))
     inputs = sorted(df["input"].unique()) if "input" in df else [None]
     for i, (hv, sub) in enumerate(groups):
@@ -122,14 +122,13 @@ def plot_curves(df, meta, x, hue, y, path):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(_fixed_title(meta, {x, hue}), fontsize=9)
-    _save(fig, path)
+    return _save(fig, path)
 
 
-def plot_maps(df, meta, x, y, fields, path):
+def plot_maps(df, meta, x, y, fields, path) -> Figure:
     """Filled contour maps with labelled contours, one panel per field."""
-    import numpy as np
-
-    fig, axes = plt.subplots(1, len(fields), figsize=(6.2 * len(fields), 5), squeeze=False)
+    fig = Figure(figsize=(6.2 * len(fields), 5))
+    axes = fig.subplots(1, len(fields), squeeze=False)
     xs, ys = np.sort(df[x].unique()), np.sort(df[y].unique())
     for ax, field in zip(axes[0], fields, strict=True):
         z = df.pivot_table(index=y, columns=x, values=field, aggfunc="first")
@@ -159,14 +158,13 @@ def plot_maps(df, meta, x, y, fields, path):
             ax.set_yscale("log")
         ax.set_title(label, fontsize=10)
     fig.suptitle(_fixed_title(meta, {x, y}), fontsize=9)
-    _save(fig, path)
+    return _save(fig, path)
 
 
-def plot_climb_map(df, meta, x, y, path):
+def plot_climb_map(df, meta, x, y, path) -> Figure:
     """Where the cart climbs on (x, torque), coloured by the time to the top."""
-    import numpy as np
-
-    fig, ax = plt.subplots(figsize=(7.5, 5))
+    fig = Figure(figsize=(7.5, 5))
+    ax = fig.subplots()
     xs, ys = np.sort(df[x].unique()), np.sort(df[y].unique())
     top = df.pivot_table(index=y, columns=x, values="t_top", aggfunc="first")
     top = top.reindex(index=ys, columns=xs).to_numpy(dtype=float)
@@ -190,13 +188,11 @@ def plot_climb_map(df, meta, x, y, path):
     ax.set_xlabel(LABELS.get(x, x))
     ax.set_ylabel(LABELS.get(y, y))
     ax.set_title(_fixed_title(meta, {x, y}), fontsize=9)
-    _save(fig, path)
+    return _save(fig, path)
 
 
-def plot_result(df, meta, path, x=None, y=None, hue=None):
+def plot_result(df: pd.DataFrame, meta: dict, path, x=None, y=None, hue=None) -> Figure:
     """The right picture for a study's results (see `ndsweep plot --help`)."""
-    from ._errors import UserError
-
     kind = meta["kind"]
     axes = [a for a, v in meta["axes"].items() if len(v) > 1]
     defaults = meta.get("plot", {})
@@ -209,15 +205,13 @@ def plot_result(df, meta, path, x=None, y=None, hue=None):
     style = defaults.get("style", "map" if kind == "climb_map" else "curves")
     if kind == "climb_map":
         torque_axis = "T_ratio" if "T_ratio" in meta["axes"] else "T_mgb"
-        plot_climb_map(df, meta, x, y or torque_axis, path)
-        return
+        return plot_climb_map(df, meta, x, y or torque_axis, path)
     if style == "map" and hue is None:
         y2 = y or defaults.get("y") or next((a for a in axes if a != x), None)
         if y2 is None:
             raise UserError("a map needs two varying axes (--x and --y)")
         fields = ["min_torque_mgb", "max_mu_c"] if kind == "min_torque" else ["static_torque_mgb"]
-        plot_maps(df, meta, x, y2, fields, path)
-        return
+        return plot_maps(df, meta, x, y2, fields, path)
     hue = hue or defaults.get("hue") or next((a for a in axes if a != x), None)
     value = y or ("min_torque_mgb" if kind == "min_torque" else "static_torque_mgb")
     others = [a for a in axes if a not in (x, hue)]
@@ -226,4 +220,4 @@ def plot_result(df, meta, path, x=None, y=None, hue=None):
             f"axes {', '.join(others)} also vary: choose --x and --hue, or run a "
             f"study that fixes them"
         )
-    plot_curves(df, meta, x, hue, value, path)
+    return plot_curves(df, meta, x, hue, value, path)

@@ -1,4 +1,4 @@
-"""Non-dimensional groups of the elastic-wheel model (MODEL.md, "Non-dimensional form").
+"""Non-dimensional groups of the elastic-wheel model (docs/model.md, "Non-dimensional form").
 
 Length unit b (wheelbase), mass unit m, time unit sqrt(b/g). Everything the simulation
 needs is a function of these groups, so two carts with equal groups behave identically.
@@ -9,6 +9,8 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+
+from .effects import EFFECT_BY_GROUP
 
 #: Names of the groups, in a fixed order (this is also their column order in results).
 GROUP_NAMES = (
@@ -26,9 +28,12 @@ GROUP_NAMES = (
     "efficiency",
     "lag",
 )
-#: The groups of the optional effects (ndsweep.effects), and their neutral values: at
-#: these the model is exactly the paper's.
-EFFECT_NEUTRAL = {"friction_mgb": 0.0, "stiffening": 0.0, "efficiency": 1.0, "lag": 0.0}
+#: The groups of the optional effects and their neutral values (from the effects registry).
+EFFECT_NEUTRAL: dict[str, float] = {g: e.neutral for g, e in EFFECT_BY_GROUP.items()}
+
+
+def _f64(x) -> jax.Array:
+    return jnp.asarray(x, dtype=jnp.float64)
 
 
 class Groups(eqx.Module):
@@ -49,6 +54,8 @@ class Groups(eqx.Module):
         lag: first-order lag of the applied torque behind the commanded one, tau/sqrt(b/g).
         clamp_floor: 1.0 to clamp the floor spring-damper force at zero (it cannot pull),
             0.0 for the paper's unclamped spring-damper (the default).
+
+    The effect groups default to their neutral values (`ndsweep.model.effects`).
     """
 
     h_r: jax.Array
@@ -77,33 +84,35 @@ class Groups(eqx.Module):
         D,
         I_mb2,
         preload_mgb,
-        friction_mgb=0.0,
-        stiffening=0.0,
-        efficiency=1.0,
-        lag=0.0,
+        friction_mgb=None,
+        stiffening=None,
+        efficiency=None,
+        lag=None,
         clamp_floor=0.0,
     ):
-        as_f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
-        self.h_r, self.b_r, self.cx_b, self.cy_b = map(as_f, (h_r, b_r, cx_b, cy_b))
-        self.K, self.K_v, self.D, self.I_mb2 = map(as_f, (K, K_v, D, I_mb2))
-        self.preload_mgb = as_f(preload_mgb)
-        self.friction_mgb, self.stiffening = as_f(friction_mgb), as_f(stiffening)
-        self.efficiency, self.lag = as_f(efficiency), as_f(lag)
-        self.clamp_floor = as_f(clamp_floor)
+        self.h_r, self.b_r, self.cx_b, self.cy_b = map(_f64, (h_r, b_r, cx_b, cy_b))
+        self.K, self.K_v, self.D, self.I_mb2 = map(_f64, (K, K_v, D, I_mb2))
+        self.preload_mgb = _f64(preload_mgb)
+        effects = dict(
+            friction_mgb=friction_mgb, stiffening=stiffening, efficiency=efficiency, lag=lag
+        )
+        for name, value in effects.items():
+            setattr(self, name, _f64(EFFECT_NEUTRAL[name] if value is None else value))
+        self.clamp_floor = _f64(clamp_floor)
 
     # Derived lengths, in units of b.
     @property
-    def r(self):
+    def r(self) -> jax.Array:
         """Undeformed wheel radius r/b."""
         return 1.0 / self.b_r
 
     @property
-    def h(self):
+    def h(self) -> jax.Array:
         """Step height h/b."""
         return self.h_r / self.b_r
 
     @property
-    def e(self):
+    def e(self) -> jax.Array:
         """Height of the wheel centre above the step corner on the lower floor, (r - h)/b."""
         return self.r - self.h
 

@@ -12,7 +12,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ._errors import UserError
+from ..errors import UserError
 
 METADATA_KEY = b"ndsweep"
 

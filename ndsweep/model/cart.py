@@ -1,4 +1,5 @@
-"""Cart files (TOML, SI units), their validation, and conversion to non-dimensional groups."""
+"""Cart files (TOML, SI units), their validation, and conversion to non-dimensional groups
+(docs/model.md, "Non-dimensional form")."""
 
 from __future__ import annotations
 
@@ -7,8 +8,10 @@ import math
 import tomllib
 from pathlib import Path
 
-from ._errors import UserError
-from ._groups import Groups
+from ..errors import UserError
+from .effects import EFFECT_BY_KEY
+from .groups import Groups
+from .units import Units
 
 #: Cart keys, their SI units and a one-line meaning (used for validation and messages).
 CART_KEYS = {
@@ -29,15 +32,28 @@ CART_KEYS = {
     "motor_lag": ("s", "first-order lag tau of the applied torque (motor_lag)"),
     "tire_stiffening": ("-", "tire stiffening beta: k_c c (1 + beta c/r) (tire_stiffening)"),
 }
-#: Keys that may be left out, with their defaults.
+STANDARD_GRAVITY = 9.81
+#: Keys that may be left out, with their defaults (an effect's is its neutral value).
 OPTIONAL_DEFAULTS = {
-    "gravity": 9.81,
-    "friction_torque": 0.0,
-    "drive_efficiency": 1.0,
-    "motor_lag": 0.0,
-    "tire_stiffening": 0.0,
+    "gravity": STANDARD_GRAVITY,
+    **{k: e.neutral for k, e in EFFECT_BY_KEY.items()},
 }
 _OPTIONAL_TEXT_KEYS = ("name",)
+#: The group each cart key becomes, and the kind of quantity it is (`Units`). The mass,
+#: wheelbase and g are the units themselves; the wheel radius enters as b/r and h/r.
+CART_GROUPS = {
+    "cm_behind": ("cx_b", "length"),
+    "cm_above": ("cy_b", "length"),
+    "k_radial": ("K", "stiffness"),
+    "k_vertical": ("K_v", "stiffness"),
+    "damping": ("D", "damping"),
+    "pitch_inertia": ("I_mb2", "inertia"),
+    "preload": ("preload_mgb", "torque"),
+    "friction_torque": ("friction_mgb", "torque"),
+    "tire_stiffening": ("stiffening", "none"),
+    "drive_efficiency": ("efficiency", "none"),
+    "motor_lag": ("lag", "time"),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,11 +71,11 @@ class Cart:
     k_vertical: float
     damping: float
     preload: float
-    gravity: float = 9.81
-    friction_torque: float = 0.0
-    drive_efficiency: float = 1.0
-    motor_lag: float = 0.0
-    tire_stiffening: float = 0.0
+    gravity: float = OPTIONAL_DEFAULTS["gravity"]
+    friction_torque: float = OPTIONAL_DEFAULTS["friction_torque"]
+    drive_efficiency: float = OPTIONAL_DEFAULTS["drive_efficiency"]
+    motor_lag: float = OPTIONAL_DEFAULTS["motor_lag"]
+    tire_stiffening: float = OPTIONAL_DEFAULTS["tire_stiffening"]
     name: str = ""
 
     def __post_init__(self):
@@ -97,21 +113,17 @@ class Cart:
                 f"({self.wheelbase} m): the centre of mass would lie behind the rear wheel"
             )
 
-    # Units of the non-dimensional form.
     @property
-    def torque_unit(self) -> float:
-        """m g b [N m]."""
-        return self.mass * self.gravity * self.wheelbase
-
-    @property
-    def time_unit(self) -> float:
-        """sqrt(b/g) [s]."""
-        return math.sqrt(self.wheelbase / self.gravity)
+    def units(self) -> Units:
+        """The units of the non-dimensional form: mass m, length b, gravity g."""
+        return Units(mass=self.mass, length=self.wheelbase, gravity=self.gravity)
 
     def replace(self, **changes) -> Cart:
+        """A copy with some keys changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, float]:
+        """Every numeric cart key and its value."""
         return {k: getattr(self, k) for k in CART_KEYS}
 
 
@@ -129,50 +141,32 @@ def check_step_height(cart: Cart, step_height: float) -> None:
 def to_groups(cart: Cart, step_height: float, clamp_floor: bool = False) -> Groups:
     """The non-dimensional groups of a cart on a step of height `step_height` [m]."""
     check_step_height(cart, step_height)
-    m, g, b, r = cart.mass, cart.gravity, cart.wheelbase, cart.wheel_radius
+    u = cart.units
     return Groups(
-        h_r=step_height / r,
-        b_r=b / r,
-        cx_b=cart.cm_behind / b,
-        cy_b=cart.cm_above / b,
-        K=cart.k_radial * b / (m * g),
-        K_v=cart.k_vertical * b / (m * g),
-        D=cart.damping * math.sqrt(b / g) / m,
-        I_mb2=cart.pitch_inertia / (m * b**2),
-        preload_mgb=cart.preload / (m * g * b),
-        friction_mgb=cart.friction_torque / (m * g * b),
-        stiffening=cart.tire_stiffening,
-        efficiency=cart.drive_efficiency,
-        lag=cart.motor_lag / math.sqrt(b / g),
+        h_r=step_height / cart.wheel_radius,
+        b_r=cart.wheelbase / cart.wheel_radius,
+        **{g: u.to_nd(getattr(cart, key), kind) for key, (g, kind) in CART_GROUPS.items()},
         clamp_floor=1.0 if clamp_floor else 0.0,
     )
 
 
-def from_groups(groups: Groups, mass: float, wheelbase: float, gravity: float = 9.81):
+def from_groups(
+    groups: Groups, mass: float, wheelbase: float, gravity: float = STANDARD_GRAVITY
+) -> tuple[Cart, float]:
     """A dimensional cart and step height [m] with the given groups, mass, wheelbase and g.
 
     Returns:
         (cart, step_height)
     """
     gd = groups.as_dict()
-    m, b, g = mass, wheelbase, gravity
-    r = b / gd["b_r"]
+    u = Units(mass=mass, length=wheelbase, gravity=gravity)
+    r = wheelbase / gd["b_r"]
     cart = Cart(
-        mass=m,
-        wheelbase=b,
+        mass=mass,
+        wheelbase=wheelbase,
         wheel_radius=r,
-        cm_behind=gd["cx_b"] * b,
-        cm_above=gd["cy_b"] * b,
-        pitch_inertia=gd["I_mb2"] * m * b**2,
-        k_radial=gd["K"] * m * g / b,
-        k_vertical=gd["K_v"] * m * g / b,
-        damping=gd["D"] * m / math.sqrt(b / g),
-        preload=gd["preload_mgb"] * m * g * b,
-        gravity=g,
-        friction_torque=gd["friction_mgb"] * m * g * b,
-        drive_efficiency=gd["efficiency"],
-        motor_lag=gd["lag"] * math.sqrt(b / g),
-        tire_stiffening=gd["stiffening"],
+        gravity=gravity,
+        **{key: u.to_si(gd[g], kind) for key, (g, kind) in CART_GROUPS.items()},
     )
     return cart, gd["h_r"] * r
 
@@ -202,20 +196,3 @@ def load_cart(path: str | Path, overrides: dict | None = None) -> Cart:
         raise UserError(f"{path}: not valid TOML ({err})") from None
     data.update(overrides or {})
     return parse_cart_dict(data, source=str(path))
-
-
-def parse_set_options(items: list[str] | None) -> dict:
-    """Parse CLI `--set key=value` items into a dict of floats."""
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep:
-            raise UserError(f"--set expects key=value, got '{item}'")
-        if key not in CART_KEYS:
-            raise UserError(f"--set: unknown cart key '{key}' (known: {', '.join(CART_KEYS)})")
-        try:
-            out[key] = float(value)
-        except ValueError:
-            raise UserError(f"--set {key}: '{value}' is not a number") from None
-    return out

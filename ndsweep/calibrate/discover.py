@@ -1,0 +1,219 @@
+"""Calibration and discrepancy discovery against measured thresholds: the public entry
+points `calibrate` and `discover`, and their typed reports."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import pandas as pd
+
+from ..config import ensure_configured
+from ..engine.settings import SolverSettings
+from ..errors import UserError
+from ..model.cart import Cart, load_cart
+from ..model.effects import EFFECTS, get_effect
+from .data import read_measurements
+from .decision import decide as _decide
+from .decision import trends
+from .fitting import Fit, fit
+from .params import make_param
+from .predict import FIT_SETTINGS
+
+
+def _inputs(data, cart, free: Sequence[str], sd: float | None) -> tuple[pd.DataFrame, Cart]:
+    """(validated rows, cart) from paths or ready objects; bad free keys are named first."""
+    if not isinstance(cart, Cart):
+        cart = load_cart(cart)
+    for k in free:
+        make_param(cart, k)
+    if not isinstance(data, pd.DataFrame):
+        data = read_measurements(data, cart, sd)
+    return data, cart
+
+
+def _row_table(rows: pd.DataFrame, base: Fit, after: Fit) -> list[dict]:
+    return [
+        dict(
+            label=r.label,
+            step_height_m=r.step_height_m,
+            input=r.input,
+            ramp_rate_Nm_s=None if math.isnan(r.ramp_rate_Nm_s) else r.ramp_rate_Nm_s,
+            measured_Nm=r.torque_Nm,
+            sd_Nm=r.torque_sd_Nm,
+            baseline_Nm=float(sb),
+            augmented_Nm=float(sa),
+            z_before=float(zb),
+            z_after=float(za),
+        )
+        for r, sb, sa, zb, za in zip(
+            rows.itertuples(), base.simulated, after.simulated, base.z, after.z, strict=True
+        )
+    ]
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationReport:
+    """What `calibrate` found.
+
+    Attributes:
+        cart: the fitted cart (the free keys at their fitted values).
+        fit: the fit (values, 1-sigma uncertainties, residuals, scores).
+        rows: one dict per measured row: label, measured_Nm, sd_Nm, simulated_Nm, z.
+    """
+
+    cart: Cart
+    fit: Fit
+    rows: list[dict]
+
+    def to_dict(self) -> dict:
+        """The report as plain JSON-able data."""
+        return dict(fit=self.fit.as_dict(), rows=self.rows, cart=self.cart.to_dict())
+
+
+@dataclasses.dataclass(frozen=True)
+class DiscoveryReport:
+    """What `discover` found: the fields of report.json, and the fits behind them.
+
+    Attributes:
+        named_effect: the missing effect's name, "none" or "ambiguous".
+        reason: why, in one sentence.
+        criterion: "AICc" or "BIC".
+        leading: the candidates within reach of the best.
+        gap_before, gap_after: RMS of z = (simulated - measured)/sd, baseline and augmented.
+        gap_before_cv, gap_after_cv: the same for leave-one-condition-out predictions.
+        baseline: the baseline fit, with where it disagrees (`disagreement`).
+        candidates: one fit per candidate effect.
+        rows: measured, baseline and augmented thresholds and z, row by row.
+        baseline_fit, augmented_fit: the fits themselves (the augmented one is the named
+            effect's, or the baseline).
+        cart: the cart the fits started from.
+    """
+
+    named_effect: str
+    reason: str
+    criterion: str
+    leading: list[str]
+    gap_before: float
+    gap_after: float
+    gap_before_cv: float
+    gap_after_cv: float
+    baseline: dict
+    candidates: list[dict]
+    rows: list[dict]
+    baseline_fit: Fit = dataclasses.field(repr=False)
+    augmented_fit: Fit = dataclasses.field(repr=False)
+    cart: Cart = dataclasses.field(repr=False)
+
+    def to_dict(self) -> dict:
+        """The fields of report.json."""
+        skip = {"baseline_fit", "augmented_fit", "cart"}
+        return {
+            f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip
+        }
+
+    @property
+    def baseline_cart(self) -> Cart:
+        """The cart with the baseline's fitted values."""
+        return self.cart.replace(**self.baseline_fit.values)
+
+    @property
+    def augmented_cart(self) -> Cart:
+        """The cart with the augmented model's fitted values (the named effect switched on)."""
+        return self.cart.replace(**self.augmented_fit.values)
+
+
+def calibrate(
+    data: str | Path | pd.DataFrame,
+    cart: Cart | str | Path,
+    free: Sequence[str],
+    sd: float | None = None,
+    settings: SolverSettings = FIT_SETTINGS,
+) -> CalibrationReport:
+    """Fit cart parameters to measured thresholds (bounded weighted least squares).
+
+    **Arguments:**
+        data: a measured-data file (CSV or Parquet), or rows from `read_measurements`.
+        cart: the cart (or its file) the fit starts from.
+        free: the cart keys to fit, e.g. ["k_vertical"].
+        sd: torque sd [N m] for rows without one.
+        settings: the engine's settings.
+
+    **Returns:** a `CalibrationReport`.
+
+    Example:
+        >>> rep = ndsweep.calibrate("studies/data/table2.csv", "studies/paper_cart.toml",
+        ...                         ["k_vertical"])
+        >>> rep.fit.values, rep.fit.sigmas
+    """
+    ensure_configured()
+    rows, cart = _inputs(data, cart, free, sd)
+    f = fit(rows, cart, list(free), "baseline", settings)
+    table = [
+        dict(label=r.label, measured_Nm=r.torque_Nm, sd_Nm=r.torque_sd_Nm, simulated_Nm=s, z=z)
+        for r, s, z in zip(rows.itertuples(), f.simulated, f.z, strict=True)
+    ]
+    return CalibrationReport(cart=cart.replace(**f.values), fit=f, rows=table)
+
+
+def discover(
+    data: str | Path | pd.DataFrame,
+    cart: Cart | str | Path,
+    free: Sequence[str] = ("k_vertical",),
+    effects: Sequence[str] | None = None,
+    sd: float | None = None,
+    settings: SolverSettings = FIT_SETTINGS,
+    log: Callable[[str], None] | None = None,
+) -> DiscoveryReport:
+    """Calibrate the baseline, fit every candidate effect, and name the missing one.
+
+    **Arguments:**
+        data: a measured-data file (CSV or Parquet), or rows from `read_measurements`.
+        cart: the cart (or its file) the fits start from.
+        free: the cart keys the baseline fits (each candidate fits them too).
+        effects: the candidate effects (default: the whole library, `ndsweep.EFFECTS`).
+        sd: torque sd [N m] for rows without one.
+        settings: the engine's settings.
+        log: called with a line of progress before each fit.
+
+    **Returns:** a `DiscoveryReport`.
+
+    Example:
+        >>> rep = ndsweep.discover("studies/data/table2.csv", "studies/paper_cart.toml")
+        >>> rep.named_effect, rep.gap_before, rep.gap_after
+    """
+    ensure_configured()
+    rows, cart = _inputs(data, cart, free, sd)
+    effects = list(EFFECTS) if effects is None else [get_effect(e).name for e in effects]
+    if len(rows) < len(free) + 1:
+        raise UserError(
+            f"fewer data rows ({len(rows)}) than the free parameters of a candidate "
+            f"({len(free) + 1}: {', '.join(free)} and the effect's)"
+        )
+    say = log or (lambda _: None)
+    say("calibrating the baseline")
+    base = fit(rows, cart, list(free), "baseline", settings)
+    cands = []
+    for name in effects:
+        say(f"fitting {name}")
+        cands.append(fit(rows, cart, [*free, EFFECTS[name].key], name, settings, around=base))
+    verdict = _decide(base, cands)
+    after = next((c for c in cands if c.name == verdict.named), base)
+    return DiscoveryReport(
+        named_effect=verdict.named,
+        reason=verdict.reason,
+        criterion=verdict.criterion,
+        leading=verdict.leading,
+        gap_before=base.gap,
+        gap_after=after.gap,
+        gap_before_cv=base.gap_cv,
+        gap_after_cv=after.gap_cv,
+        baseline=dict(**base.as_dict(), disagreement=trends(rows, base.z)),
+        candidates=[c.as_dict() for c in cands],
+        rows=_row_table(rows, base, after),
+        baseline_fit=base,
+        augmented_fit=after,
+        cart=cart,
+    )

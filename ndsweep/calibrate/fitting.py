@@ -1,0 +1,217 @@
+"""Bounded weighted least squares of cart parameters to measured thresholds.
+
+Fits are in z-units, z = (simulated - measured)/sd, by scipy's trust-region reflective
+method, started from the best point of a coarse grid (the thresholds are not smooth in
+every parameter, docs/model.md), with Jacobians from batched forward differences.
+Leave-one-condition-out prediction errors use the leverage of the linearised fit at the
+optimum (the PRESS residual z_i/(1 - h_ii), exact for a linear model), which costs no
+refits; the leverages carry a weak prior on the parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import numpy as np
+import pandas as pd
+from scipy import optimize, stats
+
+from ..engine.settings import SolverSettings
+from ..errors import UserError
+from ..model.cart import Cart
+from .params import Param, make_param
+from .predict import FIT_SETTINGS, predict
+
+MISS_Z = 50.0  # the residual of a row that does not climb within the bracket
+
+
+@dataclasses.dataclass(frozen=True)
+class Fit:
+    """A calibrated model: parameter values with 1-sigma uncertainties, residuals, scores."""
+
+    name: str  # "baseline" or the effect's name
+    params: list[Param]
+    u: np.ndarray
+    sigma_u: np.ndarray
+    simulated: np.ndarray
+    z: np.ndarray
+    z_cv: np.ndarray
+    chi2: float
+    n: int
+
+    @property
+    def k(self):
+        return len(self.params)
+
+    @property
+    def dof(self):
+        return self.n - self.k
+
+    @property
+    def values(self):
+        return {p.key: p.value(u) for p, u in zip(self.params, self.u, strict=True)}
+
+    @property
+    def sigmas(self):
+        return {
+            p.key: p.sigma(u, s) for p, u, s in zip(self.params, self.u, self.sigma_u, strict=True)
+        }
+
+    @property
+    def aicc(self):
+        d = self.n - self.k - 1
+        return self.chi2 + 2 * self.k + (2 * self.k * (self.k + 1) / d if d > 0 else math.inf)
+
+    @property
+    def bic(self):
+        return self.chi2 + self.k * math.log(self.n)
+
+    @property
+    def gap(self):
+        return float(np.sqrt(np.mean(self.z**2)))
+
+    @property
+    def gap_cv(self):
+        return float(np.sqrt(np.mean(self.z_cv**2)))
+
+    @property
+    def p_value(self):
+        return float(stats.chi2.sf(self.chi2, self.dof)) if self.dof > 0 else float("nan")
+
+    def as_dict(self):
+        return dict(
+            name=self.name,
+            parameters={
+                p.key: dict(value=self.values[p.key], sigma=self.sigmas[p.key], unit=p.unit)
+                for p in self.params
+            },
+            chi2=self.chi2,
+            dof=self.dof,
+            p_value=self.p_value,
+            aicc=self.aicc,
+            bic=self.bic,
+            gap=self.gap,
+            cv_error=self.gap_cv,
+        )
+
+
+def _z(rows, sim):
+    z = (sim - rows.torque_Nm.to_numpy()) / rows.torque_sd_Nm.to_numpy()
+    return np.where(np.isfinite(z), z, MISS_Z)
+
+
+class _Problem:
+    """The residuals of a fit, with their forward-difference Jacobians, cached by point."""
+
+    def __init__(self, rows: pd.DataFrame, params: list[Param], settings: SolverSettings):
+        self.rows, self.params, self.settings = rows, params, settings
+        self.lo = np.array([p.lo for p in params])
+        self.hi = np.array([p.hi for p in params])
+        self.steps = np.array([p.step for p in params])
+        self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    def variant(self, u) -> dict[str, float]:
+        return {p.key: p.value(x) for p, x in zip(self.params, u, strict=True)}
+
+    def residuals(self, us) -> list[np.ndarray]:
+        sims = predict(self.rows, [self.variant(u) for u in us], self.settings)
+        return [_z(self.rows, s) for s in sims]
+
+    def evaluate(self, u) -> tuple[np.ndarray, np.ndarray]:
+        """z at u and the forward-difference Jacobian there, in one batch."""
+        key = tuple(np.round(u, 12))
+        if key not in self._cache:
+            h = np.where(u + self.steps <= self.hi, self.steps, -self.steps)  # backward at hi
+            pts = [u] + [u + np.eye(len(u))[i] * h[i] for i in range(len(u))]
+            z0, *cols = self.residuals(pts)
+            jac = np.column_stack([(c - z0) / hi_ for c, hi_ in zip(cols, h, strict=True)])
+            self._cache[key] = (z0, jac)
+        return self._cache[key]
+
+    def solve(self, u0, nfev: int):
+        return optimize.least_squares(
+            lambda u: self.evaluate(u)[0],
+            np.clip(u0, self.lo, self.hi),
+            jac=lambda u: self.evaluate(u)[1],
+            bounds=(self.lo, self.hi),
+            x_scale=self.steps,
+            max_nfev=nfev,
+            method="trf",
+        )
+
+    def grid_start(self, around: Fit | None) -> np.ndarray:
+        """The best point of the coarse grid over every parameter; given `around` (a fit of
+        some of them), its fitted values join their grids. (A narrower grid around them is
+        not enough: the thresholds have several local minima in k_v.)"""
+        fixed = {} if around is None else dict(zip(around.values, around.u, strict=True))
+        axes = [tuple(p.grid) + ((fixed[p.key],) if p.key in fixed else ()) for p in self.params]
+        grid = [np.array(u) for u in itertools.product(*axes)]
+        zs = self.residuals(grid)
+        return grid[int(np.argsort([np.sum(z**2) for z in zs])[0])]
+
+    def refine_first(self, sol):
+        """The thresholds are rugged in the first parameter (k_v, docs/model.md): scan it on
+        a finer line through the fit, the others held, and polish again from a clearly
+        better point."""
+        if not self.params[0].log:
+            return sol
+        line = [sol.x.copy() for _ in range(9)]
+        for u, d in zip(line, np.log(np.geomspace(0.4, 2.5, 9)), strict=True):
+            u[0] = np.clip(sol.x[0] + d, self.lo[0], self.hi[0])
+        chi2_line = [float(np.sum(z**2)) for z in self.residuals(line)]
+        j = int(np.argmin(chi2_line))
+        if chi2_line[j] < float(np.sum(sol.fun**2)) - 0.5:
+            again = self.solve(line[j], 8)
+            if np.sum(again.fun**2) < np.sum(sol.fun**2):
+                return again
+        return sol
+
+    def result(self, u: np.ndarray, name: str) -> Fit:
+        """The fit at u: uncertainties from the Jacobian, widened by the misfit (never
+        narrowed), and the leave-one-out residuals."""
+        z, J = self.evaluate(u)
+        n, k = len(self.rows), len(self.params)
+        jtj = J.T @ J
+        chi2 = float(np.sum(z**2))
+        scale = max(1.0, chi2 / (n - k)) if n > k else 1.0
+        sigma_u = np.sqrt(np.maximum(np.diag(np.linalg.pinv(jtj)), 0.0) * scale)
+        # Leverages with a weak prior (a quarter of each parameter's bounds as 1 sigma): a
+        # parameter that one row alone determines (k_v often is) would otherwise give that
+        # row a leverage of 1 and an infinite PRESS residual.
+        prior = np.diag(1.0 / (0.25 * (self.hi - self.lo)) ** 2)
+        lev = np.clip(np.einsum("ij,jk,ik->i", J, np.linalg.inv(jtj + prior), J), 0.0, 0.999)
+        rows = self.rows
+        sim = rows.torque_Nm.to_numpy() + z * rows.torque_sd_Nm.to_numpy()
+        return Fit(name, self.params, u, sigma_u, sim, z, z / (1.0 - lev), chi2, n)
+
+
+def fit(
+    rows: pd.DataFrame,
+    cart: Cart,
+    keys: list[str],
+    name: str = "baseline",
+    settings: SolverSettings = FIT_SETTINGS,
+    around: Fit | None = None,
+) -> Fit:
+    """Bounded weighted least squares of the cart keys `keys` to the rows' thresholds.
+
+    **Arguments:**
+        rows: measured rows (`read_measurements`).
+        cart: the cart the parameters start from.
+        keys: the cart keys to free (an effect's key frees that effect).
+        name: the fit's name in reports.
+        settings: the engine's settings.
+        around: an earlier fit of some of `keys`, whose values join the starting grid.
+
+    **Returns:** a `Fit`.
+    """
+    params = [make_param(cart, k) for k in keys]
+    if len(rows) < len(params):
+        raise UserError(
+            f"fewer data rows ({len(rows)}) than free parameters ({len(params)}: {', '.join(keys)})"
+        )
+    problem = _Problem(rows, params, settings)
+    sol = problem.refine_first(problem.solve(problem.grid_start(around), 10))
+    return problem.result(sol.x, name)

@@ -1,0 +1,124 @@
+"""Process-wide settings of JAX and equinox that ndsweep relies on, applied by one call,
+`configure()`, never by importing ndsweep.
+
+The public entry points (`run_study`, `calibrate`, `discover`, the CLI, and the first use of
+any name of the JAX layer through `ndsweep.<name>`) call `ensure_configured()`, which applies
+the defaults once unless the user has called `configure()` already.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+from pathlib import Path
+from typing import Literal
+
+#: Marks "the default": the user cache folder, unless NDSWEEP_NO_CACHE or
+#: NDSWEEP_CACHE_DIR say otherwise.
+DEFAULT_CACHE = "default"
+
+_applied: dict | None = None
+
+
+def _cache_dir(compile_cache) -> str | None:
+    if compile_cache is None or compile_cache is False:
+        return None
+    if compile_cache != DEFAULT_CACHE:
+        return str(compile_cache)
+    if os.environ.get("NDSWEEP_NO_CACHE"):
+        return None
+    if os.environ.get("NDSWEEP_CACHE_DIR"):
+        return os.environ["NDSWEEP_CACHE_DIR"]
+    import platformdirs
+
+    return os.path.join(platformdirs.user_cache_dir("ndsweep"), "jax")
+
+
+def _set_on_error(on_error: str) -> None:
+    """Equinox reads EQX_ON_ERROR once, when it is first imported."""
+    if "equinox" not in sys.modules:
+        os.environ["EQX_ON_ERROR"] = on_error
+        return
+    current = os.environ.get("EQX_ON_ERROR", "raise")  # what equinox read at its import
+    if current != on_error:
+        warnings.warn(
+            f"ndsweep.configure(on_error={on_error!r}) cannot take effect: equinox was "
+            f"imported first, with EQX_ON_ERROR={current!r}; set "
+            f"EQX_ON_ERROR={on_error} in the environment, or configure ndsweep before "
+            "importing equinox",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
+def _set_cpu_devices(jax, n: int) -> None:
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # the backends are initialised already
+        have = len(jax.devices("cpu"))
+        if have != n:
+            warnings.warn(
+                f"ndsweep.configure(cpu_devices={n}) cannot take effect: JAX was initialised "
+                f"first, with {have} CPU device(s); configure ndsweep before any JAX "
+                "computation",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+
+
+def configure(
+    x64: bool = True,
+    cpu_devices: int | None = None,
+    compile_cache: str | Path | None = DEFAULT_CACHE,
+    on_error: Literal["nan", "raise", "off"] = "nan",
+) -> None:
+    """Configure JAX and equinox for ndsweep, for the whole process.
+
+    **Arguments:**
+        x64: 64-bit floats (thresholds are found to 1e-4 of the static torque and events to
+            1e-9 of the wheelbase; ndsweep is tested only with x64).
+        cpu_devices: XLA CPU devices, over which a sweep's blocks are split (default: one
+            per core). Takes effect only before JAX's first computation.
+        compile_cache: folder of JAX's persistent compilation cache, so that a second run
+            does not compile again; the default is the user cache folder (the environment
+            variable NDSWEEP_CACHE_DIR moves it, NDSWEEP_NO_CACHE=1 turns it off); None
+            turns it off.
+        on_error: what equinox's runtime checks inside diffrax do: "nan" makes a failed
+            lane a NaN row with a status (failure is data) and keeps host callbacks out of
+            the executables, so they can be cached. Takes effect only before equinox is
+            imported.
+
+    A setting that can no longer take effect gives one warning. Calling `configure` again
+    applies the new settings where they still can.
+
+    Example:
+        >>> import ndsweep
+        >>> ndsweep.configure(cpu_devices=4, compile_cache=None)
+    """
+    global _applied
+    _set_on_error(on_error)
+    import jax
+
+    jax.config.update("jax_enable_x64", x64)
+    if cpu_devices is not None or "xla_force_host_platform_device_count" not in os.environ.get(
+        "XLA_FLAGS", ""
+    ):
+        _set_cpu_devices(jax, cpu_devices or os.cpu_count() or 1)
+    path = _cache_dir(compile_cache)
+    if path is not None:
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    _applied = dict(x64=x64, cpu_devices=cpu_devices, compile_cache=path, on_error=on_error)
+
+
+def ensure_configured() -> None:
+    """Apply `configure()`'s defaults unless the process has been configured already."""
+    if _applied is None:
+        configure()
+
+
+def configuration() -> dict | None:
+    """The settings last applied by `configure` (None if it has not been called)."""
+    return None if _applied is None else dict(_applied)

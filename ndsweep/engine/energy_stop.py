@@ -1,0 +1,118 @@
+"""The energy stop (docs/model.md, "Energy stop"): under a constant torque the energy
+never grows, so a run whose energy is below the lowest potential on a line theta = const
+still ahead of it can never climb."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..model.energy import energy, radial_spring_energy
+from ..model.groups import Groups
+from ..model.inputs import TorqueInput
+
+_BACKTRACK = 0.5 ** jnp.arange(6.0)
+
+
+def barrier(p: Groups, torque, q_start, n_theta: int = 16, newton_steps: int = 4):
+    """The lowest potential on lines theta = const between the top and the start.
+
+    Returns (thetas, walls): walls[i] = min over c of `potential` at theta = thetas[i], for
+    thetas spaced from pi/2 (excluded) to the start angle. Every path from theta > thetas[i]
+    to the top crosses that line, so a run whose energy (non-increasing under a constant
+    torque) is below walls[i] while theta > thetas[i] can never climb.
+
+    The minimum over c is followed from the start state q_start down the lines by Newton
+    steps on dV/dc with backtracking, each kept only where it lowers V. V is convex in c
+    for a physical tire (the radial spring dominates its c-curvature, the floor term is
+    convex), so this is the minimum; tests check it against a dense grid in c.
+    """
+    theta0, c0 = q_start[0], q_start[1]
+    thetas = jnp.pi / 2 + (theta0 - jnp.pi / 2) * jnp.arange(1.0, n_theta + 1) / n_theta
+
+    def line(c, theta):
+        # `potential` on the line, with its first two c-derivatives in closed form
+        # (sin alpha = sa, cos alpha = ca; tests check V against `potential`).
+        s = jnp.sin(theta)
+
+        def f(c):
+            sa = (p.r - c) * s - p.e
+            ca = jnp.sqrt(1.0 - sa * sa)
+            delta = -sa
+            v = (
+                radial_spring_energy(c, p)
+                + 0.5 * p.K_v * jnp.maximum(delta, 0.0) ** 2
+                + (p.r - c) * s
+                - p.cx_b * sa
+                + p.cy_b * ca
+                + torque * (theta - jnp.arctan2(sa, ca))
+            )
+            stiff = p.stiffening * jnp.maximum(c, 0.0) / p.r
+            g = p.K * c * (1.0 + stiff) + p.K_v * jnp.maximum(delta, 0.0) * s - s + p.cx_b * s
+            g = g + (p.cy_b * sa + torque) * s / ca
+            h = p.K * (1.0 + 2.0 * stiff) + jnp.where(delta > 0, p.K_v * s * s, 0.0)
+            h = h - (p.cy_b + torque * sa) * s * s / ca**3
+            return v, g, h
+
+        def newton(_, cv):
+            c, v = cv
+            _, g, h = f(c)
+            step = jnp.clip(jnp.where(h > 0, g / h, g / p.K), -0.1 * p.r, 0.1 * p.r)
+            # Backtracking: the floor term's curvature jumps at delta = 0, where a full
+            # Newton step can overshoot; the best of the halved steps always lowers V.
+            trial = c - step * _BACKTRACK
+            v_trial = jax.vmap(f)(trial)[0]
+            k = jnp.argmin(v_trial)
+            better = v_trial[k] < v
+            return jnp.where(better, trial[k], c), jnp.where(better, v_trial[k], v)
+
+        return jax.lax.fori_loop(0, newton_steps, newton, (c, f(c)[0]))
+
+    _, walls = jax.lax.scan(line, c0, thetas[::-1])
+    return thetas, walls[::-1]
+
+
+class EnergyStop(eqx.Module):
+    """What the energy-stop test of one run needs: from time `const_from` the torque on the
+    wheel is `const_torque`, and a run with theta > walls_theta[i] and energy below
+    walls[i] cannot climb."""
+
+    const_from: jax.Array
+    const_torque: jax.Array
+    walls_theta: jax.Array
+    walls: jax.Array
+
+
+def _constant_torque(torque_input) -> tuple[jax.Array, jax.Array]:
+    """(time from which the input is constant, that constant), or (inf, 0) if never."""
+    if not isinstance(torque_input, TorqueInput):
+        return jnp.array(jnp.inf), jnp.array(0.0)
+    ti = torque_input
+    capped = (ti.rate > 0) & jnp.isfinite(ti.cap)
+    never = jnp.array(jnp.inf)
+    t_from = jnp.where(
+        ti.rate == 0, 0.0, jnp.where(capped, jnp.maximum((ti.cap - ti.start) / ti.rate, 0.0), never)
+    )
+    level = jnp.where(ti.rate == 0, jnp.minimum(ti.start, ti.cap), jnp.where(capped, ti.cap, 0.0))
+    return t_from, level
+
+
+def energy_stop_setup(p: Groups, torque_input, q0, enabled: bool) -> EnergyStop:
+    """The energy-stop test of a run from rest at q0 (walls at -inf when not `enabled`)."""
+    const_from, const_torque = _constant_torque(torque_input)
+    # what the wheel gets; a lagged torque is never constant
+    const_from = jnp.where(p.lag > 0, jnp.inf, const_from)
+    const_torque = p.efficiency * const_torque
+    if enabled:
+        walls_theta, walls = barrier(p, const_torque, q0)
+    else:
+        walls_theta = walls = jnp.full(1, -jnp.inf)
+    return EnergyStop(const_from, const_torque, walls_theta, walls)
+
+
+def cannot_climb(stop: EnergyStop, t, y, contact, p: Groups, margin: float) -> jax.Array:
+    """True where the run at (t, y) provably cannot climb any more."""
+    e = energy(y, p, stop.const_torque, contact)
+    barrier_ahead = jnp.max(jnp.where(stop.walls_theta < y[0], stop.walls, -jnp.inf))
+    return (t >= stop.const_from) & (e < barrier_ahead - margin)

@@ -1,0 +1,98 @@
+"""Static settings of the integrator and of the threshold searches (hashable, so that jit
+specialises on them once)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # this module stays light: the CLI reads its defaults before JAX loads
+    from ..model.groups import Groups
+
+#: The default simulated time of a step input, non-dimensional (3 s on the paper's cart).
+DEFAULT_HORIZON = 13.6
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverSettings:
+    """Static solver settings (hashable, so jit specialises on them once).
+
+    Attributes:
+        rtol, atol: tolerances of the adaptive Tsit5 step (on the non-dimensional state).
+        max_steps: step budget of one regime (between two floor-contact switches).
+        chunk_steps: steps per diffrax solve; the run is a loop of such solves, so that the
+            lanes of a batch wait for each other at most this many steps.
+        max_switches: floor-contact switches allowed before the run is abandoned.
+        dtmax_fraction: step cap as a fraction of the shortest natural period
+            2 pi / sqrt(max(K, K_v)), so that a bounce cannot hide inside one step.
+        event_tol: tolerance of the root-find of event times (on t, and on delta in b).
+        contact_hysteresis: the floor contact switches at |delta| = this (in b), not at
+            exactly 0, so that round-off cannot put a restart on the wrong side; it must
+            exceed event_tol and round-off, and is far below anything physical.
+        energy_stop: end a run early, as not climbed, once it provably cannot climb: its
+            energy (non-increasing while the torque is constant) is below the lowest
+            potential on a line theta = const that it would have to cross (see
+            `ndsweep.engine.energy_stop.barrier`). Only for step inputs (and ramps past their cap).
+        energy_margin: how far below that barrier the energy must be (over m g b), to
+            cover the integration error in the energy and the barrier's minimisation.
+    """
+
+    rtol: float = 1e-7
+    atol: float = 1e-9
+    max_steps: int = 20_000
+    chunk_steps: int = 16
+    max_switches: int = 200
+    dtmax_fraction: float = 0.1
+    event_tol: float = 1e-13
+    contact_hysteresis: float = 1e-11
+    energy_stop: bool = True
+    energy_margin: float = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class ThresholdSettings:
+    """How thresholds are searched, and how long a run is simulated
+    (docs/model.md, "Thresholds").
+
+    Attributes:
+        tol: the bisection's tolerance on the minimum step torque, relative to the rigid
+            static torque.
+        bracket: the bisection searches between the preload and `bracket` times the static
+            torque.
+        horizon: simulated time (non-dimensional) of every run; None for the rule below.
+        step_horizon: the horizon of a step input when `horizon` is None.
+        ramp_overshoot, ramp_settle: the horizon of a ramp input when `horizon` is None:
+            long enough for the ramp to pass `ramp_overshoot` times the static torque, plus
+            `ramp_settle`.
+    """
+
+    tol: float = 1e-4
+    bracket: float = 1.5
+    horizon: float | None = None
+    step_horizon: float = DEFAULT_HORIZON
+    ramp_overshoot: float = 1.5
+    ramp_settle: float = 10.0
+
+    @property
+    def iterations(self) -> int:
+        """Halvings needed to shrink the bracket to `tol`."""
+        return max(1, math.ceil(math.log2(self.bracket / self.tol)))
+
+    def step_horizon_for(self, p: Groups):
+        """The horizon of a step input (array shaped like the groups)."""
+        import jax.numpy as jnp
+
+        h = self.step_horizon if self.horizon is None else self.horizon
+        return jnp.full(jnp.shape(p.h_r), h, dtype=jnp.float64)
+
+    def ramp_horizon_for(self, p: Groups, rate):
+        """The horizon of a ramp input T_pre + rate t (array shaped like the groups)."""
+        import jax.numpy as jnp
+
+        from ..model.static import static_torque
+
+        if self.horizon is not None:
+            return jnp.full(jnp.shape(p.h_r), self.horizon, dtype=jnp.float64)
+        t_static = static_torque(p.h_r, p.b_r, p.cx_b)
+        return (self.ramp_overshoot * t_static - p.preload_mgb) / rate + self.ramp_settle

@@ -1,0 +1,123 @@
+"""Climbing thresholds (docs/model.md, "Thresholds"): the minimum torque of a step input
+(bisection) and the threshold of a ramp input (the torque at the last loss of floor contact
+before the top).
+
+Both are pure functions of the groups; jit them (the `*_jit` versions) or vmap them. The
+horizon of every run follows `ThresholdSettings`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..model.groups import Groups
+from ..model.inputs import ramp_input, step_input
+from ..model.static import static_torque
+from .integrate import RunResult, empty_result, simulate
+from .settings import SolverSettings, ThresholdSettings
+from .status import Status
+
+
+class Threshold(eqx.Module):
+    """Result of a threshold search (non-dimensional torques over m g b).
+
+    Attributes:
+        torque: the threshold (NaN if none found); for a step input the smallest level
+            found to climb, within `tol` of the largest level found not to.
+        lower: the largest level that did not climb (step input; equals torque for a ramp).
+        status: a `Status` code (NO_CLIMB_IN_BRACKET if the bracket's top did not climb,
+            else the status of the climbing run at `torque`).
+        run: the climbing run at `torque`.
+    """
+
+    torque: jax.Array
+    lower: jax.Array
+    status: jax.Array
+    run: RunResult
+
+
+def min_climb_torque(
+    p: Groups,
+    solver: SolverSettings = SolverSettings(),
+    thresholds: ThresholdSettings = ThresholdSettings(),
+) -> Threshold:
+    """Minimum step torque that climbs, by bisection between the preload (assumed not to
+    climb) and `thresholds.bracket` times the rigid static torque, to `thresholds.tol` of
+    the static torque.
+
+    **Arguments:**
+        p: the groups of one design.
+        solver: integrator settings.
+        thresholds: tolerance, bracket and horizon.
+
+    **Returns:** a `Threshold` (torques over m g b).
+
+    The number of bisection steps is fixed by (bracket, tol), so the search is a
+    `fori_loop` that vmaps without divergence.
+
+    Example:
+        >>> th = min_climb_torque_jit(ndsweep.to_groups(cart, 0.016))
+        >>> float(th.torque) * cart.units.torque  # N m
+    """
+    t_static = static_torque(p.h_r, p.b_r, p.cx_b)
+    lo = p.preload_mgb
+    hi = thresholds.bracket * t_static
+    horizon = thresholds.step_horizon_for(p)
+
+    def run(level):
+        return simulate(p, step_input(level), horizon, solver)
+
+    # One loop, one traced simulation: pass 0 tries the bracket's top, then the halvings.
+    def halve(i, carry):
+        lo, hi, best, top_climbed = carry
+        mid = jnp.where(i == 0, hi, 0.5 * (lo + hi))
+        r = run(mid)
+        up = r.climbed
+        top_climbed = jnp.where(i == 0, up, top_climbed)
+        lo = jnp.where(up | (i == 0), lo, mid)
+        hi = jnp.where(up, mid, hi)
+        best = jax.tree.map(lambda a, b: jnp.where(up | (i == 0), a, b), r, best)
+        return lo, hi, best, top_climbed
+
+    lo, hi, best, found = jax.lax.fori_loop(
+        0, thresholds.iterations + 1, halve, (lo, hi, empty_result(), jnp.array(False))
+    )
+    # Not found: say why (e.g. no equilibrium), or that the bracket's top did not climb.
+    # (When the top did not climb, `best` is still that first run.)
+    why = jnp.where(best.status == Status.OK, Status.NO_CLIMB_IN_BRACKET, best.status)
+    status = jnp.where(found, best.status, why).astype(jnp.int32)
+    return Threshold(
+        torque=jnp.where(found, hi, jnp.nan),
+        lower=jnp.where(found, lo, jnp.nan),
+        status=status,
+        run=best,
+    )
+
+
+def ramp_threshold(
+    p: Groups,
+    rate,
+    solver: SolverSettings = SolverSettings(),
+    thresholds: ThresholdSettings = ThresholdSettings(),
+) -> Threshold:
+    """Threshold of a ramp T_pre + rate t: the commanded torque at the last loss of floor
+    contact before the wheel reaches theta = pi/2 (NaN if it does not climb in time).
+
+    **Arguments:**
+        p: the groups of one design.
+        rate: the ramp rate, over m g b per time unit sqrt(b/g).
+        solver, thresholds: as for `min_climb_torque` (only the horizon rule is used).
+
+    **Returns:** a `Threshold` whose `torque` and `lower` are the ramp threshold.
+    """
+    horizon = thresholds.ramp_horizon_for(p, rate)
+    r = simulate(p, ramp_input(p.preload_mgb, rate), horizon, solver)
+    torque = jnp.where(r.climbed, r.liftoff_torque, jnp.nan)
+    status = jnp.where(r.climbed, r.status, Status.NO_CLIMB_IN_BRACKET).astype(jnp.int32)
+    return Threshold(torque=torque, lower=torque, status=status, run=r)
+
+
+min_climb_torque_jit = jax.jit(min_climb_torque, static_argnames=("solver", "thresholds"))
+ramp_threshold_jit = jax.jit(ramp_threshold, static_argnames=("solver", "thresholds"))

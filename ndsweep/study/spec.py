@@ -1,0 +1,389 @@
+"""Study files: what to sweep, over which grid, with which input and solver settings.
+
+A study is a TOML file (see README, "Study files"):
+
+    kind = "min_torque"          # or "climb_map", "static"
+    title = "..."
+    [base]                       # a cart (SI) and step height, or the groups directly
+    cart = "paper_cart.toml"     # relative to the study file
+    step_height = 0.016          # m (an h_r axis overrides it)
+    [base.groups]                # without a cart: every group not on an axis
+    h_r = 0.2
+    ...
+    [grid]                       # axes: a list, {linspace = [a, b, n]} or {logspace = [a, b, n]}
+    h_r = {linspace = [0.02, 0.5, 25]}
+    K = [30, 146, 1000]
+    [input]
+    type = "step"                # "step", "ramp" or ["step", "ramp"]
+    ramp_rate = 0.0045           # T/(m g b) per time unit (or ramp_rate_Nm_s with a cart)
+    [solver]
+    horizon = 13.6               # non-dimensional (or horizon_s with a cart)
+    rtol = 1e-7 ...
+    [run]
+    chunk_size = 256
+    [plot]                       # defaults for `ndsweep plot`
+    style = "curves"             # or "map"
+    x = "h_r"; hue = "K"
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from ..engine.settings import SolverSettings, ThresholdSettings
+from ..errors import UserError
+from ..model.cart import Cart, load_cart, to_groups
+from ..model.groups import EFFECT_NEUTRAL, GROUP_NAMES, Groups
+
+KINDS = ("min_torque", "climb_map", "static")
+#: Axes a grid may have: every group, and for climb maps the torque (absolute, or as a
+#: ratio of the rigid static torque).
+TORQUE_AXES = ("T_mgb", "T_ratio")
+AXES = GROUP_NAMES + TORQUE_AXES
+_TOP_KEYS = {"kind", "title", "description", "base", "grid", "input", "solver", "run", "plot"}
+_BASE_KEYS = {"cart", "step_height", "groups", "clamp_floor"}
+_THRESHOLD_KEYS = {"horizon", "horizon_s", "tol", "bracket", "clamp_floor"}
+_SOLVER_KEYS = {f.name for f in dataclasses.fields(SolverSettings)} | _THRESHOLD_KEYS
+_INPUT_KEYS = {"type", "ramp_rate", "ramp_rate_Nm_s"}
+_RUN_KEYS = {"chunk_size"}
+_PLOT_KEYS = {"style", "x", "y", "hue"}
+DEFAULT_CHUNK_SIZE = 256
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A parsed, validated study (see `load_study`).
+
+    Attributes:
+        kind: "min_torque", "climb_map" or "static".
+        title: the study's title.
+        text: the study file's text, kept in the results' metadata.
+        base: group name -> value, for every group (NaN where an axis gives it).
+        cart: the study's cart, or None for a study given in groups.
+        axes: axis name -> 1-D numpy array, in file order.
+        inputs: ("step",), ("ramp",) or both.
+        ramp_rate: the ramp rate over m g b per time unit, or None.
+        settings: integrator settings.
+        thresholds: threshold search and horizon settings.
+        chunk_size: grid points per compiled call.
+        plot: defaults for `ndsweep plot`.
+    """
+
+    kind: str
+    title: str
+    text: str
+    base: dict[str, float]
+    cart: Cart | None
+    axes: dict[str, np.ndarray]
+    inputs: tuple[str, ...]
+    ramp_rate: float | None
+    settings: SolverSettings
+    thresholds: ThresholdSettings
+    chunk_size: int
+    plot: dict[str, str]
+
+    @property
+    def n_points(self) -> int:
+        """Grid points per input type."""
+        return int(np.prod([len(v) for v in self.axes.values()])) if self.axes else 1
+
+    @property
+    def digest(self) -> str:
+        """A short hash of the study file's text."""
+        return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+
+    def grid(self) -> dict[str, np.ndarray]:
+        """The flattened grid: axis -> array of n_points (C order, last axis fastest)."""
+        if not self.axes:
+            return {}
+        mesh = np.meshgrid(*self.axes.values(), indexing="ij")
+        return {k: m.ravel() for k, m in zip(self.axes, mesh, strict=True)}
+
+    def groups_at(self, grid: dict[str, np.ndarray], index: np.ndarray) -> Groups:
+        """The batched groups of the grid points `index` of the flattened `grid`."""
+        cols = {}
+        for name in GROUP_NAMES:
+            if name in grid:
+                cols[name] = np.asarray(grid[name][index], dtype=float)
+            else:
+                cols[name] = np.full(index.size, self.base[name])
+        cols["clamp_floor"] = np.full(index.size, self.base.get("clamp_floor", 0.0))
+        return Groups(**cols)
+
+
+def _axis_values(name, spec, source):
+    where = f"{source}: grid axis '{name}'"
+    if isinstance(spec, list):
+        if not spec:
+            raise UserError(f"{where} is empty")
+        vals = spec
+    elif isinstance(spec, dict):
+        if len(spec) != 1 or next(iter(spec)) not in ("linspace", "logspace"):
+            raise UserError(
+                f"{where}: expected a list, {{linspace = [a, b, n]}} or {{logspace = [a, b, n]}}"
+            )
+        ((how, args),) = spec.items()
+        if (
+            not isinstance(args, list)
+            or len(args) != 3
+            or not all(isinstance(a, (int, float)) for a in args)
+            or not float(args[2]).is_integer()
+        ):
+            raise UserError(f"{where}: {how} needs [start, stop, count]")
+        n = int(args[2])
+        if n < 1:
+            raise UserError(f"{where} is empty ({how} count {n})")
+        if how == "linspace":
+            vals = np.linspace(args[0], args[1], n).tolist()
+        else:
+            if args[0] <= 0 or args[1] <= 0:
+                raise UserError(f"{where}: logspace bounds must be positive")
+            vals = np.geomspace(args[0], args[1], n).tolist()
+    else:
+        raise UserError(f"{where}: expected a list or a linspace/logspace table")
+    for v in vals:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise UserError(f"{where}: {v!r} is not a finite number")
+    return np.asarray(vals, dtype=float)
+
+
+def _check_unknown(table, allowed, what, source):
+    for key in table:
+        if key not in allowed:
+            raise UserError(
+                f"{source}: unknown key '{key}' in {what} (known: {', '.join(sorted(allowed))})"
+            )
+
+
+def check_group_values(name, values, source):
+    """Raise UserError for group values outside the model's validity."""
+    v = np.asarray(values, dtype=float)
+    where = f"{source}: {name}"
+    if name == "h_r" and np.any((v <= 0) | (v >= 1)):
+        raise UserError(
+            f"{where} must lie in (0, 1): the model holds only for 0 < h < r "
+            f"(got {v[(v <= 0) | (v >= 1)][0]:g})"
+        )
+    if name == "b_r" and np.any(v <= 2):
+        raise UserError(f"{where} must exceed 2 (wheels of radius r, b > 2r), got {v[v <= 2][0]:g}")
+    if name in ("K", "K_v", "I_mb2") and np.any(v <= 0):
+        raise UserError(f"{where} must be positive, got {v[v <= 0][0]:g}")
+    if name == "efficiency" and np.any((v <= 0) | (v > 1)):
+        raise UserError(f"{where} must lie in (0, 1], got {v[(v <= 0) | (v > 1)][0]:g}")
+    if name in ("D", "preload_mgb", "friction_mgb", "stiffening", "lag") and np.any(v < 0):
+        raise UserError(f"{where} must be >= 0, got {v[v < 0][0]:g}")
+    if name == "cx_b" and np.any(v >= 1):
+        raise UserError(f"{where} must be < 1 (centre of mass ahead of the rear wheel)")
+    if name in TORQUE_AXES and np.any(v <= 0):
+        raise UserError(f"{where} must be positive")
+
+
+def _read_toml(path: Path) -> tuple[str, dict]:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise UserError(f"study file not found: {path}") from None
+    try:
+        return text, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise UserError(f"{path}: not valid TOML ({err})") from None
+
+
+def _table(data: dict, name: str, allowed: set[str] | None, source: str) -> dict:
+    """The table `name` of the study (empty if absent), its keys checked against `allowed`."""
+    table = data.get(name, {})
+    if not isinstance(table, dict):
+        raise UserError(f"{source}: '{name}' must be a table")
+    if allowed is not None:
+        _check_unknown(table, allowed, f"[{name}]", source)
+    return table
+
+
+def _parse_grid(grid_t: dict, source: str) -> dict[str, np.ndarray]:
+    """[grid]: the axes (a step_height axis, in metres, stays under its own name)."""
+    for name in grid_t:
+        if name not in AXES and name != "step_height":
+            raise UserError(
+                f"{source}: unknown grid axis '{name}' (known: {', '.join(AXES)}, step_height)"
+            )
+    return {name: _axis_values(name, spec, source) for name, spec in grid_t.items()}
+
+
+def _base_from_cart(base_t: dict, axes: dict, path: Path, source: str):
+    """[base] with a cart: its groups at the step height; a step_height axis becomes h_r."""
+    cart = load_cart((path.parent / base_t["cart"]).resolve())
+    if "groups" in base_t:
+        raise UserError(f"{source}: [base] has both 'cart' and 'groups'; give one")
+    h = base_t.get("step_height")
+    if h is None:
+        if "h_r" not in axes and "step_height" not in axes:
+            raise UserError(f"{source}: [base] needs 'step_height' (or an h_r or step_height axis)")
+        h = 0.5 * cart.wheel_radius  # placeholder: every point takes h_r from the axis
+    if isinstance(h, bool) or not isinstance(h, (int, float)):
+        raise UserError(f"{source}: [base] step_height must be a number")
+    base = to_groups(cart, float(h)).as_dict()
+    if "step_height" in axes:  # metres, with a cart: an h_r axis
+        if "h_r" in axes:
+            raise UserError(f"{source}: grid has both step_height and h_r; give one")
+        axes = {("h_r" if k == "step_height" else k): v for k, v in axes.items()}
+        axes["h_r"] = axes["h_r"] / cart.wheel_radius
+    return base, cart, axes
+
+
+def _base_from_groups(base_t: dict, axes: dict, kind: str, source: str) -> dict[str, float]:
+    """[base.groups]: every group not on an axis (an effect not named is off)."""
+    groups_t = base_t.get("groups")
+    if not isinstance(groups_t, dict):
+        raise UserError(f"{source}: [base] needs 'cart' or a [base.groups] table")
+    _check_unknown(groups_t, set(GROUP_NAMES), "[base.groups]", source)
+    if "step_height" in axes:
+        raise UserError(f"{source}: a step_height axis needs a cart; use h_r")
+    needed = ("h_r", "b_r", "cx_b") if kind == "static" else GROUP_NAMES
+    base = {}
+    for name in GROUP_NAMES:
+        if name in groups_t:
+            v = groups_t[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise UserError(
+                    f"{source}: [base.groups] {name} must be a finite number, got {v!r}"
+                )
+            base[name] = float(v)
+        elif name in EFFECT_NEUTRAL and name not in axes:
+            base[name] = EFFECT_NEUTRAL[name]
+        elif name not in axes and name in needed:
+            raise UserError(f"{source}: group '{name}' is neither in [base.groups] nor a grid axis")
+        else:
+            base[name] = float("nan")
+    return base
+
+
+def _check_axes(kind: str, base: dict, axes: dict, source: str) -> None:
+    for name, v in {**base, **axes}.items():
+        if name in axes or not math.isnan(v):
+            check_group_values(name, axes.get(name, v), source)
+    torque_axes = [a for a in axes if a in TORQUE_AXES]
+    if kind == "climb_map" and len(torque_axes) != 1:
+        raise UserError(f"{source}: a climb_map needs exactly one torque axis (T_mgb or T_ratio)")
+    if kind != "climb_map" and torque_axes:
+        raise UserError(
+            f"{source}: grid axis '{torque_axes[0]}' only makes sense in a climb_map study"
+        )
+
+
+def _parse_input(input_t: dict, kind: str, cart: Cart | None, source: str):
+    """[input]: the input types and the non-dimensional ramp rate (None without ramps)."""
+    types = input_t.get("type", "step")
+    types = (types,) if isinstance(types, str) else tuple(types)
+    if not types or any(t not in ("step", "ramp") for t in types):
+        raise UserError(f"{source}: [input] type must be 'step', 'ramp' or a list of them")
+    if kind == "climb_map" and "ramp" in types:
+        raise UserError(f"{source}: a climb_map applies step inputs; use min_torque for ramps")
+    if "ramp" not in types:
+        return types, None
+    if "ramp_rate" in input_t:
+        rate = float(input_t["ramp_rate"])
+    elif "ramp_rate_Nm_s" in input_t:
+        if cart is None:
+            raise UserError(f"{source}: ramp_rate_Nm_s needs a cart; give ramp_rate")
+        rate = cart.units.to_nd(float(input_t["ramp_rate_Nm_s"]), "torque_rate")
+    else:
+        raise UserError(f"{source}: a ramp input needs [input] ramp_rate")
+    if not rate > 0:
+        raise UserError(f"{source}: [input] ramp rate must be positive")
+    return types, rate
+
+
+def _parse_solver(solver_t: dict, cart: Cart | None, source: str):
+    """[solver]: (integrator settings, threshold settings, clamp_floor)."""
+    solver_t = dict(solver_t)
+    horizon = solver_t.pop("horizon", None)
+    if "horizon_s" in solver_t:
+        if cart is None:
+            raise UserError(f"{source}: horizon_s needs a cart; give horizon")
+        horizon = cart.units.to_nd(solver_t.pop("horizon_s"), "time")
+    if horizon is not None and not horizon > 0:
+        raise UserError(f"{source}: [solver] horizon must be positive")
+    defaults = ThresholdSettings()
+    thresholds = ThresholdSettings(
+        tol=float(solver_t.pop("tol", defaults.tol)),
+        bracket=float(solver_t.pop("bracket", defaults.bracket)),
+        horizon=horizon,
+    )
+    if not (0 < thresholds.tol < 1) or thresholds.bracket <= 1:
+        raise UserError(f"{source}: [solver] needs 0 < tol < 1 and bracket > 1")
+    clamp = bool(solver_t.pop("clamp_floor", False))
+    try:
+        settings = SolverSettings(**solver_t)
+    except TypeError as err:
+        raise UserError(f"{source}: [solver] {err}") from None
+    return settings, thresholds, clamp
+
+
+def _parse_run(run_t: dict, source: str) -> int:
+    chunk = run_t.get("chunk_size", DEFAULT_CHUNK_SIZE)
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise UserError(f"{source}: [run] chunk_size must be a positive integer")
+    return chunk
+
+
+def _parse_plot(plot_t: dict, axes: dict, source: str) -> dict[str, str]:
+    for key in ("x", "y", "hue"):
+        if key in plot_t and plot_t[key] not in axes:
+            raise UserError(f"{source}: [plot] {key} = '{plot_t[key]}' is not a grid axis")
+    return dict(plot_t)
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and validate a study file (TOML; see the README, "Study files").
+
+    **Arguments:**
+        path: the study file; a cart it names is found relative to it.
+
+    **Returns:** a `Study`.
+
+    **Raises:** `UserError` naming the file, the key and what was expected.
+
+    Example:
+        >>> study = ndsweep.load_study("studies/fig7.toml")
+        >>> study.n_points
+        44
+    """
+    path = Path(path)
+    source = str(path)
+    text, data = _read_toml(path)
+    _check_unknown(data, _TOP_KEYS, "the study", source)
+    kind = data.get("kind")
+    if kind not in KINDS:
+        raise UserError(f"{source}: 'kind' must be one of {', '.join(KINDS)}, got {kind!r}")
+    base_t = _table(data, "base", _BASE_KEYS, source)
+    axes = _parse_grid(_table(data, "grid", None, source), source)
+    if "cart" in base_t:
+        base, cart, axes = _base_from_cart(base_t, axes, path, source)
+    else:
+        base, cart = _base_from_groups(base_t, axes, kind, source), None
+    _check_axes(kind, base, axes, source)
+    types, rate = _parse_input(_table(data, "input", _INPUT_KEYS, source), kind, cart, source)
+    solver_t = _table(data, "solver", _SOLVER_KEYS, source)
+    settings, thresholds, clamp = _parse_solver(solver_t, cart, source)
+    if base_t.get("clamp_floor") or clamp:
+        base["clamp_floor"] = 1.0
+    return Study(
+        kind=kind,
+        title=str(data.get("title", path.stem)),
+        text=text,
+        base=base,
+        cart=cart,
+        axes=axes,
+        inputs=types,
+        ramp_rate=rate,
+        settings=settings,
+        thresholds=thresholds,
+        chunk_size=_parse_run(_table(data, "run", _RUN_KEYS, source), source),
+        plot=_parse_plot(_table(data, "plot", _PLOT_KEYS, source), axes, source),
+    )
