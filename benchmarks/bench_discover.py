@@ -18,9 +18,8 @@ import time
 from pathlib import Path
 
 import ndsweep
-from ndsweep._data import read_measurements
-from ndsweep._discover import discover, synthetic_campaign
-from ndsweep.effects import EFFECTS
+from ndsweep.calibrate.synthetic import synthetic_campaign
+from ndsweep.model.effects import EFFECTS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,7 +42,7 @@ def main():
                 with tempfile.TemporaryDirectory() as tmp:
                     path = Path(tmp) / "campaign.csv"
                     df.to_csv(path, index=False)
-                    rep = discover(read_measurements(path, cart), cart)[0]
+                    rep = ndsweep.discover(path, cart).to_dict()
                 runs.append(
                     dict(
                         hidden=hidden,

@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import ndsweep
@@ -39,7 +38,7 @@ def scipy_loop(levels):
     torque [N m], with the same tolerances (atol converted to SI) and the same events."""
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
     P = ref.Cart.of(cart)
-    b, tu = cart.wheelbase, cart.time_unit
+    b, tu = cart.wheelbase, cart.units.time
     atol_si = ATOL * np.array([1.0, b, 1 / tu, b / tu])
     t0 = time.perf_counter()
     climbed = [
@@ -57,23 +56,19 @@ def throughput(batches, n_scipy):
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
     h, horizon_s = 0.016, 3.0
     p = ndsweep.to_groups(cart, h)
-    horizon = horizon_s / cart.time_unit
+    horizon = cart.units.to_nd(horizon_s, "time")
     rng = np.random.default_rng(0)
-    # The engine's own chunk function (a climb map chunk), sharded over the CPU cores; also
-    # without the energy stop, which the scipy loop does not have (a like-for-like row).
-    from ndsweep._sweep import chunk_function, lane_multiple
 
+    # The engine's batched runs (what a climb map chunk calls: the lane pool, sharded over
+    # the CPU cores); also without the energy stop, which the scipy loop does not have (a
+    # like-for-like row).
     def engine(energy_stop):
-        settings = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL, energy_stop=energy_stop)
-        return chunk_function("climb_map", "step", settings, 1e-4, 1.5)
+        return ndsweep.SolverSettings(rtol=RTOL, atol=ATOL, energy_stop=energy_stop)
 
-    def fn(levels, chunk=engine(True)):
+    def fn(levels, settings=engine(True)):
         n = levels.shape[0]
-        m = -(-n // lane_multiple()) * lane_multiple()
-        lv = jnp.concatenate([levels, jnp.full(m - n, levels[-1])])
-        batch = jax.tree.map(lambda x: jnp.full(m, x), p)
-        out = chunk(batch, lv, jnp.zeros(m), jnp.full(m, horizon))
-        return jax.tree.map(lambda x: x[:n], out["run"])
+        batch = jax.tree.map(lambda x: np.full(n, x), p)
+        return ndsweep.run_batch(batch, levels, np.full(n, horizon), settings, block=n)
 
     # The scipy loop on the same torques, in a child process: run in this process it leaves
     # the XLA engine measurably slower afterwards (about 2x, cause not yet known).
@@ -91,20 +86,20 @@ def throughput(batches, n_scipy):
     )
     base = json.loads(proc.stdout.strip().splitlines()[-1])
     scipy_per, climbed_scipy = base["seconds_per_trajectory"], base["climbed"]
-    ours = jax.device_get(fn(jnp.asarray(levels / cart.torque_unit)))
+    ours = fn(cart.units.to_nd(levels, "torque"))
     agree = float(np.mean(np.asarray(ours.climbed) == np.asarray(climbed_scipy)))
     rows = []
     runs = [(n, True) for n in batches] + [(batches[-1], False)]
     for n, energy_stop in runs:
-        lv = jnp.asarray(rng.uniform(3.0, 6.0, n) / cart.torque_unit)
+        lv = cart.units.to_nd(rng.uniform(3.0, 6.0, n), "torque")
         chunk = engine(energy_stop)
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(lv, chunk))
+        fn(lv, chunk)
         first = time.perf_counter() - t0
         reps = max(1, int(2048 / n))
         t0 = time.perf_counter()
         for _ in range(reps):
-            jax.block_until_ready(fn(lv, chunk))
+            fn(lv, chunk)
         per = (time.perf_counter() - t0) / (reps * n)
         rows.append(
             dict(
@@ -206,6 +201,7 @@ def memory(tmp, sizes):
 
 def main():
     quick = "--quick" in sys.argv
+    ndsweep.configure()  # before the first JAX computation: one CPU device per core
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         result = dict(

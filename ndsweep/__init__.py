@@ -58,6 +58,7 @@ _EXPORTS = {
     "step_thresholds": "engine.batch",
     "ramp_thresholds": "engine.batch",
     "run_batch": "engine.batch",
+    "stack": "engine.batch",
     "trajectory": "engine.trajectory",
     "trajectory_to_si": "engine.trajectory",
     # study
@@ -102,6 +103,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .calibrate.fitting import Fit as Fit
     from .engine.batch import ramp_thresholds as ramp_thresholds
     from .engine.batch import run_batch as run_batch
+    from .engine.batch import stack as stack
     from .engine.batch import step_thresholds as step_thresholds
     from .engine.integrate import Extremes as Extremes
     from .engine.integrate import RunResult as RunResult

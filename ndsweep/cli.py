@@ -12,6 +12,7 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from .config import ensure_configured
 from .engine.settings import DEFAULT_HORIZON, ThresholdSettings
@@ -19,7 +20,7 @@ from .errors import UserError
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2, instead of usage + message
+    def error(self, message: str) -> NoReturn:  # one line, exit 2, instead of usage + message
         raise UserError(f"{self.prog}: error: {message}")
 
 
@@ -245,7 +246,7 @@ def _fit_table(fit) -> str:
     )
 
 
-def cmd_calibrate(args) -> int:
+def cmd_calibrate(args: argparse.Namespace) -> int:
     from .calibrate.discover import calibrate
     from .calibrate.files import write_cart
     from .model.cart import load_cart
@@ -269,7 +270,7 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
-def cmd_discover(args) -> int:
+def cmd_discover(args: argparse.Namespace) -> int:
     from .calibrate.discover import discover
     from .calibrate.files import write_cart, write_report
     from .model.cart import load_cart
@@ -299,7 +300,7 @@ def cmd_discover(args) -> int:
     return 0
 
 
-def cmd_run(args) -> int:
+def cmd_run(args: argparse.Namespace) -> int:
     from .study.spec import load_study
     from .study.sweep import run_study
 
@@ -319,7 +320,7 @@ def cmd_run(args) -> int:
     return 0
 
 
-def cmd_plot(args) -> int:
+def cmd_plot(args: argparse.Namespace) -> int:
     from .study.io import load
     from .study.plot import plot_result
     from .study.spec import KINDS
@@ -352,7 +353,7 @@ def _design(args):
     return cart, groups, solver, thresholds, rate
 
 
-def cmd_torque(args) -> int:
+def cmd_torque(args: argparse.Namespace) -> int:
     from .engine.integrate import simulate_jit
     from .engine.status import STATUS_NAMES
     from .engine.thresholds import min_climb_torque_jit, ramp_threshold_jit
@@ -362,14 +363,16 @@ def cmd_torque(args) -> int:
     cart, p, solver, thresholds, rate = _design(args)
     u = cart.units
     t_static = u.to_si(float(static_torque(p.h_r, p.b_r, p.cx_b)), "torque")
+    search = dataclasses.replace(thresholds, horizon=None)  # the horizon goes in as data
     if args.input == "step":
-        th = min_climb_torque_jit(p, solver=solver, thresholds=thresholds)
+        horizon = thresholds.step_horizon_for(p)
+        th = min_climb_torque_jit(p, solver=solver, thresholds=search, horizon=horizon)
         t_min = u.to_si(float(th.torque), "torque")
         t_run = t_min + args.margin
-        horizon = thresholds.step_horizon_for(p)
         run = simulate_jit(p, step_input(u.to_nd(t_run, "torque")), horizon, settings=solver)
     else:
-        th = ramp_threshold_jit(p, rate, solver=solver, thresholds=thresholds)
+        horizon = thresholds.ramp_horizon_for(p, rate)
+        th = ramp_threshold_jit(p, rate, solver=solver, thresholds=search, horizon=horizon)
         t_min = u.to_si(float(th.torque), "torque")
         t_run = None
         run = th.run
@@ -379,6 +382,7 @@ def cmd_torque(args) -> int:
         "static_torque_Nm": t_static,
         "min_torque_Nm": t_min,
         "torque_for_times_Nm": t_run,
+        "horizon_s": u.to_si(float(horizon), "time"),
         "t_liftoff_s": u.to_si(float(run.t_liftoff), "time"),
         "t_top_s": u.to_si(float(run.t_top), "time"),
         "max_mu_c": float(run.max_mu_c),
@@ -414,7 +418,7 @@ def _print_torque(args, cart, p, out: dict) -> None:
     )
 
 
-def cmd_simulate(args) -> int:
+def cmd_simulate(args: argparse.Namespace) -> int:
     from .engine.status import STATUS_NAMES
     from .engine.trajectory import trajectory, trajectory_to_si
     from .model.inputs import ramp_input, step_input
@@ -474,7 +478,7 @@ _COMMANDS = {
 }
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         ensure_configured()

@@ -3,15 +3,13 @@
 The paper does not give k_v. This script evaluates the minimum step torque at both step
 heights (8.42 mm, 16 mm) on a grid of k_v (vmapped), and picks the k_v that minimises the
 weighted squared error (chi2) against the experiments (2.67 +- 0.05 and 3.89 +- 0.06 N m).
-A grid, not a gradient: the minimum torque is not smooth or monotone in k_v (MODEL.md); the
+A grid, not a gradient: the minimum torque is not smooth or monotone in k_v (docs/model.md); the
 chosen k_v is the one whose worst chi2 within +-7.5 % is least, so it sits on a plateau
 rather than on a lone good grid point.
 
     .venv/bin/python studies/calibrate_k_vertical.py
 """
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 import ndsweep
@@ -19,14 +17,12 @@ import ndsweep
 cart = ndsweep.load_cart("studies/paper_cart.toml")
 targets = [(0.00842, 2.67, 0.05), (0.016, 3.89, 0.06)]
 k_v = np.round(np.linspace(3.0e4, 1.5e5, 49), -2)
-horizon = 3.0 / cart.time_unit
-solve = jax.jit(jax.vmap(lambda p: ndsweep.min_climb_torque(p, horizon)))
 chi2 = np.zeros_like(k_v)
 torques = {}
 for h, T_exp, sd in targets:
     groups = [ndsweep.to_groups(cart.replace(k_vertical=float(k)), h) for k in k_v]
-    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *groups)
-    T = np.asarray(solve(batch).torque) * cart.torque_unit
+    th = ndsweep.step_thresholds(ndsweep.stack(groups), block=len(groups))
+    T = cart.units.to_si(th.torque, "torque")
     torques[h] = T
     chi2 += ((T - T_exp) / sd) ** 2
 # Robust choice: the grid's least chi2 can sit next to a cliff of the (non-monotone) minimum

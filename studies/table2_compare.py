@@ -13,7 +13,7 @@ import ndsweep
 
 rate = float(sys.argv[1]) if len(sys.argv) > 1 else 1.0
 cart = ndsweep.load_cart("studies/paper_cart.toml")
-tu, su = cart.torque_unit, cart.time_unit
+u = cart.units
 paper = {  # h: (static, step exp, step sim, ramp exp, ramp sim)
     0.00842: (3.53, "2.67 ± 0.05", 2.67, "3.23 ± 0.13", 3.19),
     0.016: (4.63, "3.89 ± 0.06", 3.91, "5.07 ± 0.17", 4.44),
@@ -25,10 +25,10 @@ print(
 print("|---|---|---|---|---|---|---|---|")
 for h, (static, step_exp, step_sim, ramp_exp, ramp_sim) in paper.items():
     p = ndsweep.to_groups(cart, h)
-    t_static = float(ndsweep.static_torque(p.h_r, p.b_r, p.cx_b)) * tu
-    step = float(ndsweep.min_climb_torque_jit(p, 3.0 / su).torque) * tu
-    r = rate * su / tu
-    ramp = float(ndsweep.ramp_threshold_jit(p, r, ndsweep.ramp_horizon(p, r)).torque) * tu
+    t_static = u.to_si(float(ndsweep.static_torque(p.h_r, p.b_r, p.cx_b)), "torque")
+    step = u.to_si(float(ndsweep.min_climb_torque_jit(p).torque), "torque")
+    r = u.to_nd(rate, "torque_rate")
+    ramp = u.to_si(float(ndsweep.ramp_threshold_jit(p, r).torque), "torque")
     for kind, exp, sim, ours in [
         ("step", step_exp, step_sim, step),
         (f"ramp {rate:g} N m/s", ramp_exp, ramp_sim, ramp),

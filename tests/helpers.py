@@ -49,3 +49,24 @@ def one_line_error(err: str) -> bool:
     """True if stderr holds exactly one line, an ndsweep error, and no traceback."""
     lines = err.strip().splitlines()
     return len(lines) == 1 and lines[0].startswith("ndsweep") and "Traceback" not in err
+
+
+def assert_png(path, figsize, dpi: int = 110) -> None:
+    """`path` is a PNG of the figure size (inches) at `dpi`, with something drawn on it (a
+    blank or one-colour image fails)."""
+    from matplotlib import image
+
+    img = image.imread(path)
+    assert img.shape[:2] == (round(figsize[1] * dpi), round(figsize[0] * dpi)), img.shape
+    colours = np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)
+    assert len(colours) > 50, len(colours)
+
+
+def data_lines(ax, marker=None):
+    """The lines of an Axes that hold data (legend proxies have none), optionally only those
+    with the given marker."""
+    return [
+        ln
+        for ln in ax.get_lines()
+        if len(ln.get_xdata()) and (marker is None or ln.get_marker() == marker)
+    ]

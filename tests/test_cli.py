@@ -8,7 +8,7 @@ import pytest
 import ndsweep
 from ndsweep.cli import main
 
-from .helpers import GOOD, PAPER_CART, toml
+from .helpers import GOOD, PAPER_CART, assert_png, toml
 
 
 def run(capsys, *argv):
@@ -44,12 +44,30 @@ def test_torque_json(capsys, cart, min_torques):
     assert d["status"] == "ok"
 
 
-def test_torque_text_and_set(capsys):
-    code, out, _ = run(
-        capsys, "torque", "--cart", PAPER_CART, "--step-height", 0.016, "--set", "k_vertical=105000"
-    )
+def test_torque_text(capsys):
+    code, out, _ = run(capsys, "torque", "--cart", PAPER_CART, "--step-height", 0.016)
     assert code == 0
     assert "static torque" in out and "minimum step torque" in out and "lift-off" in out
+
+
+def test_torque_set_overrides_the_cart(capsys, cart):
+    """--set changes the cart: the static torque follows the closed form with the new mass,
+    and the threshold is the library's for the changed cart."""
+    code, out, _ = run(
+        capsys,
+        *("torque", "--cart", PAPER_CART, "--step-height", 0.016, "--json"),
+        *("--set", "mass=25", "--set", "k_vertical=40000"),
+    )
+    assert code == 0
+    d = json.loads(out)
+    changed = cart.replace(mass=25.0, k_vertical=40000.0)
+    r, b, h, cx = cart.wheel_radius, cart.wheelbase, 0.016, cart.cm_behind
+    s = (h * (2 * r - h)) ** 0.5 / r
+    assert d["static_torque_Nm"] == pytest.approx(25 * 9.81 * r * s * (b - cx) / (b + r * s))
+    p = ndsweep.to_groups(changed, h)
+    assert d["groups"]["K_v"] == pytest.approx(40000 * b / (25 * 9.81), rel=1e-12)
+    expected = float(ndsweep.min_climb_torque_jit(p).torque) * changed.units.torque
+    assert d["min_torque_Nm"] == pytest.approx(expected, rel=1e-12)
 
 
 def test_simulate_writes_series_and_plot(capsys, tmp_path):
@@ -92,7 +110,7 @@ def test_simulate_writes_series_and_plot(capsys, tmp_path):
     assert df.t_s.iloc[0] == pytest.approx(3.0)
     assert df.t_s.is_monotonic_increasing
     assert ndsweep.load(out_file).attrs["ndsweep"]["kind"] == "trajectory"
-    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert_png(png, (11, 7.5))
 
 
 BAD = [

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 import ndsweep
+from ndsweep.calibrate.figures import plot_before_after
 from ndsweep.calibrate.synthetic import synthetic_campaign
 from ndsweep.cli import main
 from ndsweep.model.effects import EFFECTS
 
-from .helpers import PAPER_CART, ROOT
+from .helpers import PAPER_CART, ROOT, assert_png
 
 TABLE2 = ROOT / "studies" / "data" / "table2.csv"
 GOOD = (
@@ -110,7 +111,11 @@ def test_discover_names_the_hidden_effect(tmp_path, cart, hidden):
         assert main(["discover", str(f), "--cart", str(PAPER_CART), "--out", str(out)]) == 0
         rep = json.loads((out / "report.json").read_text())
         assert (out / "report.md").read_text().startswith("# ndsweep discover")
-        assert (out / "before_after.png").stat().st_size > 10_000
+        assert_png(out / "before_after.png", (11, 4.2))
+        fig = plot_before_after(rep, tmp_path / "again.png", "again")
+        before, after = fig.axes[1].containers  # the bars: z before and after, row by row
+        assert [b.get_height() for b in before] == [r["z_before"] for r in rep["rows"]]
+        assert [b.get_height() for b in after] == [r["z_after"] for r in rep["rows"]]
         aug = ndsweep.load_cart(out / "cart_augmented.toml")
         assert aug.motor_lag == pytest.approx(truth["motor_lag"], rel=0.25)
     else:

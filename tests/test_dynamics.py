@@ -162,7 +162,7 @@ def test_fig5_lift_off_and_top_times(cart, groups, horizon, min_torques):
 
 
 def test_step_torque_at_start_needs_high_friction(min_torques):
-    """MODEL.md: at the start of a step mu_c peaks far above 1."""
+    """docs/model.md: at the start of a step mu_c peaks far above 1."""
     assert float(min_torques[H_HIGH].run.max_mu_c) > 2.0
 
 

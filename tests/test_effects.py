@@ -17,8 +17,6 @@ from ndsweep.model.physics import accelerations, accelerations_lagrange
 
 from .helpers import H_HIGH
 
-FULL = SolverSettings(energy_stop=False)
-
 
 def test_neutral_effects_are_the_baseline(cart, groups, horizon):
     p = groups[H_HIGH]

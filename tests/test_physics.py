@@ -16,7 +16,6 @@ from .helpers import H_HIGH, ref_cart
 _acc = jax.jit(lambda y, p, torque, contact: accelerations(0.0, y, p, torque, contact))
 
 
-
 def to_nd(y, cart):
     b, tu = cart.wheelbase, cart.units.time
     return jnp.asarray([y[0], y[1] / b, y[2] * tu, y[3] * tu / b])

@@ -30,7 +30,7 @@ def test_nondimensional_formula_equals_dimensional(cart, h):
 
 
 def test_printed_eq1_with_half_wheelbase(cart):
-    """MODEL.md: eq. (1) as printed (c_x = b/2) gives 3.23 / 4.24 N m."""
+    """docs/model.md: eq. (1) as printed (c_x = b/2) gives 3.23 / 4.24 N m."""
     for h, expect in [(H_LOW, 3.23), (H_HIGH, 4.24)]:
         p = ndsweep.to_groups(cart, h)
         t = float(static_torque(p.h_r, p.b_r, 0.5)) * cart.units.torque

@@ -13,7 +13,7 @@ from ndsweep.engine.batch import TRACE_COUNT, clear_compiled
 from ndsweep.study.spec import load_study
 from ndsweep.study.sweep import parts_dir, run_study
 
-from .helpers import ROOT
+from .helpers import ROOT, assert_png, data_lines
 
 CLIMB = """
 kind = "climb_map"
@@ -180,11 +180,31 @@ def test_static_study_is_the_closed_form(tmp_path):
         assert g.sort_values("b_r").static_torque_mgb.is_monotonic_decreasing
 
 
+def test_fig7_picture_draws_one_curve_per_K(tmp_path, fig7_small):
+    df, _, result = fig7_small
+    meta = ndsweep.read_metadata(result)
+    fig = ndsweep.plot_result(df, meta, tmp_path / "fig7.png")
+    (ax,) = fig.axes
+    assert ax.get_xlabel() == "$h/r$" and ax.get_ylabel() == "$T_{min}/(mgb)$"
+    curves = data_lines(ax, marker="o")
+    assert len(curves) == df.K.nunique()
+    for line, (_, g) in zip(curves, df.groupby("K", sort=True), strict=True):
+        g = g.sort_values("h_r")
+        np.testing.assert_array_equal(line.get_ydata(), g.min_torque_mgb)
+    # the dashed static curve is the closed form (c_x/b from the cart)
+    (static,) = [ln for ln in data_lines(ax) if ln.get_linestyle() == "--"]
+    h = np.asarray(static.get_xdata())
+    rs = np.sqrt(h * (2 - h)) / df.b_r.iloc[0]
+    expected = rs * (1 - df.cx_b.iloc[0]) / (1 + rs)
+    np.testing.assert_allclose(static.get_ydata(), expected, rtol=1e-12)
+    assert_png(tmp_path / "fig7.png", fig.get_size_inches())
+
+
 def test_cli_run_and_plot(tmp_path, capsys, fig7_small):
     _, _, result = fig7_small
     png = tmp_path / "fig7.png"
     assert main(["plot", str(result), "--out", str(png)]) == 0
-    assert png.read_bytes()[:4] == b"\x89PNG"
+    assert_png(png, (7.5, 5))
     out = tmp_path / "s.parquet"
     assert (
         main(
@@ -200,7 +220,7 @@ def test_cli_run_and_plot(tmp_path, capsys, fig7_small):
         )
         == 0
     )
-    assert (tmp_path / "s.png").stat().st_size > 10_000
+    assert_png(tmp_path / "s.png", (7.5, 5))
     capsys.readouterr()
 
 
@@ -261,4 +281,6 @@ def test_failed_points_are_rows(tmp_path):
     df = run_study(load_study(f), tmp_path / "s.parquet", progress=False)
     assert list(df.status) == ["no_equilibrium", "ok"]
     assert np.isnan(df.min_torque_mgb[0]) and np.isfinite(df.min_torque_mgb[1])
-    json.dumps(df.attrs)  # nothing odd in the frame
+    # the metadata read back is the study's, and plain JSON
+    meta = json.loads(json.dumps(ndsweep.load(tmp_path / "s.parquet").attrs["ndsweep"]))
+    assert meta["kind"] == "min_torque" and meta["axes"] == {"K": [40.0, 146.0]}

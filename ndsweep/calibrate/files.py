@@ -41,7 +41,7 @@ def cart_toml(cart: Cart, fitted: dict, header: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_cart(path, cart: Cart, fitted: dict, header: list[str]) -> None:
+def write_cart(path: str | Path, cart: Cart, fitted: dict, header: list[str]) -> None:
     _write_text(Path(path), cart_toml(cart, fitted, header))
 
 

@@ -42,45 +42,45 @@ class Fit:
     n: int
 
     @property
-    def k(self):
+    def k(self) -> int:
         return len(self.params)
 
     @property
-    def dof(self):
+    def dof(self) -> int:
         return self.n - self.k
 
     @property
-    def values(self):
+    def values(self) -> dict[str, float]:
         return {p.key: p.value(u) for p, u in zip(self.params, self.u, strict=True)}
 
     @property
-    def sigmas(self):
+    def sigmas(self) -> dict[str, float]:
         return {
             p.key: p.sigma(u, s) for p, u, s in zip(self.params, self.u, self.sigma_u, strict=True)
         }
 
     @property
-    def aicc(self):
+    def aicc(self) -> float:
         d = self.n - self.k - 1
         return self.chi2 + 2 * self.k + (2 * self.k * (self.k + 1) / d if d > 0 else math.inf)
 
     @property
-    def bic(self):
+    def bic(self) -> float:
         return self.chi2 + self.k * math.log(self.n)
 
     @property
-    def gap(self):
+    def gap(self) -> float:
         return float(np.sqrt(np.mean(self.z**2)))
 
     @property
-    def gap_cv(self):
+    def gap_cv(self) -> float:
         return float(np.sqrt(np.mean(self.z_cv**2)))
 
     @property
-    def p_value(self):
+    def p_value(self) -> float:
         return float(stats.chi2.sf(self.chi2, self.dof)) if self.dof > 0 else float("nan")
 
-    def as_dict(self):
+    def as_dict(self) -> dict:
         return dict(
             name=self.name,
             parameters={
@@ -112,14 +112,14 @@ class _Problem:
         self.steps = np.array([p.step for p in params])
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
-    def variant(self, u) -> dict[str, float]:
+    def variant(self, u: np.ndarray) -> dict[str, float]:
         return {p.key: p.value(x) for p, x in zip(self.params, u, strict=True)}
 
-    def residuals(self, us) -> list[np.ndarray]:
+    def residuals(self, us: list[np.ndarray]) -> list[np.ndarray]:
         sims = predict(self.rows, [self.variant(u) for u in us], self.settings)
         return [_z(self.rows, s) for s in sims]
 
-    def evaluate(self, u) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """z at u and the forward-difference Jacobian there, in one batch."""
         key = tuple(np.round(u, 12))
         if key not in self._cache:
@@ -130,7 +130,7 @@ class _Problem:
             self._cache[key] = (z0, jac)
         return self._cache[key]
 
-    def solve(self, u0, nfev: int):
+    def solve(self, u0: np.ndarray, nfev: int) -> optimize.OptimizeResult:
         return optimize.least_squares(
             lambda u: self.evaluate(u)[0],
             np.clip(u0, self.lo, self.hi),
@@ -151,7 +151,7 @@ class _Problem:
         zs = self.residuals(grid)
         return grid[int(np.argsort([np.sum(z**2) for z in zs])[0])]
 
-    def refine_first(self, sol):
+    def refine_first(self, sol: optimize.OptimizeResult) -> optimize.OptimizeResult:
         """The thresholds are rugged in the first parameter (k_v, docs/model.md): scan it on
         a finer line through the fit, the others held, and polish again from a clearly
         better point."""

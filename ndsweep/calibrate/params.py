@@ -29,14 +29,14 @@ class Param:
     grid: tuple[float, ...]  # in u
     step: float  # forward-difference step in u
 
-    def value(self, u):
+    def value(self, u: float) -> float:
         return self.start * math.exp(u) if self.log else float(u)
 
-    def sigma(self, u, su):
+    def sigma(self, u: float, su: float) -> float:
         return self.value(u) * su if self.log else su
 
     @property
-    def unit(self):
+    def unit(self) -> str:
         return CART_KEYS[self.key][0]
 
 

@@ -14,8 +14,10 @@ design, in order.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import functools
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +25,7 @@ import numpy as np
 
 from ..model.groups import Groups
 from ..model.inputs import TorqueInput
+from ..types import Batch
 from .integrate import RunResult
 from .pool import simulate_pool
 from .settings import SolverSettings, ThresholdSettings
@@ -37,17 +40,17 @@ def device_multiple() -> int:
     return len(jax.devices())
 
 
-def stack(items: Sequence):
+def stack(items: Sequence[Any]) -> Any:
     """Stack a sequence of equal pytrees (e.g. unbatched `Groups`) into one batched pytree."""
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *items)
 
 
-def batch_size(tree) -> int:
+def batch_size(tree: Any) -> int:
     """The length of the leading axis of a batched pytree."""
     return int(np.shape(jax.tree.leaves(tree)[0])[0])
 
 
-def pad(tree, size: int):
+def pad(tree: Any, size: int) -> Any:
     """The batched pytree `tree` padded to `size` entries by repeating its last one."""
     n = batch_size(tree)
     if n > size:
@@ -69,22 +72,29 @@ def _sharded(batched: Callable) -> Callable:
     )
 
 
+# The block functions take the horizon as data, so that they compile once per solver and
+# search settings whatever the horizon.
 @functools.cache
 def _step_block(solver: SolverSettings, thresholds: ThresholdSettings) -> Callable:
-    def one(p):
+    def one(p, horizon):
         TRACE_COUNT["step_thresholds"] += 1  # Python side effect: once per trace
-        return min_climb_torque(p, solver, thresholds)
+        return min_climb_torque(p, solver, thresholds, horizon)
 
     return _sharded(jax.vmap(one))
 
 
 @functools.cache
 def _ramp_block(solver: SolverSettings, thresholds: ThresholdSettings) -> Callable:
-    def one(p, rate):
+    def one(p, rate, horizon):
         TRACE_COUNT["ramp_thresholds"] += 1
-        return ramp_threshold(p, rate, solver, thresholds)
+        return ramp_threshold(p, rate, solver, thresholds, horizon)
 
     return _sharded(jax.vmap(one))
+
+
+def _search(thresholds: ThresholdSettings) -> ThresholdSettings:
+    """The settings a block function specialises on (the horizon is passed as data)."""
+    return dataclasses.replace(thresholds, horizon=None)
 
 
 @functools.cache
@@ -135,12 +145,13 @@ def step_thresholds(
         >>> p = stack([to_groups(cart, h) for h in (0.008, 0.016)])
         >>> step_thresholds(p).torque * cart.units.torque  # N m
     """
-    return _blocks(_step_block(solver, thresholds), (p,), block)
+    horizon = np.asarray(thresholds.step_horizon_for(p))
+    return _blocks(_step_block(solver, _search(thresholds)), (p, horizon), block)
 
 
 def ramp_thresholds(
     p: Groups,
-    rate,
+    rate: Batch,
     solver: SolverSettings = SolverSettings(),
     thresholds: ThresholdSettings = ThresholdSettings(),
     block: int = 16,
@@ -148,13 +159,14 @@ def ramp_thresholds(
     """The ramp threshold of every design of `p`, each at its ramp rate `rate` (shape (N,),
     over m g b per time unit). Arguments and returns as for `step_thresholds`."""
     rate = np.broadcast_to(np.asarray(rate, dtype=np.float64), (batch_size(p),))
-    return _blocks(_ramp_block(solver, thresholds), (p, rate), block)
+    horizon = np.asarray(thresholds.ramp_horizon_for(p, rate))
+    return _blocks(_ramp_block(solver, _search(thresholds)), (p, rate, horizon), block)
 
 
 def run_batch(
     p: Groups,
-    level,
-    horizon,
+    level: Batch,
+    horizon: Batch,
     solver: SolverSettings = SolverSettings(),
     block: int = 256,
     lanes: int = 64,

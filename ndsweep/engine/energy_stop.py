@@ -4,18 +4,24 @@ still ahead of it can never climb."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax import Array
 
 from ..model.energy import energy, radial_spring_energy
 from ..model.groups import Groups
 from ..model.inputs import TorqueInput
+from ..types import Contact, Coords, Scalar, State
 
 _BACKTRACK = 0.5 ** jnp.arange(6.0)
 
 
-def barrier(p: Groups, torque, q_start, n_theta: int = 16, newton_steps: int = 4):
+def barrier(
+    p: Groups, torque: Scalar, q_start: Coords, n_theta: int = 16, newton_steps: int = 4
+) -> tuple[Array, Array]:
     """The lowest potential on lines theta = const between the top and the start.
 
     Returns (thetas, walls): walls[i] = min over c of `potential` at theta = thetas[i], for
@@ -98,7 +104,7 @@ def _constant_torque(torque_input) -> tuple[jax.Array, jax.Array]:
     return t_from, level
 
 
-def energy_stop_setup(p: Groups, torque_input, q0, enabled: bool) -> EnergyStop:
+def energy_stop_setup(p: Groups, torque_input: Callable, q0: Coords, enabled: bool) -> EnergyStop:
     """The energy-stop test of a run from rest at q0 (walls at -inf when not `enabled`)."""
     const_from, const_torque = _constant_torque(torque_input)
     # what the wheel gets; a lagged torque is never constant
@@ -111,7 +117,9 @@ def energy_stop_setup(p: Groups, torque_input, q0, enabled: bool) -> EnergyStop:
     return EnergyStop(const_from, const_torque, walls_theta, walls)
 
 
-def cannot_climb(stop: EnergyStop, t, y, contact, p: Groups, margin: float) -> jax.Array:
+def cannot_climb(
+    stop: EnergyStop, t: Scalar, y: State, contact: Contact, p: Groups, margin: float
+) -> jax.Array:
     """True where the run at (t, y) provably cannot climb any more."""
     e = energy(y, p, stop.const_torque, contact)
     barrier_ahead = jnp.max(jnp.where(stop.walls_theta < y[0], stop.walls, -jnp.inf))

@@ -18,6 +18,7 @@ are caught by capping the step at a fraction of the shortest natural period.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import diffrax as dfx
 import equinox as eqx
@@ -30,6 +31,7 @@ from ..model.geometry import floor_penetration
 from ..model.groups import Groups
 from ..model.inputs import applied_torque
 from ..model.physics import corner_forces, vector_field
+from ..types import Scalar
 from .energy_stop import EnergyStop, cannot_climb, energy_stop_setup
 from .settings import SolverSettings
 from .status import Status
@@ -338,7 +340,7 @@ def _with_energy_stop(s: _State, p: Groups, settings: SolverSettings) -> _State:
     return dataclasses.replace(s, done=s.done | stop, energy_stop=stop)
 
 
-def initial_state(p: Groups, torque_input, settings: SolverSettings) -> _State:
+def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -> _State:
     q0, residual = equilibrium(p, p.efficiency * p.preload_mgb)
     y0 = jnp.concatenate([q0, jnp.zeros(2)])
     delta0 = floor_penetration(q0, p)
@@ -392,7 +394,14 @@ def _status(seg: _Segment, regime_steps, settings: SolverSettings) -> jax.Array:
     ).astype(jnp.int32)
 
 
-def advance(s: _State, p: Groups, torque_input, horizon, settings, save_steps):
+def advance(
+    s: _State,
+    p: Groups,
+    torque_input: Callable,
+    horizon: Scalar,
+    settings: SolverSettings,
+    save_steps: bool,
+) -> tuple[_State, tuple | None]:
     """One chunk from the current state, and the bookkeeping of what ended it."""
     t1 = jnp.where(s.done, s.t, horizon)  # a finished lane of a batch does no work
     seg = _chunk(s, t1, p, torque_input, settings, save_steps)
@@ -458,7 +467,12 @@ def final_result(s: _State) -> RunResult:
     )
 
 
-def simulate(p: Groups, torque_input, horizon, settings: SolverSettings = SolverSettings()):
+def simulate(
+    p: Groups,
+    torque_input: Callable,
+    horizon: Scalar,
+    settings: SolverSettings = SolverSettings(),
+) -> RunResult:
     """Run one design from rest under the preload, with the torque input from t = 0,
     until it climbs (theta = pi/2) or the (non-dimensional) horizon.
 

@@ -7,14 +7,16 @@ import jax
 import jax.numpy as jnp
 
 from ..model.groups import Groups
+from ..model.inputs import TorqueInput
+from ..types import Batch
 from .integrate import RunResult, advance, empty_result, final_result, initial_state
 from .settings import SolverSettings
 
 
 def simulate_pool(
     p: Groups,
-    torque_input,
-    horizon,
+    torque_input: TorqueInput,
+    horizon: Batch,
     settings: SolverSettings = SolverSettings(),
     lanes: int = 64,
 ) -> RunResult:

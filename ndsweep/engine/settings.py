@@ -8,6 +8,9 @@ import math
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # this module stays light: the CLI reads its defaults before JAX loads
+    from jax import Array
+    from jax.typing import ArrayLike
+
     from ..model.groups import Groups
 
 #: The default simulated time of a step input, non-dimensional (3 s on the paper's cart).
@@ -79,14 +82,14 @@ class ThresholdSettings:
         """Halvings needed to shrink the bracket to `tol`."""
         return max(1, math.ceil(math.log2(self.bracket / self.tol)))
 
-    def step_horizon_for(self, p: Groups):
+    def step_horizon_for(self, p: Groups) -> Array:
         """The horizon of a step input (array shaped like the groups)."""
         import jax.numpy as jnp
 
         h = self.step_horizon if self.horizon is None else self.horizon
         return jnp.full(jnp.shape(p.h_r), h, dtype=jnp.float64)
 
-    def ramp_horizon_for(self, p: Groups, rate):
+    def ramp_horizon_for(self, p: Groups, rate: ArrayLike) -> Array:
         """The horizon of a ramp input T_pre + rate t (array shaped like the groups)."""
         import jax.numpy as jnp
 

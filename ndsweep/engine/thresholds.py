@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from ..model.groups import Groups
 from ..model.inputs import ramp_input, step_input
 from ..model.static import static_torque
+from ..types import Scalar
 from .integrate import RunResult, empty_result, simulate
 from .settings import SolverSettings, ThresholdSettings
 from .status import Status
@@ -42,6 +43,7 @@ def min_climb_torque(
     p: Groups,
     solver: SolverSettings = SolverSettings(),
     thresholds: ThresholdSettings = ThresholdSettings(),
+    horizon: Scalar | None = None,
 ) -> Threshold:
     """Minimum step torque that climbs, by bisection between the preload (assumed not to
     climb) and `thresholds.bracket` times the rigid static torque, to `thresholds.tol` of
@@ -50,7 +52,9 @@ def min_climb_torque(
     **Arguments:**
         p: the groups of one design.
         solver: integrator settings.
-        thresholds: tolerance, bracket and horizon.
+        thresholds: tolerance, bracket and horizon rule.
+        horizon: the simulated time of each run (non-dimensional); None for the rule of
+            `thresholds`. (Passed as data, a horizon does not specialise the compile.)
 
     **Returns:** a `Threshold` (torques over m g b).
 
@@ -64,7 +68,8 @@ def min_climb_torque(
     t_static = static_torque(p.h_r, p.b_r, p.cx_b)
     lo = p.preload_mgb
     hi = thresholds.bracket * t_static
-    horizon = thresholds.step_horizon_for(p)
+    if horizon is None:
+        horizon = thresholds.step_horizon_for(p)
 
     def run(level):
         return simulate(p, step_input(level), horizon, solver)
@@ -98,9 +103,10 @@ def min_climb_torque(
 
 def ramp_threshold(
     p: Groups,
-    rate,
+    rate: Scalar,
     solver: SolverSettings = SolverSettings(),
     thresholds: ThresholdSettings = ThresholdSettings(),
+    horizon: Scalar | None = None,
 ) -> Threshold:
     """Threshold of a ramp T_pre + rate t: the commanded torque at the last loss of floor
     contact before the wheel reaches theta = pi/2 (NaN if it does not climb in time).
@@ -108,11 +114,13 @@ def ramp_threshold(
     **Arguments:**
         p: the groups of one design.
         rate: the ramp rate, over m g b per time unit sqrt(b/g).
-        solver, thresholds: as for `min_climb_torque` (only the horizon rule is used).
+        solver, thresholds, horizon: as for `min_climb_torque` (only the horizon rule of
+            `thresholds` is used).
 
     **Returns:** a `Threshold` whose `torque` and `lower` are the ramp threshold.
     """
-    horizon = thresholds.ramp_horizon_for(p, rate)
+    if horizon is None:
+        horizon = thresholds.ramp_horizon_for(p, rate)
     r = simulate(p, ramp_input(p.preload_mgb, rate), horizon, solver)
     torque = jnp.where(r.climbed, r.liftoff_torque, jnp.nan)
     status = jnp.where(r.climbed, r.status, Status.NO_CLIMB_IN_BRACKET).astype(jnp.int32)

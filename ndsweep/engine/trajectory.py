@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -20,6 +21,7 @@ from ..model.groups import Groups
 from ..model.inputs import applied_torque
 from ..model.physics import corner_forces, floor_force
 from ..model.units import Units
+from ..types import Scalar
 from .integrate import RunResult, advance, final_result, initial_state
 from .settings import SolverSettings
 
@@ -85,8 +87,8 @@ def _derived(t, y, contact, p, torque_input):
 
 def trajectory(
     p: Groups,
-    torque_input,
-    horizon,
+    torque_input: Callable,
+    horizon: Scalar,
     settings: SolverSettings = SolverSettings(),
     *,
     to_horizon: bool = True,

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
+from ..types import Coords, Scalar, ScalarArray
 from .groups import Groups
 from .physics import radial_spring
 
 
-def static_forces(q, p: Groups, torque):
+def static_forces(q: Coords, p: Groups, torque: Scalar) -> Float[Array, 2]:
     """`generalized_forces` at rest (q_dot = 0) in floor contact, unclamped, in closed form
     (the terms of `accelerations` without velocities; cheaper to trace and differentiate)."""
     th, c = q[0], q[1]
@@ -27,7 +29,7 @@ def static_forces(q, p: Groups, torque):
     return jnp.stack([q0, q1])
 
 
-def equilibrium(p: Groups, torque, iterations: int = 60):
+def equilibrium(p: Groups, torque: Scalar, iterations: int = 60) -> tuple[Coords, ScalarArray]:
     """Static equilibrium in floor contact under a constant torque, by damped Newton from
     the unloaded rest state.
 

@@ -5,24 +5,26 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
+from ..types import Coords, ScalarArray
 from .groups import Groups
 
 
-def wheel_centre(q, p: Groups):
+def wheel_centre(q: Coords, p: Groups) -> Float[Array, 2]:
     """Front wheel centre F = (r - c)(cos theta, sin theta)."""
     theta, c = q[0], q[1]
     rho = p.r - c
     return jnp.stack([rho * jnp.cos(theta), rho * jnp.sin(theta)])
 
 
-def platform_angle(q, p: Groups):
+def platform_angle(q: Coords, p: Groups) -> ScalarArray:
     """Platform pitch alpha, from sin alpha = ((r - c) sin theta - e)/b with cos alpha > 0."""
     sa = wheel_centre(q, p)[1] - p.e
     return jnp.arctan2(sa, jnp.sqrt(1.0 - sa**2))
 
 
-def centre_of_mass(q, p: Groups):
+def centre_of_mass(q: Coords, p: Groups) -> Float[Array, 2]:
     """B = F - c_x (cos alpha, sin alpha) + c_y (-sin alpha, cos alpha)."""
     f = wheel_centre(q, p)
     a = platform_angle(q, p)
@@ -30,7 +32,7 @@ def centre_of_mass(q, p: Groups):
     return f + jnp.stack([-p.cx_b * ca - p.cy_b * sa, -p.cx_b * sa + p.cy_b * ca])
 
 
-def floor_penetration(q, p: Groups):
+def floor_penetration(q: Coords, p: Groups) -> ScalarArray:
     """delta = e - (r - c) sin theta: how far the undeformed tire would sink into the lower
     floor. The tire touches the floor iff delta > 0."""
     return p.e - wheel_centre(q, p)[1]

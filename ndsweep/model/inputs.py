@@ -8,10 +8,13 @@ call. Any other profile is an `eqx.Module` (or plain function) `f(t) -> torque`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ..types import Scalar, ScalarArray
 from .groups import Groups
 
 
@@ -31,17 +34,17 @@ class TorqueInput(eqx.Module):
         return jnp.minimum(self.start + self.rate * t, self.cap)
 
 
-def step_input(level) -> TorqueInput:
+def step_input(level: Scalar) -> TorqueInput:
     """A step from the preload to `level` at t = 0."""
     return TorqueInput(level, 0.0, jnp.inf)
 
 
-def ramp_input(preload, rate) -> TorqueInput:
+def ramp_input(preload: Scalar, rate: Scalar) -> TorqueInput:
     """A ramp T_pre + rate t from t = 0."""
     return TorqueInput(preload, rate, jnp.inf)
 
 
-def lagged(torque_input: TorqueInput, tau, initial, t):
+def lagged(torque_input: TorqueInput, tau: Scalar, initial: Scalar, t: Scalar) -> ScalarArray:
     """The commanded T(t) = min(start + rate t, cap) through a first-order lag tau
     (tau u' = T - u, u(0) = initial), in closed form; exactly T(t) for tau = 0."""
     ti = torque_input
@@ -68,7 +71,7 @@ def lagged(torque_input: TorqueInput, tau, initial, t):
     return jnp.where(tau > 0, u, ti(t))
 
 
-def applied_torque(p: Groups, torque_input, t):
+def applied_torque(p: Groups, torque_input: Callable, t: Scalar) -> ScalarArray:
     """The torque the drive applies to the wheel: efficiency times the commanded torque,
     through the motor lag (which starts from the commanded preload)."""
     if isinstance(torque_input, TorqueInput):

@@ -14,15 +14,19 @@ matrix is solved in closed form. Tests check this against a hand-derived numpy v
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
+from ..types import Contact, Coords, Scalar, ScalarArray, State
 from .geometry import _bias, _rate, centre_of_mass, floor_penetration, platform_angle, wheel_centre
 from .groups import Groups
 from .inputs import applied_torque
 
 
-def floor_force(q, qd, p: Groups, contact):
+def floor_force(q: Coords, qd: Coords, p: Groups, contact: Contact) -> ScalarArray:
     """Vertical floor force on the tire, K_v delta + D delta_dot while in contact (0 off).
     With `p.clamp_floor` = 1 it is clamped at zero, so the floor cannot pull."""
     delta = floor_penetration(q, p)
@@ -32,7 +36,9 @@ def floor_force(q, qd, p: Groups, contact):
     return jnp.where(contact, n, 0.0)
 
 
-def corner_forces(y, torque, p: Groups):
+def corner_forces(
+    y: State, torque: Scalar, p: Groups
+) -> tuple[ScalarArray, ScalarArray, ScalarArray]:
     """Forces at the step corner (paper eqs. 30-32).
 
     Returns:
@@ -45,7 +51,7 @@ def corner_forces(y, torque, p: Groups):
     return fn, ft, ft / fn
 
 
-def radial_spring(c, p: Groups):
+def radial_spring(c: Scalar, p: Groups) -> ScalarArray:
     """Radial spring force over m g: K c, stiffened by (1 + beta c/r) in compression."""
     return p.K * c * (1.0 + p.stiffening * jnp.maximum(c, 0.0) / p.r)
 
@@ -54,7 +60,15 @@ def radial_spring(c, p: Groups):
 STICK_RATE = 1e-6
 
 
-def drive_with_friction(applied, p: Groups, omega, jr, minv, f, bias):
+def drive_with_friction(
+    applied: Scalar,
+    p: Groups,
+    omega: Scalar,
+    jr: tuple | Array,
+    minv: Callable,
+    f: tuple | Array,
+    bias: Scalar,
+) -> ScalarArray:
     """Torque on the wheel: the applied torque plus Coulomb friction of the drive.
 
     Slipping (|omega| > STICK_RATE, omega the rotation rate of the wheel relative to the
@@ -72,19 +86,21 @@ def drive_with_friction(applied, p: Groups, omega, jr, minv, f, bias):
     return applied + jnp.where(p.friction_mgb > 0, friction, 0.0)
 
 
-def generalized_forces(t, y, p: Groups, torque, contact):
+def generalized_forces(
+    t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact
+) -> Float[Array, 2]:
     """Q = -dU/dq + damping + floor + motor torque, for q = (theta, c)."""
     return passive_forces(y, p, contact) + torque * motor_direction(y[:2], p)
 
 
-def motor_direction(q, p: Groups):
+def motor_direction(q: Coords, p: Groups) -> Float[Array, 2]:
     """d(alpha - theta)/dq: the motor torque's generalized force per unit torque. The
     wheel's rotation rate relative to the platform is omega = alpha_dot - theta_dot."""
     grad_alpha = jax.grad(lambda qq: platform_angle(qq, p))(q)
     return grad_alpha - jnp.array([1.0, 0.0])
 
 
-def passive_forces(y, p: Groups, contact):
+def passive_forces(y: State, p: Groups, contact: Contact) -> Float[Array, 2]:
     """Generalized forces of gravity, the radial spring-damper and the floor."""
     q, qd = y[:2], y[2:]
     grad_yb = jax.grad(lambda qq: centre_of_mass(qq, p)[1])(q)
@@ -95,7 +111,9 @@ def passive_forces(y, p: Groups, contact):
     return -grad_yb + radial + floor
 
 
-def accelerations_lagrange(t, y, p: Groups, torque, contact):
+def accelerations_lagrange(
+    t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact
+) -> Float[Array, 2]:
     """(theta_ddot, c_ddot) from Lagrange's equations by automatic differentiation of the
     geometry. The definition; `accelerations` is the same in closed form, and faster."""
     q, qd = y[:2], y[2:]
@@ -119,7 +137,9 @@ def accelerations_lagrange(t, y, p: Groups, torque, contact):
     )
 
 
-def accelerations(t, y, p: Groups, torque, contact):
+def accelerations(
+    t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact
+) -> Float[Array, 2]:
     """(theta_ddot, c_ddot) in closed form: the same equations as `accelerations_lagrange`
     (tested to agree), written out so that one evaluation costs one sin, one cos and one
     sqrt instead of the dozens an autodiff expansion recomputes. With rho = r - c:
@@ -171,7 +191,7 @@ def accelerations(t, y, p: Groups, torque, contact):
     return jnp.stack([(m11 * f0 - m01 * f1) / det, (m00 * f1 - m01 * f0) / det])
 
 
-def vector_field(t, y, args):
+def vector_field(t: Scalar, y: State, args: tuple) -> State:
     """dy/dt for diffrax. args = (groups, torque_input, contact)."""
     p, torque_input, contact = args
     acc = accelerations(t, y, p, applied_torque(p, torque_input, t), contact)

@@ -1,14 +1,18 @@
-"""Static rigid-wheel model (paper II.A, MODEL.md "Static rigid model").
+"""Static rigid-wheel model (paper II.A; docs/model.md, "Static rigid model").
 
 Rigid tire, no dynamics: the front wheel is a rigid link C->F pinned at the corner, the rear
 wheel a slider on the lower floor. All functions are non-dimensional (torque over m g b) and
 work on scalars or arrays, inside or outside jit.
 """
 
+from __future__ import annotations
+
 import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
 
 
-def start_angle(h_r):
+def start_angle(h_r: ArrayLike) -> Array:
     """Contact angle theta_0 at the base of the step, in (pi/2, pi).
 
     cos theta_0 = -sqrt(h/r (2 - h/r)), i.e. sin theta_0 = 1 - h/r.
@@ -16,7 +20,7 @@ def start_angle(h_r):
     return jnp.pi - jnp.arcsin(1.0 - h_r)
 
 
-def static_torque(h_r, b_r, cx_b):
+def static_torque(h_r: ArrayLike, b_r: ArrayLike, cx_b: ArrayLike) -> Array:
     """Static torque at the base of the step, T_static/(m g b).
 
     T_static = m g r s (b - c_x)/(b + r s) with s = |cos theta_0| = sqrt(h (2r - h))/r, so
@@ -27,7 +31,9 @@ def static_torque(h_r, b_r, cx_b):
     return rb * s * (1.0 - cx_b) / (1.0 + rb * s)
 
 
-def static_torque_along_climb(theta, h_r, b_r, cx_b, cy_b):
+def static_torque_along_climb(
+    theta: ArrayLike, h_r: ArrayLike, b_r: ArrayLike, cx_b: ArrayLike, cy_b: ArrayLike
+) -> Array:
     """Static torque needed to hold the rigid cart at contact angle theta, T/(m g b).
 
     From virtual work with the wheel off the floor: T (d alpha - d theta) = m g d y_B, so

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 #: The kinds of quantity `Units` converts.
 KINDS = (
@@ -78,14 +79,14 @@ class Units:
             raise KeyError(f"unknown kind of quantity {kind!r} (known: {', '.join(KINDS)})")
         return factors[kind]
 
-    def to_nd(self, value, kind: str):
+    def to_nd(self, value: Any, kind: str) -> Any:
         """`value` [SI] of the given kind, non-dimensional (floats or arrays)."""
         if kind in ("none", "angle"):
             return value
         a, d = self._factors(kind)
         return value * a / d
 
-    def to_si(self, value, kind: str):
+    def to_si(self, value: Any, kind: str) -> Any:
         """A non-dimensional `value` of the given kind, in SI units (floats or arrays)."""
         if kind in ("none", "angle"):
             return value

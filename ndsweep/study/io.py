@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from importlib import metadata as _md
 from pathlib import Path
 
@@ -28,7 +29,7 @@ def versions() -> dict[str, str]:
     return out
 
 
-def atomic_write_bytes(path: str | Path, write) -> None:
+def atomic_write_bytes(path: str | Path, write: Callable[[str], object]) -> None:
     """Call `write(tmp_path)` then rename over `path`, so readers never see half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -3,6 +3,8 @@ display, no global state); each function saves its figure and returns it."""
 
 from __future__ import annotations
 
+from os import PathLike as _PathLike
+
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
@@ -10,8 +12,10 @@ from matplotlib.figure import Figure
 from ..errors import UserError
 from .io import atomic_write_bytes
 
+PathLike = str | _PathLike
 
-def plot_trajectory(si: pd.DataFrame, path, title: str = "") -> Figure:
+
+def plot_trajectory(si: pd.DataFrame, path: PathLike, title: str = "") -> Figure:
     """A Fig. 4/5/6-style picture of an SI trajectory (`trajectory_to_si` output):
     compressions, vertical force components, energies, and the friction factor needed."""
     t = si["t_s"]
@@ -90,7 +94,9 @@ def _save(fig: Figure, path) -> Figure:
     return fig
 
 
-def plot_curves(df, meta, x, hue, y, path) -> Figure:
+def plot_curves(
+    df: pd.DataFrame, meta: dict, x: str, hue: str | None, y: str, path: PathLike
+) -> Figure:
     """Curves of y against x, one per hue value, with the static torque dashed."""
     fig = Figure(figsize=(7.5, 5))
     ax = fig.subplots()
@@ -125,7 +131,9 @@ def plot_curves(df, meta, x, hue, y, path) -> Figure:
     return _save(fig, path)
 
 
-def plot_maps(df, meta, x, y, fields, path) -> Figure:
+def plot_maps(
+    df: pd.DataFrame, meta: dict, x: str, y: str, fields: list[str], path: PathLike
+) -> Figure:
     """Filled contour maps with labelled contours, one panel per field."""
     fig = Figure(figsize=(6.2 * len(fields), 5))
     axes = fig.subplots(1, len(fields), squeeze=False)
@@ -161,7 +169,7 @@ def plot_maps(df, meta, x, y, fields, path) -> Figure:
     return _save(fig, path)
 
 
-def plot_climb_map(df, meta, x, y, path) -> Figure:
+def plot_climb_map(df: pd.DataFrame, meta: dict, x: str, y: str, path: PathLike) -> Figure:
     """Where the cart climbs on (x, torque), coloured by the time to the top."""
     fig = Figure(figsize=(7.5, 5))
     ax = fig.subplots()
@@ -191,7 +199,14 @@ def plot_climb_map(df, meta, x, y, path) -> Figure:
     return _save(fig, path)
 
 
-def plot_result(df: pd.DataFrame, meta: dict, path, x=None, y=None, hue=None) -> Figure:
+def plot_result(
+    df: pd.DataFrame,
+    meta: dict,
+    path: PathLike,
+    x: str | None = None,
+    y: str | None = None,
+    hue: str | None = None,
+) -> Figure:
     """The right picture for a study's results (see `ndsweep plot --help`)."""
     kind = meta["kind"]
     axes = [a for a, v in meta["axes"].items() if len(v) > 1]

@@ -161,7 +161,7 @@ def _check_unknown(table, allowed, what, source):
             )
 
 
-def check_group_values(name, values, source):
+def check_group_values(name: str, values: object, source: str) -> None:
     """Raise UserError for group values outside the model's validity."""
     v = np.asarray(values, dtype=float)
     where = f"{source}: {name}"

@@ -1,0 +1,184 @@
+"""The public Python API: explicit configuration, one default horizon, run_study from a
+path, units, and documented entry points."""
+
+import inspect
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import ndsweep
+from ndsweep.cli import main
+
+from .helpers import ROOT
+
+#: A cart far from the paper's (its time unit is 0.5 s, so 3 s is not 13.6 time units).
+BIG_CART = """name = "big test cart"
+mass = 60.0
+wheelbase = 2.5
+wheel_radius = 0.15
+cm_behind = 1.0
+cm_above = 0.3
+pitch_inertia = 30.0
+k_radial = 1.0e5
+k_vertical = 2.0e5
+damping = 600.0
+preload = 2.0
+"""
+
+
+def _python(code: str, **env) -> subprocess.CompletedProcess:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith(("EQX_", "XLA_"))}
+    return subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        env={**clean, "NDSWEEP_NO_CACHE": "1", **env},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+def test_import_changes_no_global_state():
+    code = """
+import json, os, sys
+before = dict(os.environ)
+import ndsweep
+print(json.dumps(dict(
+    env_same=dict(os.environ) == before,
+    jax_loaded="jax" in sys.modules,
+    equinox_loaded="equinox" in sys.modules,
+    configured=ndsweep.config.configuration() is not None,
+)))
+"""
+    out = _python(code)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == dict(
+        env_same=True, jax_loaded=False, equinox_loaded=False, configured=False
+    )
+
+
+def test_first_use_configures_once():
+    code = """
+import json, jax
+import ndsweep
+cart = ndsweep.load_cart("studies/paper_cart.toml")
+print(json.dumps(dict(
+    x64=bool(jax.config.jax_enable_x64),
+    devices=len(jax.devices()),
+    on_error=__import__("os").environ.get("EQX_ON_ERROR"),
+)))
+"""
+    out = _python(code)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == dict(x64=True, devices=os.cpu_count(), on_error="nan")
+    assert "Warning" not in out.stderr
+
+
+def test_configure_warns_once_when_a_setting_cannot_take_effect():
+    code = """
+import warnings, equinox, jax
+jax.numpy.zeros(1)  # JAX initialised: one CPU device
+import ndsweep
+with warnings.catch_warnings(record=True) as w:
+    warnings.simplefilter("always")
+    ndsweep.configure(cpu_devices=3)
+for x in w:
+    print(x.message)
+"""
+    out = _python(code)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().splitlines()
+    assert len(lines) == 2, lines  # one per setting: on_error and cpu_devices
+    assert "on_error='nan'" in lines[0] and "equinox was imported first" in lines[0]
+    assert "cpu_devices=3" in lines[1] and "1 CPU device" in lines[1]
+
+
+@pytest.fixture(scope="module")
+def big_cart(tmp_path_factory):
+    d = tmp_path_factory.mktemp("big")
+    (d / "cart.toml").write_text(BIG_CART)
+    study = d / "study.toml"
+    study.write_text(
+        'kind = "min_torque"\n[base]\ncart = "cart.toml"\nstep_height = 0.03\n'
+        "[run]\nchunk_size = 2\n"
+    )
+    return d
+
+
+def test_study_and_torque_share_the_default_horizon(big_cart, capsys):
+    """On a cart other than the paper's, a study point and `ndsweep torque` simulate the
+    same (non-dimensional) horizon and give the same threshold."""
+    cart = ndsweep.load_cart(big_cart / "cart.toml")
+    df = ndsweep.run_study(big_cart / "study.toml", progress=False)
+    assert (
+        main(["torque", "--cart", str(big_cart / "cart.toml"), "--step-height", "0.03", "--json"])
+        == 0
+    )
+    d = json.loads(capsys.readouterr().out)
+    assert d["horizon_s"] == pytest.approx(ndsweep.DEFAULT_HORIZON * math.sqrt(2.5 / 9.81))
+    assert df.status[0] == "ok" and d["status"] == "ok"
+    assert d["min_torque_Nm"] == df.min_torque_Nm[0]
+    assert d["static_torque_Nm"] == pytest.approx(df.static_torque_Nm[0], rel=1e-15)
+    assert cart.units.to_si(df.min_torque_mgb[0], "torque") == d["min_torque_Nm"]
+
+
+def test_run_study_in_memory_equals_the_file(tmp_path):
+    path = ROOT / "studies" / "fig2.toml"
+    in_memory = ndsweep.run_study(path, progress=False)
+    written = ndsweep.run_study(ndsweep.load_study(path), tmp_path / "f.parquet", progress=False)
+    pd.testing.assert_frame_equal(in_memory, written)
+    pd.testing.assert_frame_equal(written, pd.read_parquet(tmp_path / "f.parquet"))
+
+
+def test_units_convert_both_ways_by_hand_formulas():
+    u = ndsweep.Units(mass=20.0, length=0.5, gravity=9.81)
+    t = math.sqrt(0.5 / 9.81)
+    by_hand = {  # SI value of one non-dimensional unit of each kind
+        "length": 0.5,
+        "time": t,
+        "force": 20 * 9.81,
+        "torque": 20 * 9.81 * 0.5,
+        "energy": 20 * 9.81 * 0.5,
+        "torque_rate": 20 * 9.81 * 0.5 / t,
+        "stiffness": 20 * 9.81 / 0.5,
+        "damping": 20 / t,
+        "inertia": 20 * 0.5**2,
+        "mass": 20.0,
+        "none": 1.0,
+        "angle": 1.0,
+    }
+    x = np.array([0.3, 1.7])
+    for kind, unit in by_hand.items():
+        np.testing.assert_allclose(u.to_si(x, kind), x * unit, rtol=1e-14, err_msg=kind)
+        np.testing.assert_allclose(u.to_nd(x * unit, kind), x, rtol=1e-14, err_msg=kind)
+    with pytest.raises(KeyError, match="speed"):
+        u.to_si(1.0, "speed")
+
+
+ENTRY_POINTS = ("load_study", "run_study", "calibrate", "discover", "read_measurements")
+
+
+@pytest.mark.parametrize("name", ENTRY_POINTS)
+def test_entry_points_are_documented(name):
+    fn = getattr(ndsweep, name)
+    doc = inspect.getdoc(fn) or ""
+    for part in ("**Arguments:**", "**Returns:**", "Example"):
+        assert part in doc, (name, part)
+    for param in inspect.signature(fn).parameters:
+        assert param in doc, (name, param)
+
+
+def test_every_public_name_is_documented_and_typed():
+    for name in ndsweep.__all__:
+        obj = getattr(ndsweep, name)
+        if inspect.isfunction(obj):
+            assert inspect.getdoc(obj), name
+            assert "return" in obj.__annotations__, name
+        elif inspect.isclass(obj):
+            assert inspect.getdoc(obj), name
