@@ -40,8 +40,11 @@ bench-discover: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# Lint and type-check (CI runs this before the tests).
 lint: $(STAMP)
 	$(VENV)/bin/ruff check ndsweep tests benchmarks studies
+	$(VENV)/bin/ruff format --check ndsweep tests benchmarks studies
+	$(VENV)/bin/mypy
 
 clean:
 	rm -rf $(VENV) .pytest_cache

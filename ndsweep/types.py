@@ -8,10 +8,12 @@ from __future__ import annotations
 
 from typing import TypeAlias
 
-from jaxtyping import Array, ArrayLike, Bool, Float
+import numpy as np
+
+from jaxtyping import Array, Bool, Float
 
 #: A real scalar: a Python float or a 0-d array (non-dimensional unless the name says).
-Scalar: TypeAlias = Float[ArrayLike, ""]
+Scalar: TypeAlias = Float[Array, ""] | float
 #: A real scalar computed by JAX.
 ScalarArray: TypeAlias = Float[Array, ""]
 #: Generalized coordinates q = (theta, c).
@@ -19,6 +21,6 @@ Coords: TypeAlias = Float[Array, "2"]
 #: The state y = (theta, c, theta_dot, c_dot).
 State: TypeAlias = Float[Array, "4"]
 #: Floor contact on (True) or off.
-Contact: TypeAlias = Bool[ArrayLike, ""]
+Contact: TypeAlias = Bool[Array, ""] | bool
 #: A batch of real values, one per design.
-Batch: TypeAlias = Float[ArrayLike, " n"]
+Batch: TypeAlias = Float[Array, " n"] | np.ndarray

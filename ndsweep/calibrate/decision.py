@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -40,7 +41,7 @@ class Decision:
 def trends(rows: pd.DataFrame, z: np.ndarray) -> dict:
     """Where the residuals z disagree: rows beyond 2 sigma, and the trends of z against step
     height (per input), input type and ramp rate."""
-    out = dict(
+    out: dict[str, Any] = dict(
         rows_beyond_2sd=[
             dict(label=lb, z=float(zi)) for lb, zi in zip(rows.label, z, strict=True) if abs(zi) > 2
         ],

@@ -19,7 +19,7 @@ def plot_before_after(rep: dict, path: Path, title: str) -> Figure:
     rows = rep["rows"]
     fig = Figure(figsize=(11, 4.2))
     ax, az = fig.subplots(1, 2)
-    styles = {}
+    styles: dict[str, str] = {}
     for r in rows:
         styles.setdefault(_condition(r), f"C{len(styles)}")
     for cond, color in styles.items():

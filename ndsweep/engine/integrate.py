@@ -124,7 +124,7 @@ class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
     running extremes of the compression, the friction factor and the corner normal force
     at the accepted steps."""
 
-    solver: dfx.AbstractAdaptiveSolver
+    solver: dfx.AbstractAdaptiveSolver  # type: ignore[misc]  # as in diffrax's HalfSolver
 
     @property
     def term_structure(self):
@@ -239,16 +239,16 @@ def _chunk(s, t1, p, torque_input, settings: SolverSettings, save_steps: bool) -
         # wander off the bracket and fail; the bracket always holds the sign change. The
         # crossing is always downward (flip=True), which also spares optimistix's bracket
         # check, that fails on the lanes of a batch that had no event.
-        root_finder=optx.Bisection(rtol=settings.event_tol, atol=settings.event_tol, flip=True),
+        root_finder=optx.Bisection(  # type: ignore[call-arg]  # norm has a default
+            rtol=settings.event_tol, atol=settings.event_tol, flip=True
+        ),
         direction=False,
     )
-    common = dict(solver_state=True, controller_state=True)
     if save_steps:
-        saveat = dfx.SaveAt(
-            subs=[dfx.SubSaveAt(t0=True, steps=True), dfx.SubSaveAt(t1=True)], **common
-        )
+        subs = [dfx.SubSaveAt(t0=True, steps=True), dfx.SubSaveAt(t1=True)]
+        saveat = dfx.SaveAt(subs=subs, solver_state=True, controller_state=True)
     else:
-        saveat = dfx.SaveAt(t1=True, **common)
+        saveat = dfx.SaveAt(t1=True, solver_state=True, controller_state=True)
     # After a floor-contact switch the vector field jumps: restart the controller, and
     # `made_jump` makes the solver re-evaluate its first stage.
     controller_state = jax.tree.map(

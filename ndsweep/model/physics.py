@@ -18,6 +18,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 from jaxtyping import Array, Float
 
 from ..types import Contact, Coords, Scalar, ScalarArray, State
@@ -191,8 +192,9 @@ def accelerations(
     return jnp.stack([(m11 * f0 - m01 * f1) / det, (m00 * f1 - m01 * f0) / det])
 
 
-def vector_field(t: Scalar, y: State, args: tuple) -> State:
+def vector_field(t: ArrayLike, y: State, args: tuple) -> State:
     """dy/dt for diffrax. args = (groups, torque_input, contact)."""
+    t = jnp.asarray(t)
     p, torque_input, contact = args
     acc = accelerations(t, y, p, applied_torque(p, torque_input, t), contact)
     return jnp.concatenate([y[2:], acc])

@@ -28,7 +28,7 @@ def static_torque(h_r: ArrayLike, b_r: ArrayLike, cx_b: ArrayLike) -> Array:
     """
     s = jnp.sqrt(h_r * (2.0 - h_r))
     rb = 1.0 / b_r
-    return rb * s * (1.0 - cx_b) / (1.0 + rb * s)
+    return jnp.asarray(rb * s * (1.0 - cx_b) / (1.0 + rb * s))
 
 
 def static_torque_along_climb(
@@ -47,5 +47,5 @@ def static_torque_along_climb(
     ca = jnp.sqrt(1.0 - sa**2)
     dalpha = r * jnp.cos(theta) / ca
     # y_B = r sin(theta) - c_x sin(alpha) + c_y cos(alpha)
-    dyb = r * jnp.cos(theta) + (-cx_b * ca - cy_b * sa) * dalpha
-    return -dyb / (1.0 - dalpha)
+    dyb = r * jnp.cos(theta) + (-(cx_b * ca) - cy_b * sa) * dalpha
+    return jnp.asarray(-jnp.asarray(dyb) / (1.0 - dalpha))

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import shutil
 from collections.abc import Callable
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +55,7 @@ def compute_chunk(study: Study, grid: dict, input_type: str, index: np.ndarray) 
     """Rows (a DataFrame) for the grid points `index` of one input type."""
     p = study.groups_at(grid, index)
     t_static = np.asarray(static_torque(p.h_r, p.b_r, p.cx_b))
-    cols: dict[str, np.ndarray] = {name: np.asarray(getattr(p, name)) for name in GROUP_NAMES}
+    cols: dict[str, Any] = {name: np.asarray(getattr(p, name)) for name in GROUP_NAMES}
     cols["input"] = np.full(index.size, input_type)
     cols["static_torque_mgb"] = t_static
     if study.kind == "static":
