@@ -9,7 +9,6 @@ from __future__ import annotations
 from typing import TypeAlias
 
 import numpy as np
-
 from jaxtyping import Array, Bool, Float
 
 #: A real scalar: a Python float or a 0-d array (non-dimensional unless the name says).
