@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import ndsweep
-from ndsweep.calibrate.synthetic import synthetic_campaign
+from ndsweep.calibration.synthetic import synthetic_campaign
 from ndsweep.model.effects import EFFECTS
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -5,7 +5,7 @@ calibration against measurements.
 
 The package is layered: `ndsweep.model` (groups, carts and units, effects, physics),
 `ndsweep.engine` (integration, thresholds, batching), `ndsweep.study` (study files, sweeps,
-Parquet, plots), `ndsweep.calibrate` (data, fits, discovery, reports) and `ndsweep.cli`.
+Parquet, plots), `ndsweep.calibration` (data, fits, discovery, reports) and `ndsweep.cli`.
 This module re-exports the public API, lazily: `import ndsweep` loads no JAX and changes
 no global state. The first use of a name of the JAX layer applies `ndsweep.configure()`'s
 defaults, unless you have called it already (see `configure`).
@@ -68,13 +68,13 @@ _EXPORTS = {
     "load": "study.io",
     "read_metadata": "study.io",
     "plot_result": "study.plot",
-    # calibrate
-    "read_measurements": "calibrate.data",
-    "calibrate": "calibrate.discover",
-    "discover": "calibrate.discover",
-    "CalibrationReport": "calibrate.discover",
-    "DiscoveryReport": "calibrate.discover",
-    "Fit": "calibrate.fitting",
+    # calibration
+    "read_measurements": "calibration.data",
+    "calibrate": "calibration.discover",
+    "discover": "calibration.discover",
+    "CalibrationReport": "calibration.discover",
+    "DiscoveryReport": "calibration.discover",
+    "Fit": "calibration.fitting",
 }
 __all__ = ["configure", "UserError", *_EXPORTS]
 
@@ -95,12 +95,12 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # the same names, for type checkers and editors
-    from .calibrate.data import read_measurements as read_measurements
-    from .calibrate.discover import CalibrationReport as CalibrationReport
-    from .calibrate.discover import DiscoveryReport as DiscoveryReport
-    from .calibrate.discover import calibrate as calibrate
-    from .calibrate.discover import discover as discover
-    from .calibrate.fitting import Fit as Fit
+    from .calibration.data import read_measurements as read_measurements
+    from .calibration.discover import CalibrationReport as CalibrationReport
+    from .calibration.discover import DiscoveryReport as DiscoveryReport
+    from .calibration.discover import calibrate as calibrate
+    from .calibration.discover import discover as discover
+    from .calibration.fitting import Fit as Fit
     from .engine.batch import ramp_thresholds as ramp_thresholds
     from .engine.batch import run_batch as run_batch
     from .engine.batch import stack as stack

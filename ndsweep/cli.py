@@ -247,8 +247,8 @@ def _fit_table(fit) -> str:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from .calibrate.discover import calibrate
-    from .calibrate.files import write_cart
+    from .calibration.discover import calibrate
+    from .calibration.files import write_cart
     from .model.cart import load_cart
 
     cart = load_cart(args.cart)
@@ -271,8 +271,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_discover(args: argparse.Namespace) -> int:
-    from .calibrate.discover import discover
-    from .calibrate.files import write_cart, write_report
+    from .calibration.discover import discover
+    from .calibration.files import write_cart, write_report
     from .model.cart import load_cart
     from .model.effects import get_effect
 

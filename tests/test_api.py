@@ -44,39 +44,37 @@ def _python(code: str, **env) -> subprocess.CompletedProcess:
     )
 
 
-def test_import_changes_no_global_state():
+def test_import_changes_no_global_state_and_first_use_configures_once():
     code = """
 import json, os, sys
 before = dict(os.environ)
 import ndsweep
-print(json.dumps(dict(
+state = dict(
     env_same=dict(os.environ) == before,
     jax_loaded="jax" in sys.modules,
     equinox_loaded="equinox" in sys.modules,
     configured=ndsweep.config.configuration() is not None,
-)))
+)
+cart = ndsweep.load_cart("studies/paper_cart.toml")  # the first use of the JAX layer
+import jax
+state.update(
+    x64=bool(jax.config.jax_enable_x64),
+    devices=len(jax.devices()),
+    on_error=os.environ.get("EQX_ON_ERROR"),
+)
+print(json.dumps(state))
 """
     out = _python(code)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout) == dict(
-        env_same=True, jax_loaded=False, equinox_loaded=False, configured=False
+        env_same=True,
+        jax_loaded=False,
+        equinox_loaded=False,
+        configured=False,
+        x64=True,
+        devices=os.cpu_count(),
+        on_error="nan",
     )
-
-
-def test_first_use_configures_once():
-    code = """
-import json, jax
-import ndsweep
-cart = ndsweep.load_cart("studies/paper_cart.toml")
-print(json.dumps(dict(
-    x64=bool(jax.config.jax_enable_x64),
-    devices=len(jax.devices()),
-    on_error=__import__("os").environ.get("EQX_ON_ERROR"),
-)))
-"""
-    out = _python(code)
-    assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout) == dict(x64=True, devices=os.cpu_count(), on_error="nan")
     assert "Warning" not in out.stderr
 
 
@@ -182,3 +180,12 @@ def test_every_public_name_is_documented_and_typed():
             assert "return" in obj.__annotations__, name
         elif inspect.isclass(obj):
             assert inspect.getdoc(obj), name
+
+
+def test_entry_points_are_not_shadowed_by_subpackages():
+    """Importing every layer leaves `ndsweep.calibrate` etc. the functions."""
+    import ndsweep.calibration.discover  # noqa: F401
+    import ndsweep.study.sweep  # noqa: F401
+
+    for name in ENTRY_POINTS:
+        assert inspect.isfunction(getattr(ndsweep, name)), name

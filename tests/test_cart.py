@@ -7,28 +7,13 @@ import pytest
 import ndsweep
 from ndsweep import Cart, UserError
 
-GOOD = dict(
-    mass=20.64,
-    wheelbase=0.477,
-    wheel_radius=0.0738,
-    cm_behind=0.215,
-    cm_above=0.25,
-    pitch_inertia=1.24,
-    k_radial=61974.5,
-    k_vertical=105000.0,
-    damping=200.0,
-    preload=0.73,
-)
+from .helpers import GOOD, toml
 
 
 def write(tmp_path, text):
     f = tmp_path / "cart.toml"
     f.write_text(text)
     return f
-
-
-def toml(d):
-    return "\n".join(f"{k} = {v!r}" if isinstance(v, str) else f"{k} = {v}" for k, v in d.items())
 
 
 def test_paper_cart_has_table_i_values(cart):

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import ndsweep
-from ndsweep.calibrate.figures import plot_before_after
-from ndsweep.calibrate.synthetic import synthetic_campaign
+from ndsweep.calibration.figures import plot_before_after
+from ndsweep.calibration.synthetic import synthetic_campaign
 from ndsweep.cli import main
 from ndsweep.model.effects import EFFECTS
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import NamedTuple
 
 import diffrax as dfx
 import equinox as eqx
@@ -35,6 +36,15 @@ from ..types import Scalar
 from .energy_stop import EnergyStop, cannot_climb, energy_stop_setup
 from .settings import SolverSettings
 from .status import Status
+
+
+class Args(NamedTuple):
+    """The `args` of the vector field and the events: the design, its torque input, and
+    whether the floor contact is on in the current regime."""
+
+    groups: Groups
+    torque_input: Callable
+    contact: jax.Array
 
 
 class RunResult(eqx.Module):
@@ -105,7 +115,7 @@ def empty_result() -> RunResult:
 
 # ----------------------------------------------------------------------------- solver
 def _diagnostics(t, y, args) -> Extremes:
-    p, torque_input, _ = args
+    p, torque_input = args.groups, args.torque_input
     fn, _, mu = corner_forces(y, applied_torque(p, torque_input, t), p)
     return Extremes(max_compression=y[1], max_mu_c=jnp.where(fn > 0, mu, -jnp.inf), min_F_N=fn)
 
@@ -117,6 +127,11 @@ class _Track(eqx.Module):
     t: jax.Array
     y: jax.Array
     extremes: Extremes
+
+
+def _track(solver_state: tuple) -> _Track:
+    """The `_Track` in a `_TrackingSolver`'s state (inner solver's state, track)."""
+    return solver_state[1]
 
 
 class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
@@ -232,9 +247,11 @@ def _chunk(s, t1, p, torque_input, settings: SolverSettings, save_steps: bool) -
     long the lanes of a vmapped batch wait for each other (a batch resynchronises at every
     chunk, not at every lane's floor-contact switch).
     """
-    args = (p, torque_input, s.contact)
+    args = Args(p, torque_input, s.contact)
     event = dfx.Event(
-        lambda t, y, args, **kw: _event_value(y, args[0], args[2], settings.contact_hysteresis),
+        lambda t, y, args, **_: _event_value(
+            y, args.groups, args.contact, settings.contact_hysteresis
+        ),
         # Bisection on the step's bracket, not Newton: at a grazing touch-down Newton can
         # wander off the bracket and fail; the bracket always holds the sign change. The
         # crossing is always downward (flip=True), which also spares optimistix's bracket
@@ -281,7 +298,7 @@ def _chunk(s, t1, p, torque_input, settings: SolverSettings, save_steps: bool) -
         ts_end, ys_end = sol.ts, sol.ys
         traj = None
     hit = sol.result == dfx.RESULTS.event_occurred
-    track = sol.solver_state[1]
+    track = _track(sol.solver_state)
     # A lane without an event ends at its last accepted step. (diffeqsolve's own final
     # value is not that under vmap: when another lane of the batch had an event, every
     # lane goes through the event root-find, and a lane that stopped at max_steps is
@@ -354,7 +371,7 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
     )
     nan = jnp.array(jnp.nan)
     t0 = jnp.array(0.0)
-    args = (p, torque_input, jnp.array(True))
+    args = Args(p, torque_input, jnp.array(True))
     solver_state = jax.tree.map(jnp.asarray, _SOLVER.init(_TERM, t0, t0 + _DT_FIRST, y0, args))
     s = _State(
         t=t0,
@@ -417,7 +434,7 @@ def advance(
     delta = jnp.abs(floor_penetration(seg.y[:2], p))
     chunk_full = seg.result == dfx.RESULTS.max_steps_reached
     horizon_reached = ~chunk_full & ~seg.floor_hit & ~seg.top_hit
-    track = seg.solver_state[1]
+    track = _track(seg.solver_state)
     new = dataclasses.replace(
         s,
         t=seg.t,

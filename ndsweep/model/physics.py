@@ -193,7 +193,7 @@ def accelerations(
 
 
 def vector_field(t: ArrayLike, y: State, args: tuple) -> State:
-    """dy/dt for diffrax. args = (groups, torque_input, contact)."""
+    """dy/dt for diffrax. args = (groups, torque_input, contact) (`engine.integrate.Args`)."""
     t = jnp.asarray(t)
     p, torque_input, contact = args
     acc = accelerations(t, y, p, applied_torque(p, torque_input, t), contact)
