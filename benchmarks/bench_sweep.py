@@ -38,8 +38,10 @@ def scipy_loop(levels):
     torque [N m], with the same tolerances (atol converted to SI) and the same events."""
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
     P = ref.Cart.of(cart)
-    b, tu = cart.wheelbase, cart.units.time
-    atol_si = ATOL * np.array([1.0, b, 1 / tu, b / tu])
+    u = cart.units
+    atol_si = ATOL * np.array(
+        [1.0, u.to_si(1.0, "length"), u.to_si(1.0, "angular_rate"), u.to_si(1.0, "velocity")]
+    )
     t0 = time.perf_counter()
     climbed = [
         bool(

@@ -7,8 +7,8 @@ The package is layered: `ndsweep.model` (groups, carts and units, effects, physi
 `ndsweep.engine` (integration, thresholds, batching), `ndsweep.study` (study files, sweeps,
 Parquet, plots), `ndsweep.calibration` (data, fits, discovery, reports) and `ndsweep.cli`.
 This module re-exports the public API, lazily: `import ndsweep` loads no JAX and changes
-no global state. The first use of a name of the JAX layer applies `ndsweep.configure()`'s
-defaults, unless you have called it already (see `configure`).
+no global state. The first use of a public name loads its layer, which applies
+`ndsweep.configure()`'s defaults first, unless you have called it already.
 """
 
 from __future__ import annotations
@@ -68,6 +68,7 @@ _EXPORTS = {
     "load": "study.io",
     "read_metadata": "study.io",
     "plot_result": "study.plot",
+    "plot_trajectory": "study.plot",
     # calibration
     "read_measurements": "calibration.data",
     "calibrate": "calibration.discover",
@@ -82,9 +83,7 @@ __all__ = ["configure", "UserError", *_EXPORTS]
 def __getattr__(name: str) -> Any:
     if name not in _EXPORTS:
         raise AttributeError(f"module 'ndsweep' has no attribute {name!r}")
-    from .config import ensure_configured
-
-    ensure_configured()  # before the JAX layer loads (equinox reads its mode at import)
+    # (loading a layer applies `configure()`'s defaults first, unless it was called)
     value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
     globals()[name] = value
     return value
@@ -140,6 +139,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .study.io import load as load
     from .study.io import read_metadata as read_metadata
     from .study.plot import plot_result as plot_result
+    from .study.plot import plot_trajectory as plot_trajectory
     from .study.spec import Study as Study
     from .study.spec import load_study as load_study
     from .study.sweep import run_study as run_study

@@ -12,7 +12,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from .config import ensure_configured
 from .engine.settings import DEFAULT_HORIZON, ThresholdSettings
@@ -75,7 +75,7 @@ def _add_design_args(p):
     p.add_argument("--rtol", type=_positive, default=1e-7, help="solver rtol (default 1e-7)")
 
 
-def _add_torque(sub) -> None:
+def _add_torque(sub: Any) -> None:
     p = sub.add_parser(
         "torque",
         help="static and minimum climbing torque of one design",
@@ -101,7 +101,7 @@ def _add_torque(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def _add_simulate(sub) -> None:
+def _add_simulate(sub: Any) -> None:
     p = sub.add_parser(
         "simulate",
         help="one run, saved as a time series",
@@ -120,7 +120,7 @@ def _add_simulate(sub) -> None:
     )
 
 
-def _add_run_and_plot(sub) -> None:
+def _add_run_and_plot(sub: Any) -> None:
     p = sub.add_parser(
         "run",
         help="run a sweep study, write its Parquet results",
@@ -173,7 +173,7 @@ _FIT_COMMANDS = {
 }
 
 
-def _add_fit_commands(sub) -> None:
+def _add_fit_commands(sub: Any) -> None:
     for name, (help_, desc) in _FIT_COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=desc)
         p.add_argument("data", help="measured data (CSV or Parquet, one row per condition)")
@@ -239,7 +239,7 @@ def parse_set_options(items: list[str] | None) -> dict[str, float]:
     return out
 
 
-def _fit_table(fit) -> str:
+def _fit_table(fit: Any) -> str:
     return ", ".join(
         f"{k} = {fit.values[k]:.5g} +- {fit.sigmas[k]:.2g} {p.unit}"
         for k, p in zip(fit.values, fit.params, strict=True)
@@ -248,18 +248,16 @@ def _fit_table(fit) -> str:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from .calibration.discover import calibrate
-    from .calibration.files import write_cart
     from .model.cart import load_cart
 
     cart = load_cart(args.cart)
     free = _keys(args.free, "--free")
     rep = calibrate(args.data, cart, free, sd=args.sd)
     f = rep.fit
-    header = [
-        f"Calibrated by `ndsweep calibrate {args.data}` from {args.cart}: {', '.join(free)}",
-        f"fitted to {f.n} rows; chi2 {f.chi2:.2f} on {f.dof} dof; RMS z {f.gap:.2f}.",
-    ]
-    write_cart(args.out, rep.cart, f.sigmas, header)
+    rep.write(
+        args.out,
+        [f"Calibrated by `ndsweep calibrate {args.data}` from {args.cart}: {', '.join(free)}"],
+    )
     print(f"{_fit_table(f)}; chi2 {f.chi2:.2f} on {f.dof} dof, RMS z {f.gap:.2f}")
     for r in rep.rows:
         print(
@@ -272,7 +270,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_discover(args: argparse.Namespace) -> int:
     from .calibration.discover import discover
-    from .calibration.files import write_cart, write_report
     from .model.cart import load_cart
     from .model.effects import get_effect
 
@@ -283,14 +280,7 @@ def cmd_discover(args: argparse.Namespace) -> int:
         get_effect(e)
     rep = discover(args.data, cart, free, effects, sd=args.sd, log=lambda m: print(m, flush=True))
     out = Path(args.out)
-    write_report(out, rep, Path(args.data).name)
-    header = [f"Calibrated baseline by `ndsweep discover {args.data}` from {args.cart}."]
-    write_cart(out / "cart_baseline.toml", rep.baseline_cart, rep.baseline_fit.sigmas, header)
-    header = [
-        f"Augmented by `ndsweep discover {args.data}` from {args.cart}: "
-        f"named effect {rep.named_effect} ({rep.reason})."
-    ]
-    write_cart(out / "cart_augmented.toml", rep.augmented_cart, rep.augmented_fit.sigmas, header)
+    rep.write(out, Path(args.data).name, f"`ndsweep discover {args.data}` from {args.cart}")
     print(f"named effect: {rep.named_effect} ({rep.reason})")
     print(
         f"gap (RMS z): {rep.gap_before:.2f} -> {rep.gap_after:.2f}; "
@@ -366,13 +356,13 @@ def cmd_torque(args: argparse.Namespace) -> int:
     search = dataclasses.replace(thresholds, horizon=None)  # the horizon goes in as data
     if args.input == "step":
         horizon = thresholds.step_horizon_for(p)
-        th = min_climb_torque_jit(p, solver=solver, thresholds=search, horizon=horizon)
+        th = min_climb_torque_jit(p, settings=solver, thresholds=search, horizon=horizon)
         t_min = u.to_si(float(th.torque), "torque")
         t_run = t_min + args.margin
         run = simulate_jit(p, step_input(u.to_nd(t_run, "torque")), horizon, settings=solver)
     else:
         horizon = thresholds.ramp_horizon_for(p, rate)
-        th = ramp_threshold_jit(p, rate, solver=solver, thresholds=search, horizon=horizon)
+        th = ramp_threshold_jit(p, rate, settings=solver, thresholds=search, horizon=horizon)
         t_min = u.to_si(float(th.torque), "torque")
         t_run = None
         run = th.run
@@ -400,7 +390,7 @@ def cmd_torque(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_torque(args, cart, p, out: dict) -> None:
+def _print_torque(args: argparse.Namespace, cart: Any, p: Any, out: dict) -> None:
     name = cart.name or args.cart
     rate = f" at {args.ramp_rate} N m/s" if args.input == "ramp" else ""
     print(

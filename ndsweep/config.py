@@ -1,9 +1,11 @@
 """Process-wide settings of JAX and equinox that ndsweep relies on, applied by one call,
-`configure()`, never by importing ndsweep.
+`configure()`, never by `import ndsweep`.
 
-The public entry points (`run_study`, `calibrate`, `discover`, the CLI, and the first use of
-any name of the JAX layer through `ndsweep.<name>`) call `ensure_configured()`, which applies
-the defaults once unless the user has called `configure()` already.
+Loading any of ndsweep's layers (`ndsweep.model`, `.engine`, `.study`, `.calibration`: the
+first use of a public name `ndsweep.<name>` loads one, and so do the CLI and a direct
+import) calls `ensure_configured()` first, which applies the defaults once unless the user
+has called `configure()` already. So JAX and equinox are configured before ndsweep imports
+them, whichever way in.
 """
 
 from __future__ import annotations
@@ -12,16 +14,17 @@ import os
 import sys
 import warnings
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 #: Marks "the default": the user cache folder, unless NDSWEEP_NO_CACHE or
 #: NDSWEEP_CACHE_DIR say otherwise.
 DEFAULT_CACHE = "default"
 
+_ON_ERROR = ("nan", "raise", "off", "breakpoint")
 _applied: dict | None = None
 
 
-def _cache_dir(compile_cache) -> str | None:
+def _cache_dir(compile_cache: str | Path | None) -> str | None:
     if compile_cache is None or compile_cache is False:
         return None
     if compile_cache != DEFAULT_CACHE:
@@ -52,7 +55,7 @@ def _set_on_error(on_error: str) -> None:
         )
 
 
-def _set_cpu_devices(jax, n: int) -> None:
+def _set_cpu_devices(jax: Any, n: int) -> None:
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # the backends are initialised already
@@ -71,7 +74,7 @@ def configure(
     x64: bool = True,
     cpu_devices: int | None = None,
     compile_cache: str | Path | None = DEFAULT_CACHE,
-    on_error: Literal["nan", "raise", "off"] = "nan",
+    on_error: Literal["nan", "raise", "off", "breakpoint"] = "nan",
 ) -> None:
     """Configure JAX and equinox for ndsweep, for the whole process.
 
@@ -110,13 +113,20 @@ def configure(
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    elif _applied is not None and _applied["compile_cache"] is not None:
+        from jax.experimental.compilation_cache import compilation_cache
+
+        jax.config.update("jax_compilation_cache_dir", None)
+        compilation_cache.reset_cache()  # the cache it had opened is closed
     _applied = dict(x64=x64, cpu_devices=cpu_devices, compile_cache=path, on_error=on_error)
 
 
 def ensure_configured() -> None:
-    """Apply `configure()`'s defaults unless the process has been configured already."""
+    """Apply `configure()`'s defaults unless the process has been configured already (an
+    EQX_ON_ERROR set in the environment, e.g. `raise` for debugging, is kept)."""
     if _applied is None:
-        configure()
+        mode = os.environ.get("EQX_ON_ERROR", "nan")
+        configure(on_error=mode if mode in _ON_ERROR else "nan")  # type: ignore[arg-type]
 
 
 def configuration() -> dict | None:

@@ -17,6 +17,8 @@ Scalar: TypeAlias = Float[Array, ""] | float
 ScalarArray: TypeAlias = Float[Array, ""]
 #: Generalized coordinates q = (theta, c).
 Coords: TypeAlias = Float[Array, "2"]
+#: A 2-vector: a point (x, y), or generalized forces or accelerations on (theta, c).
+Vec2: TypeAlias = Float[Array, "2"]
 #: The state y = (theta, c, theta_dot, c_dot).
 State: TypeAlias = Float[Array, "4"]
 #: Floor contact on (True) or off.

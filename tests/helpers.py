@@ -38,13 +38,6 @@ def ref_cart(cart, clamp: bool = False):
     return ref.Cart.of(cart, clamp=clamp)
 
 
-def stack(items):
-    """Stack a list of equal pytrees into one batched pytree."""
-    import jax
-
-    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *items)
-
-
 def one_line_error(err: str) -> bool:
     """True if stderr holds exactly one line, an ndsweep error, and no traceback."""
     lines = err.strip().splitlines()

@@ -1,10 +1,13 @@
 """The public Python API: explicit configuration, one default horizon, run_study from a
 path, units, and documented entry points."""
 
+import ast
+import importlib
 import inspect
 import json
 import math
 import os
+import pkgutil
 import subprocess
 import sys
 
@@ -55,16 +58,16 @@ state = dict(
     equinox_loaded="equinox" in sys.modules,
     configured=ndsweep.config.configuration() is not None,
 )
-cart = ndsweep.load_cart("studies/paper_cart.toml")  # the first use of the JAX layer
-import jax
+from ndsweep.engine.integrate import simulate  # a direct import of the JAX layer
+import jax, equinox
 state.update(
     x64=bool(jax.config.jax_enable_x64),
     devices=len(jax.devices()),
-    on_error=os.environ.get("EQX_ON_ERROR"),
+    on_error=equinox._errors.EQX_ON_ERROR,  # what equinox's checks do
 )
 print(json.dumps(state))
 """
-    out = _python(code)
+    out = _python(code, EQX_ON_ERROR="raise")  # a user debugging: kept
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout) == dict(
         env_same=True,
@@ -73,7 +76,7 @@ print(json.dumps(state))
         configured=False,
         x64=True,
         devices=os.cpu_count(),
-        on_error="nan",
+        on_error="raise",
     )
     assert "Warning" not in out.stderr
 
@@ -147,6 +150,8 @@ def test_units_convert_both_ways_by_hand_formulas():
         "stiffness": 20 * 9.81 / 0.5,
         "damping": 20 / t,
         "inertia": 20 * 0.5**2,
+        "velocity": 0.5 / t,
+        "angular_rate": 1 / t,
         "mass": 20.0,
         "none": 1.0,
         "angle": 1.0,
@@ -182,10 +187,19 @@ def test_every_public_name_is_documented_and_typed():
             assert inspect.getdoc(obj), name
 
 
-def test_entry_points_are_not_shadowed_by_subpackages():
-    """Importing every layer leaves `ndsweep.calibrate` etc. the functions."""
-    import ndsweep.calibration.discover  # noqa: F401
-    import ndsweep.study.sweep  # noqa: F401
+def test_public_names_are_not_shadowed_by_submodules():
+    """Importing every module of every layer leaves each public name what it was (a
+    subpackage called like a function would replace it)."""
+    for info in pkgutil.walk_packages(ndsweep.__path__, "ndsweep."):
+        importlib.import_module(info.name)
+    for name, module in ndsweep._EXPORTS.items():
+        owner = importlib.import_module(f"ndsweep.{module}")
+        assert getattr(ndsweep, name) is getattr(owner, name), name
 
-    for name in ENTRY_POINTS:
-        assert inspect.isfunction(getattr(ndsweep, name)), name
+
+def test_type_checkers_see_the_same_names():
+    """The TYPE_CHECKING imports of ndsweep/__init__.py list exactly the lazy exports."""
+    tree = ast.parse((ROOT / "ndsweep" / "__init__.py").read_text())
+    (block,) = [n for n in tree.body if isinstance(n, ast.If)]
+    seen = {(a.asname, node.module) for node in block.body for a in node.names}
+    assert seen == {(n, m) for n, m in ndsweep._EXPORTS.items()}

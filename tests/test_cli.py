@@ -8,7 +8,7 @@ import pytest
 import ndsweep
 from ndsweep.cli import main
 
-from .helpers import GOOD, PAPER_CART, assert_png, toml
+from .helpers import GOOD, PAPER_CART, assert_png, one_line_error, toml
 
 
 def run(capsys, *argv):
@@ -131,10 +131,7 @@ BAD = [
 @pytest.mark.parametrize("argv, needle", BAD)
 def test_bad_arguments_one_line_exit_2(capsys, argv, needle):
     code, out, err = run(capsys, *argv)
-    assert code == 2
-    assert len(err.strip().splitlines()) == 1, err
-    assert needle in err and err.startswith("ndsweep")
-    assert "Traceback" not in err
+    assert code == 2 and one_line_error(err) and needle in err, err
 
 
 @pytest.mark.parametrize("key, value", [("wheelbase", 0.1), ("k_radial", 0), ("bogus", 1)])
@@ -142,4 +139,4 @@ def test_bad_cart_file_one_line_exit_2(capsys, tmp_path, key, value):
     f = tmp_path / "bad.toml"
     f.write_text(toml({**GOOD, key: value}))
     code, _, err = run(capsys, "torque", "--cart", f, "--step-height", 0.01)
-    assert code == 2 and len(err.strip().splitlines()) == 1 and f"'{key}'" in err
+    assert code == 2 and one_line_error(err) and f"'{key}'" in err, err

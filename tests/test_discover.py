@@ -12,7 +12,7 @@ from ndsweep.calibration.synthetic import synthetic_campaign
 from ndsweep.cli import main
 from ndsweep.model.effects import EFFECTS
 
-from .helpers import PAPER_CART, ROOT, assert_png
+from .helpers import PAPER_CART, ROOT, assert_png, one_line_error
 
 TABLE2 = ROOT / "studies" / "data" / "table2.csv"
 GOOD = (
@@ -44,7 +44,7 @@ def test_bad_data_one_line_exit_2(tmp_path, capsys, text, needle):
     f.write_text(text)
     rc = _calibrate(f, tmp_path / "c.toml")
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and len(err.splitlines()) == 1 and needle in err, err
+    assert rc == 2 and one_line_error(err) and needle in err, err
 
 
 @pytest.mark.parametrize(
@@ -68,7 +68,7 @@ def test_bad_arguments_one_line_exit_2(tmp_path, capsys, args, needle):
     cmd, *rest = args
     rc = main([cmd, str(f), "--cart", str(PAPER_CART), *rest, "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and len(err.splitlines()) == 1 and needle in err, err
+    assert rc == 2 and one_line_error(err) and needle in err, err
 
 
 def test_table2_file_is_the_paper(cart):

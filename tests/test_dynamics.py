@@ -11,7 +11,7 @@ import ndsweep
 from ndsweep import SolverSettings, Status, simulate_jit, step_input
 
 from . import reference as ref
-from .helpers import H_HIGH, H_LOW, ref_cart, stack
+from .helpers import H_HIGH, H_LOW, ref_cart
 
 TIGHT = SolverSettings(rtol=1e-11, atol=1e-13)
 
@@ -33,7 +33,7 @@ def test_energy_conserved_across_switches(undamped_trajectory):
     assert (energy - energy.iloc[0]).abs().max() / scale < 1e-6
 
 
-def test_switches_are_located_on_the_floor(undamped_trajectory, groups, horizon, cart):
+def test_switches_are_located_on_the_floor(undamped_trajectory):
     df, run = undamped_trajectory
     assert float(run.max_switch_delta) < 1e-9
     # In the series: the rows where the regime changes sit at delta = 0.
@@ -98,7 +98,7 @@ def test_equal_groups_give_equal_nondimensional_results(cart, groups, horizon):
 def test_vmap_equals_loop(groups, horizon):
     p = groups[H_HIGH]
     levels = np.array([0.03, 0.039, 0.0405, 0.046])
-    designs = stack([p.replace(K=k) for k in (120.0, 146.0, 146.0, 300.0)])
+    designs = ndsweep.stack([p.replace(K=k) for k in (120.0, 146.0, 146.0, 300.0)])
     batched = jax.jit(jax.vmap(lambda q, lv: ndsweep.simulate(q, step_input(lv), horizon)))(
         designs, levels
     )
@@ -210,10 +210,10 @@ def test_status_reports(groups, horizon, cart):
     assert ndsweep.STATUS_NAMES[int(run.status)] == "too_many_switches"
 
 
-def test_vmapped_threshold_equals_single(groups, horizon, min_torques):
+def test_vmapped_threshold_equals_single(groups, min_torques):
     hs = sorted(groups)
     batched = jax.jit(jax.vmap(lambda p: ndsweep.min_climb_torque(p)))(
-        stack([groups[h] for h in hs])
+        ndsweep.stack([groups[h] for h in hs])
     )
     for i, h in enumerate(hs):
         assert float(batched.torque[i]) == pytest.approx(float(min_torques[h].torque), rel=1e-12)

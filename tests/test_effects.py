@@ -64,7 +64,7 @@ def test_lag_closed_form_matches_integration():
     np.testing.assert_allclose(ours, sol.sol(ts)[0], atol=1e-8)
 
 
-def test_efficiency_scales_the_commanded_threshold(cart, groups, horizon):
+def test_efficiency_scales_the_commanded_threshold(groups):
     """eta applies to the whole command, preload included: the commanded threshold is the
     baseline's with an eta-scaled preload, over eta."""
     eta = 0.8
@@ -84,7 +84,7 @@ def test_lag_delays_a_ramp_by_rate_times_tau(cart, groups):
     assert shift == pytest.approx(0.1 * 1.0, rel=0.03)
 
 
-def test_friction_raises_the_threshold_by_about_t_c(cart, groups, horizon, min_torques):
+def test_friction_raises_the_threshold_by_about_t_c(cart, groups, min_torques):
     t_c = 0.3
     p = groups[H_HIGH].replace(friction_mgb=t_c / cart.units.torque)
     th = ndsweep.min_climb_torque_jit(p)

@@ -59,7 +59,7 @@ def test_energy_never_grows_under_a_constant_torque(cart, groups, horizon):
     np.testing.assert_allclose(e_pot + df.E_kinetic.to_numpy(), e, atol=1e-12)
 
 
-def test_stop_agrees_with_runs_to_the_horizon(cart, groups, horizon):
+def test_stop_agrees_with_runs_to_the_horizon(groups, horizon):
     """Random designs and levels around the threshold: the same climbed flag with and
     without the stop, and a stopped run never climbs when run to the horizon."""
     rng = np.random.default_rng(7)
@@ -81,7 +81,7 @@ def test_stop_agrees_with_runs_to_the_horizon(cart, groups, horizon):
 
 
 @pytest.mark.parametrize("h", [H_LOW, H_HIGH])
-def test_thresholds_found_with_the_stop_hold_without_it(cart, groups, horizon, min_torques, h):
+def test_thresholds_found_with_the_stop_hold_without_it(groups, horizon, min_torques, h):
     """The bisection's bracket, found with the stop, is a bracket for runs to the horizon."""
     th = min_torques[h]
     p = groups[h]
@@ -103,7 +103,7 @@ def test_ramps_are_not_stopped(groups, horizon):
     assert float(capped.t_end) >= t_cap
 
 
-def test_lane_pool_equals_vmapped_runs(cart, groups, horizon):
+def test_lane_pool_equals_vmapped_runs(groups, horizon):
     """The lane pool (more runs than lanes, so lanes are refilled) gives each run's result."""
 
     rng = np.random.default_rng(3)

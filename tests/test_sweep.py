@@ -13,7 +13,7 @@ from ndsweep.engine.batch import TRACE_COUNT, clear_compiled
 from ndsweep.study.spec import load_study
 from ndsweep.study.sweep import parts_dir, run_study
 
-from .helpers import ROOT, assert_png, data_lines
+from .helpers import ROOT, assert_png, data_lines, one_line_error
 
 CLIMB = """
 kind = "climb_map"
@@ -254,7 +254,7 @@ def test_bad_study_one_line_exit_2(tmp_path, capsys, edit, needle):
     f.write_text(edit(GOOD.format(cart=ROOT / "studies" / "paper_cart.toml")))
     code = main(["run", str(f), "--out", str(tmp_path / "x.parquet"), "--no-progress"])
     err = capsys.readouterr().err
-    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+    assert code == 2 and one_line_error(err) and needle in err, err
 
 
 def test_not_an_ndsweep_result(tmp_path, capsys):

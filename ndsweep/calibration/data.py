@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from ..errors import UserError
-from ..model.cart import CART_KEYS, Cart, check_step_height
+from ..model.cart import CART_KEYS, Cart, check_step_height, load_cart
 
 REQUIRED = ("step_height_m", "input", "torque_Nm")
 OPTIONAL = ("ramp_rate_Nm_s", "preload_Nm", "torque_sd_Nm", "label")
@@ -75,7 +76,7 @@ def _typed(df: pd.DataFrame, src: str) -> pd.DataFrame:
     return out
 
 
-def _first(mask) -> int:
+def _first(mask: Any) -> int:
     return int(np.flatnonzero(mask)[0])
 
 
@@ -105,7 +106,8 @@ def _fill_and_check(out: pd.DataFrame, src: str, cart: Cart, default_sd: float |
         if default_sd is None:
             i = _first(out["torque_sd_Nm"].isna())
             raise UserError(
-                f"{src}: row {i + 1} has no 'torque_sd_Nm'; give one or --sd on the command line"
+                f"{src}: row {i + 1} has no 'torque_sd_Nm'; give one, or a default sd "
+                "(--sd, or sd=)"
             )
         out["torque_sd_Nm"] = out["torque_sd_Nm"].fillna(default_sd)
     bad = ~(out["torque_sd_Nm"] > 0)
@@ -139,13 +141,14 @@ def _row_carts(out: pd.DataFrame, src: str, cart: Cart) -> list[Cart]:
 
 
 def read_measurements(
-    path: str | Path, cart: Cart, default_sd: float | None = None
+    path: str | Path, cart: Cart | str | Path, default_sd: float | None = None
 ) -> pd.DataFrame:
     """Read and validate a measured-data file (CSV or Parquet) against `cart`.
 
     **Arguments:**
         path: the data file (columns: see the module docstring and the README).
-        cart: the cart of the experiments; a row's cart-key columns override it.
+        cart: the cart of the experiments (or its file); a row's cart-key columns override
+            it.
         default_sd: the torque sd [N m] of rows without `torque_sd_Nm`.
 
     **Returns:** a DataFrame with every column filled in (sd, preload, ramp rate: NaN on
@@ -157,6 +160,8 @@ def read_measurements(
         >>> rows = ndsweep.read_measurements("studies/data/table2.csv", cart)
         >>> rows[["label", "torque_Nm", "torque_sd_Nm"]]
     """
+    if not isinstance(cart, Cart):
+        cart = load_cart(cart)
     path = Path(path)
     src = str(path)
     df = _read_table(path)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -60,7 +61,9 @@ def trends(rows: pd.DataFrame, z: np.ndarray) -> dict:
     return out
 
 
-def _ambiguity(base: Fit, ranked: list[Fit], score, crit: str) -> tuple[list[str], str] | None:
+def _ambiguity(
+    base: Fit, ranked: list[Fit], score: Callable[[Fit], float], crit: str
+) -> tuple[list[str], str] | None:
     """(leaders, reason) if the best candidate cannot be named, else None."""
     best = ranked[0]
     leaders = [c.name for c in ranked if score(c) - score(best) < BEATS_RUNNER_UP]

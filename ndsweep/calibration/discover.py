@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pandas as pd
 
-from ..config import ensure_configured
 from ..engine.settings import SolverSettings
 from ..errors import UserError
 from ..model.cart import Cart, load_cart
@@ -23,7 +22,12 @@ from .params import make_param
 from .predict import FIT_SETTINGS
 
 
-def _inputs(data, cart, free: Sequence[str], sd: float | None) -> tuple[pd.DataFrame, Cart]:
+def _inputs(
+    data: str | Path | pd.DataFrame,
+    cart: Cart | str | Path,
+    free: Sequence[str],
+    sd: float | None,
+) -> tuple[pd.DataFrame, Cart]:
     """(validated rows, cart) from paths or ready objects; bad free keys are named first."""
     if not isinstance(cart, Cart):
         cart = load_cart(cart)
@@ -32,6 +36,13 @@ def _inputs(data, cart, free: Sequence[str], sd: float | None) -> tuple[pd.DataF
     if not isinstance(data, pd.DataFrame):
         data = read_measurements(data, cart, sd)
     return data, cart
+
+
+def _names(names: str | Sequence[str]) -> list[str]:
+    """A list of names from a list, or from one comma-separated string."""
+    if isinstance(names, str):
+        names = names.split(",")
+    return [n.strip() for n in names if n.strip()]
 
 
 def _row_table(rows: pd.DataFrame, base: Fit, after: Fit) -> list[dict]:
@@ -71,6 +82,18 @@ class CalibrationReport:
     def to_dict(self) -> dict:
         """The report as plain JSON-able data."""
         return dict(fit=self.fit.as_dict(), rows=self.rows, cart=self.cart.to_dict())
+
+    def write(self, path: str | Path, header: Sequence[str] = ()) -> None:
+        """Write the fitted cart file (the fitted keys with their 1-sigma uncertainties as
+        comments), as `ndsweep calibrate --out` does; `header` lines go on top."""
+        from .files import write_cart
+
+        f = self.fit
+        lines = [
+            *header,
+            f"fitted to {f.n} rows; chi2 {f.chi2:.2f} on {f.dof} dof; RMS z {f.gap:.2f}.",
+        ]
+        write_cart(path, self.cart, f.sigmas, lines)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +137,15 @@ class DiscoveryReport:
             f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip
         }
 
+    def write(
+        self, out_dir: str | Path, data_name: str = "data", origin: str = "ndsweep.discover"
+    ) -> None:
+        """Write what `ndsweep discover --out` writes: report.json, report.md,
+        before_after.png, cart_baseline.toml and cart_augmented.toml, in `out_dir`."""
+        from .files import write_discovery
+
+        write_discovery(out_dir, self, data_name, origin)
+
     @property
     def baseline_cart(self) -> Cart:
         """The cart with the baseline's fitted values."""
@@ -128,7 +160,7 @@ class DiscoveryReport:
 def calibrate(
     data: str | Path | pd.DataFrame,
     cart: Cart | str | Path,
-    free: Sequence[str],
+    free: str | Sequence[str],
     sd: float | None = None,
     settings: SolverSettings = FIT_SETTINGS,
 ) -> CalibrationReport:
@@ -148,7 +180,7 @@ def calibrate(
         ...                         ["k_vertical"])
         >>> rep.fit.values, rep.fit.sigmas
     """
-    ensure_configured()
+    free = _names(free)
     rows, cart = _inputs(data, cart, free, sd)
     f = fit(rows, cart, list(free), "baseline", settings)
     table = [
@@ -161,8 +193,8 @@ def calibrate(
 def discover(
     data: str | Path | pd.DataFrame,
     cart: Cart | str | Path,
-    free: Sequence[str] = ("k_vertical",),
-    effects: Sequence[str] | None = None,
+    free: str | Sequence[str] = ("k_vertical",),
+    effects: str | Sequence[str] | None = None,
     sd: float | None = None,
     settings: SolverSettings = FIT_SETTINGS,
     log: Callable[[str], None] | None = None,
@@ -184,9 +216,11 @@ def discover(
         >>> rep = ndsweep.discover("studies/data/table2.csv", "studies/paper_cart.toml")
         >>> rep.named_effect, rep.gap_before, rep.gap_after
     """
-    ensure_configured()
+    free = _names(free)
     rows, cart = _inputs(data, cart, free, sd)
-    effects = list(EFFECTS) if effects is None else [get_effect(e).name for e in effects]
+    effects = list(EFFECTS) if effects is None else [get_effect(e).name for e in _names(effects)]
+    if not effects:
+        raise UserError("discover needs at least one candidate effect")
     if len(rows) < len(free) + 1:
         raise UserError(
             f"fewer data rows ({len(rows)}) than the free parameters of a candidate "

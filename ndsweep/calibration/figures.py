@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..study.io import atomic_write_bytes
+from ..atomic import atomic_write_bytes
 
 
 def _condition(r: dict) -> str:

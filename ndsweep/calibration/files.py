@@ -6,19 +6,18 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..atomic import atomic_write_text
 from ..model.cart import CART_KEYS, OPTIONAL_DEFAULTS, Cart
 from ..model.effects import EFFECT_BY_KEY
-from ..study.io import atomic_write_bytes
-from .discover import DiscoveryReport
 from .figures import plot_before_after
 from .markdown import report_markdown
 
-
-def _write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, lambda tmp: Path(tmp).write_text(text))
+if TYPE_CHECKING:
+    from .discover import DiscoveryReport
 
 
 def cart_toml(cart: Cart, fitted: dict, header: list[str]) -> str:
@@ -42,10 +41,12 @@ def cart_toml(cart: Cart, fitted: dict, header: list[str]) -> str:
 
 
 def write_cart(path: str | Path, cart: Cart, fitted: dict, header: list[str]) -> None:
-    _write_text(Path(path), cart_toml(cart, fitted, header))
+    """Write `cart` as a cart file (`cart_toml`), atomically."""
+    atomic_write_text(Path(path), cart_toml(cart, fitted, header))
 
 
-def _clean(x):
+def _clean(x: object) -> object:
+    """`x` as plain JSON data: numpy scalars as Python numbers, non-finite floats as null."""
     if isinstance(x, dict):
         return {k: _clean(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -58,11 +59,20 @@ def _clean(x):
     return x
 
 
-def write_report(out_dir: str | Path, report: DiscoveryReport, data_name: str) -> None:
-    """report.json, report.md and before_after.png of a discovery, in `out_dir`."""
+def write_discovery(
+    out_dir: str | Path, report: DiscoveryReport, data_name: str, origin: str
+) -> None:
+    """Everything `ndsweep discover` writes, in `out_dir`: report.json, report.md,
+    before_after.png, cart_baseline.toml and cart_augmented.toml (with the fitted values and
+    their 1-sigma uncertainties; `origin` says where they came from in the carts' header)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rep = report.to_dict()
-    _write_text(out_dir / "report.json", json.dumps(_clean(rep), indent=2) + "\n")
-    _write_text(out_dir / "report.md", report_markdown(rep, data_name))
+    atomic_write_text(out_dir / "report.json", json.dumps(_clean(rep), indent=2) + "\n")
+    atomic_write_text(out_dir / "report.md", report_markdown(rep, data_name))
     plot_before_after(rep, out_dir / "before_after.png", f"ndsweep discover: {data_name}")
+    base, after = report.baseline_fit, report.augmented_fit
+    header = [f"Calibrated baseline by {origin}."]
+    write_cart(out_dir / "cart_baseline.toml", report.baseline_cart, base.sigmas, header)
+    header = [f"Augmented by {origin}: named effect {report.named_effect} ({report.reason})."]
+    write_cart(out_dir / "cart_augmented.toml", report.augmented_cart, after.sigmas, header)

@@ -27,7 +27,7 @@ from .predict import FIT_SETTINGS, predict
 MISS_Z = 50.0  # the residual of a row that does not climb within the bracket
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class Fit:
     """A calibrated model: parameter values with 1-sigma uncertainties, residuals, scores."""
 
@@ -43,44 +43,54 @@ class Fit:
 
     @property
     def k(self) -> int:
+        """Number of fitted parameters."""
         return len(self.params)
 
     @property
     def dof(self) -> int:
+        """Degrees of freedom: rows minus parameters."""
         return self.n - self.k
 
     @property
     def values(self) -> dict[str, float]:
+        """Fitted value of each cart key [SI]."""
         return {p.key: p.value(u) for p, u in zip(self.params, self.u, strict=True)}
 
     @property
     def sigmas(self) -> dict[str, float]:
+        """1-sigma uncertainty of each fitted value [SI] (widened by the misfit)."""
         return {
             p.key: p.sigma(u, s) for p, u, s in zip(self.params, self.u, self.sigma_u, strict=True)
         }
 
     @property
     def aicc(self) -> float:
+        """Akaike's criterion with the small-sample correction (inf if undefined)."""
         d = self.n - self.k - 1
         return self.chi2 + 2 * self.k + (2 * self.k * (self.k + 1) / d if d > 0 else math.inf)
 
     @property
     def bic(self) -> float:
+        """The Bayesian information criterion."""
         return self.chi2 + self.k * math.log(self.n)
 
     @property
     def gap(self) -> float:
+        """RMS of z = (simulated - measured)/sd."""
         return float(np.sqrt(np.mean(self.z**2)))
 
     @property
     def gap_cv(self) -> float:
+        """RMS of the leave-one-condition-out prediction errors, in z-units."""
         return float(np.sqrt(np.mean(self.z_cv**2)))
 
     @property
     def p_value(self) -> float:
+        """Probability of a chi2 at least this large if the model were right (NaN at 0 dof)."""
         return float(stats.chi2.sf(self.chi2, self.dof)) if self.dof > 0 else float("nan")
 
     def as_dict(self) -> dict:
+        """The fit as report.json writes it."""
         return dict(
             name=self.name,
             parameters={
@@ -97,7 +107,8 @@ class Fit:
         )
 
 
-def _z(rows, sim):
+def _z(rows: pd.DataFrame, sim: np.ndarray) -> np.ndarray:
+    """z of every row; a row that did not climb counts as MISS_Z."""
     z = (sim - rows.torque_Nm.to_numpy()) / rows.torque_sd_Nm.to_numpy()
     return np.where(np.isfinite(z), z, MISS_Z)
 

@@ -10,6 +10,8 @@ def _fmt_params(c):
 
 
 def report_markdown(rep: dict, data_name: str) -> str:
+    """report.md: the verdict, the baseline and where it disagrees, the candidates, and the
+    measured and simulated thresholds row by row (`rep` as report.json holds it)."""
     b = rep["baseline"]
     out = [
         f"# ndsweep discover: {data_name}",

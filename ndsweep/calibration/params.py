@@ -30,13 +30,16 @@ class Param:
     step: float  # forward-difference step in u
 
     def value(self, u: float) -> float:
+        """The cart key's value at fit coordinate u."""
         return self.start * math.exp(u) if self.log else float(u)
 
     def sigma(self, u: float, su: float) -> float:
+        """The value's 1-sigma uncertainty, from u's uncertainty su."""
         return self.value(u) * su if self.log else su
 
     @property
     def unit(self) -> str:
+        """The cart key's SI unit."""
         return CART_KEYS[self.key][0]
 
 

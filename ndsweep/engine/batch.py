@@ -14,7 +14,6 @@ design, in order.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import functools
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -93,8 +92,9 @@ def _ramp_block(solver: SolverSettings, thresholds: ThresholdSettings) -> Callab
 
 
 def _search(thresholds: ThresholdSettings) -> ThresholdSettings:
-    """The settings a block function specialises on (the horizon is passed as data)."""
-    return dataclasses.replace(thresholds, horizon=None)
+    """The settings a block function specialises on: the search's tolerance and bracket
+    (the horizon is passed as data)."""
+    return ThresholdSettings(tol=thresholds.tol, bracket=thresholds.bracket)
 
 
 @functools.cache
@@ -109,11 +109,11 @@ def _run_block(solver: SolverSettings, lanes: int) -> Callable:
     return _sharded(pool)
 
 
-def _slice(tree, start: int, stop: int):
+def _slice(tree: Any, start: int, stop: int) -> Any:
     return jax.tree.map(lambda x: np.asarray(x)[start:stop], tree)
 
 
-def _blocks(fn: Callable, args: tuple, block: int):
+def _blocks(fn: Callable, args: tuple, block: int) -> Any:
     """`fn` over the batched `args` in blocks of `block` (rounded up to the devices),
     padded; the results concatenated and cut back to the batch."""
     n = batch_size(args)
@@ -128,7 +128,7 @@ def _blocks(fn: Callable, args: tuple, block: int):
 
 def step_thresholds(
     p: Groups,
-    solver: SolverSettings = SolverSettings(),
+    settings: SolverSettings = SolverSettings(),
     thresholds: ThresholdSettings = ThresholdSettings(),
     block: int = 16,
 ) -> Threshold:
@@ -136,7 +136,7 @@ def step_thresholds(
 
     **Arguments:**
         p: batched groups (every leaf of shape (N,)).
-        solver, thresholds: integrator and search settings.
+        settings, thresholds: integrator and search settings.
         block: designs per compiled call (one compile per block size).
 
     **Returns:** a batched `Threshold` (numpy leaves of leading size N).
@@ -146,13 +146,13 @@ def step_thresholds(
         >>> step_thresholds(p).torque * cart.units.torque  # N m
     """
     horizon = np.asarray(thresholds.step_horizon_for(p))
-    return _blocks(_step_block(solver, _search(thresholds)), (p, horizon), block)
+    return _blocks(_step_block(settings, _search(thresholds)), (p, horizon), block)
 
 
 def ramp_thresholds(
     p: Groups,
     rate: Batch,
-    solver: SolverSettings = SolverSettings(),
+    settings: SolverSettings = SolverSettings(),
     thresholds: ThresholdSettings = ThresholdSettings(),
     block: int = 16,
 ) -> Threshold:
@@ -160,14 +160,14 @@ def ramp_thresholds(
     over m g b per time unit). Arguments and returns as for `step_thresholds`."""
     rate = np.broadcast_to(np.asarray(rate, dtype=np.float64), (batch_size(p),))
     horizon = np.asarray(thresholds.ramp_horizon_for(p, rate))
-    return _blocks(_ramp_block(solver, _search(thresholds)), (p, rate, horizon), block)
+    return _blocks(_ramp_block(settings, _search(thresholds)), (p, rate, horizon), block)
 
 
 def run_batch(
     p: Groups,
     level: Batch,
     horizon: Batch,
-    solver: SolverSettings = SolverSettings(),
+    settings: SolverSettings = SolverSettings(),
     block: int = 256,
     lanes: int = 64,
 ) -> RunResult:
@@ -177,7 +177,7 @@ def run_batch(
     **Arguments:**
         p: batched groups.
         level, horizon: the step level and the horizon of each run.
-        solver: integrator settings.
+        settings: integrator settings.
         block: runs per compiled call; lanes: the pool's vmapped lanes per device.
 
     **Returns:** a batched `RunResult` (numpy leaves of leading size N).
@@ -185,7 +185,7 @@ def run_batch(
     n = batch_size(p)
     level = np.broadcast_to(np.asarray(level, dtype=np.float64), (n,))
     horizon = np.broadcast_to(np.asarray(horizon, dtype=np.float64), (n,))
-    return _blocks(_run_block(solver, lanes), (p, level, horizon), block)
+    return _blocks(_run_block(settings, lanes), (p, level, horizon), block)
 
 
 def clear_compiled() -> None:

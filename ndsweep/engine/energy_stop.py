@@ -68,12 +68,13 @@ def barrier(
             # Backtracking: the floor term's curvature jumps at delta = 0, where a full
             # Newton step can overshoot; the best of the halved steps always lowers V.
             trial = c - step * _BACKTRACK
-            v_trial = jax.vmap(f)(trial)[0]
+            v_trial, _, _ = jax.vmap(f)(trial)
             k = jnp.argmin(v_trial)
             better = v_trial[k] < v
             return jnp.where(better, trial[k], c), jnp.where(better, v_trial[k], v)
 
-        return jax.lax.fori_loop(0, newton_steps, newton, (c, f(c)[0]))
+        v, _, _ = f(c)
+        return jax.lax.fori_loop(0, newton_steps, newton, (c, v))
 
     _, walls = jax.lax.scan(line, c0, thetas[::-1])
     return thetas, walls[::-1]
@@ -90,7 +91,7 @@ class EnergyStop(eqx.Module):
     walls: jax.Array
 
 
-def _constant_torque(torque_input) -> tuple[jax.Array, jax.Array]:
+def _constant_torque(torque_input: Callable) -> tuple[jax.Array, jax.Array]:
     """(time from which the input is constant, that constant), or (inf, 0) if never."""
     if not isinstance(torque_input, TorqueInput):
         return jnp.array(jnp.inf), jnp.array(0.0)

@@ -32,7 +32,7 @@ from ..model.geometry import floor_penetration
 from ..model.groups import Groups
 from ..model.inputs import applied_torque
 from ..model.physics import corner_forces, vector_field
-from ..types import Scalar
+from ..types import Scalar, State
 from .energy_stop import EnergyStop, cannot_climb, energy_stop_setup
 from .settings import SolverSettings
 from .status import Status
@@ -114,7 +114,7 @@ def empty_result() -> RunResult:
 
 
 # ----------------------------------------------------------------------------- solver
-def _diagnostics(t, y, args) -> Extremes:
+def _diagnostics(t: Scalar, y: State, args: Args) -> Extremes:
     p, torque_input = args.groups, args.torque_input
     fn, _, mu = corner_forces(y, applied_torque(p, torque_input, t), p)
     return Extremes(max_compression=y[1], max_mu_c=jnp.where(fn > 0, mu, -jnp.inf), min_F_N=fn)
@@ -207,7 +207,7 @@ def _event_value(y, p, contact, hysteresis):
     return jnp.minimum(_floor_value(y, p, contact) + hysteresis, _top_value(y))
 
 
-def _controller(p: Groups, settings: SolverSettings):
+def _controller(p: Groups, settings: SolverSettings) -> dfx.PIDController:
     dtmax = settings.dtmax_fraction * 2 * jnp.pi / jnp.sqrt(jnp.maximum(p.K, p.K_v))
     return dfx.PIDController(rtol=settings.rtol, atol=settings.atol, dtmax=dtmax)
 
@@ -239,7 +239,14 @@ class _Segment(eqx.Module):
     traj: tuple | None
 
 
-def _chunk(s, t1, p, torque_input, settings: SolverSettings, save_steps: bool) -> _Segment:
+def _chunk(
+    s: _State,
+    t1: Scalar,
+    p: Groups,
+    torque_input: Callable,
+    settings: SolverSettings,
+    save_steps: bool,
+) -> _Segment:
     """Integrate the current regime for at most `settings.chunk_steps` steps.
 
     The solver's and the step-size controller's states and the step size are carried from
@@ -358,6 +365,8 @@ def _with_energy_stop(s: _State, p: Groups, settings: SolverSettings) -> _State:
 
 
 def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -> _State:
+    """The run state at t = 0: at rest in floor contact under the applied preload (a run
+    without such an equilibrium is done at once, status NO_EQUILIBRIUM)."""
     q0, residual = equilibrium(p, p.efficiency * p.preload_mgb)
     y0 = jnp.concatenate([q0, jnp.zeros(2)])
     delta0 = floor_penetration(q0, p)
@@ -398,7 +407,7 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
     return _with_energy_stop(s, p, settings)
 
 
-def _status(seg: _Segment, regime_steps, settings: SolverSettings) -> jax.Array:
+def _status(seg: _Segment, regime_steps: jax.Array, settings: SolverSettings) -> jax.Array:
     """The status after a chunk (before the switch count is checked)."""
     R = dfx.RESULTS
     finite = jnp.all(jnp.isfinite(seg.y))
@@ -465,6 +474,7 @@ def advance(
 
 
 def final_result(s: _State) -> RunResult:
+    """The `RunResult` of a finished run state (CORNER_SEPARATION if F_N went negative)."""
     sep = (s.status == Status.OK) & (s.extremes.min_F_N < 0)
     status = jnp.where(sep, Status.CORNER_SEPARATION, s.status).astype(jnp.int32)
     return RunResult(

@@ -3,6 +3,8 @@ next queued run as soon as its own has ended."""
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -11,6 +13,16 @@ from ..model.inputs import TorqueInput
 from ..types import Batch
 from .integrate import RunResult, advance, empty_result, final_result, initial_state
 from .settings import SolverSettings
+
+
+class _Pool(NamedTuple):
+    """The pool's loop carry."""
+
+    state: Any  # the lanes' run states
+    task: jax.Array  # the run each lane is on
+    active: jax.Array  # whether each lane still has a run
+    results: RunResult  # every run's result, filled in as runs end
+    queued: jax.Array  # the next run of the queue
 
 
 def simulate_pool(
@@ -36,10 +48,10 @@ def simulate_pool(
     advance_all = jax.vmap(lambda s, p, ti, h: advance(s, p, ti, h, settings, False)[0])
     first = jnp.arange(lanes)
 
-    def more(carry):
-        return jnp.any(carry[2])
+    def more(carry: _Pool) -> jax.Array:
+        return jnp.any(carry.active)
 
-    def round_(carry):
+    def round_(carry: _Pool) -> _Pool:
         state, task, active, results, queued = carry
         state = advance_all(state, take(p, task), take(torque_input, task), horizon[task])
         finished = active & state.done
@@ -59,7 +71,7 @@ def simulate_pool(
             state,
         )
         active = jnp.where(finished, refill, active)
-        return state, task, active, results, queued + jnp.sum(finished)
+        return _Pool(state, task, active, results, queued + jnp.sum(finished))
 
-    carry = (take(init, first), first, jnp.ones(lanes, bool), results, jnp.array(lanes))
-    return jax.lax.while_loop(more, round_, carry)[3]
+    carry = _Pool(take(init, first), first, jnp.ones(lanes, bool), results, jnp.array(lanes))
+    return jax.lax.while_loop(more, round_, carry).results

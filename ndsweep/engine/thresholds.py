@@ -41,7 +41,7 @@ class Threshold(eqx.Module):
 
 def min_climb_torque(
     p: Groups,
-    solver: SolverSettings = SolverSettings(),
+    settings: SolverSettings = SolverSettings(),
     thresholds: ThresholdSettings = ThresholdSettings(),
     horizon: Scalar | None = None,
 ) -> Threshold:
@@ -51,7 +51,7 @@ def min_climb_torque(
 
     **Arguments:**
         p: the groups of one design.
-        solver: integrator settings.
+        settings: integrator settings.
         thresholds: tolerance, bracket and horizon rule.
         horizon: the simulated time of each run (non-dimensional); None for the rule of
             `thresholds`. (Passed as data, a horizon does not specialise the compile.)
@@ -72,7 +72,7 @@ def min_climb_torque(
         horizon = thresholds.step_horizon_for(p)
 
     def run(level):
-        return simulate(p, step_input(level), horizon, solver)
+        return simulate(p, step_input(level), horizon, settings)
 
     # One loop, one traced simulation: pass 0 tries the bracket's top, then the halvings.
     def halve(i, carry):
@@ -104,7 +104,7 @@ def min_climb_torque(
 def ramp_threshold(
     p: Groups,
     rate: Scalar,
-    solver: SolverSettings = SolverSettings(),
+    settings: SolverSettings = SolverSettings(),
     thresholds: ThresholdSettings = ThresholdSettings(),
     horizon: Scalar | None = None,
 ) -> Threshold:
@@ -114,18 +114,18 @@ def ramp_threshold(
     **Arguments:**
         p: the groups of one design.
         rate: the ramp rate, over m g b per time unit sqrt(b/g).
-        solver, thresholds, horizon: as for `min_climb_torque` (only the horizon rule of
+        settings, thresholds, horizon: as for `min_climb_torque` (only the horizon rule of
             `thresholds` is used).
 
     **Returns:** a `Threshold` whose `torque` and `lower` are the ramp threshold.
     """
     if horizon is None:
         horizon = thresholds.ramp_horizon_for(p, rate)
-    r = simulate(p, ramp_input(p.preload_mgb, rate), horizon, solver)
+    r = simulate(p, ramp_input(p.preload_mgb, rate), horizon, settings)
     torque = jnp.where(r.climbed, r.liftoff_torque, jnp.nan)
     status = jnp.where(r.climbed, r.status, Status.NO_CLIMB_IN_BRACKET).astype(jnp.int32)
     return Threshold(torque=torque, lower=torque, status=status, run=r)
 
 
-min_climb_torque_jit = jax.jit(min_climb_torque, static_argnames=("solver", "thresholds"))
-ramp_threshold_jit = jax.jit(ramp_threshold, static_argnames=("solver", "thresholds"))
+min_climb_torque_jit = jax.jit(min_climb_torque, static_argnames=("settings", "thresholds"))
+ramp_threshold_jit = jax.jit(ramp_threshold, static_argnames=("settings", "thresholds"))

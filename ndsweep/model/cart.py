@@ -7,6 +7,7 @@ import dataclasses
 import math
 import tomllib
 from pathlib import Path
+from typing import Any
 
 from ..errors import UserError
 from .effects import EFFECT_BY_KEY
@@ -95,13 +96,12 @@ class Cart:
         ):
             if getattr(self, key) <= 0:
                 raise UserError(f"cart key '{key}' must be positive, got {getattr(self, key)}")
-        if not 0 < self.drive_efficiency <= 1:
-            raise UserError(
-                f"cart key 'drive_efficiency' must lie in (0, 1], got {self.drive_efficiency}"
-            )
-        for key in ("damping", "preload", "friction_torque", "motor_lag", "tire_stiffening"):
+        for key in ("damping", "preload"):
             if getattr(self, key) < 0:
                 raise UserError(f"cart key '{key}' must be >= 0, got {getattr(self, key)}")
+        for key, effect in EFFECT_BY_KEY.items():
+            if not effect.is_valid(getattr(self, key)):
+                raise UserError(f"cart key '{key}' {effect.valid_text}, got {getattr(self, key)}")
         if self.wheelbase <= 2 * self.wheel_radius:
             raise UserError(
                 f"cart key 'wheelbase' ({self.wheelbase} m) is too short for the geometry: "
@@ -118,7 +118,7 @@ class Cart:
         """The units of the non-dimensional form: mass m, length b, gravity g."""
         return Units(mass=self.mass, length=self.wheelbase, gravity=self.gravity)
 
-    def replace(self, **changes) -> Cart:
+    def replace(self, **changes: Any) -> Cart:
         """A copy with some keys changed (validated again)."""
         return dataclasses.replace(self, **changes)
 

@@ -29,6 +29,7 @@ freedom (the tangential position of the contact), not a change of a force law.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from ..errors import UserError
 
@@ -46,6 +47,8 @@ class Effect:
         bounds: the range a fit may explore, in SI units.
         typical: a realistic range, from which synthetic campaigns draw.
         grid: the coarse grid a fit starts from (neutral first).
+        valid: the physical range (lowest, highest), the same for the key and the group.
+        open_low: the lowest value itself is excluded (an efficiency of 0 is not a drive).
     """
 
     name: str
@@ -55,6 +58,21 @@ class Effect:
     bounds: tuple[float, float]
     typical: tuple[float, float]
     grid: tuple[float, ...]
+    valid: tuple[float, float] = (0.0, math.inf)
+    open_low: bool = False
+
+    @property
+    def valid_text(self) -> str:
+        """The physical range, as an error message says it."""
+        lo, hi = self.valid
+        if math.isinf(hi):
+            return f"must be {'>' if self.open_low else '>='} {lo:g}"
+        return f"must lie in {'(' if self.open_low else '['}{lo:g}, {hi:g}]"
+
+    def is_valid(self, value: float) -> bool:
+        """Whether `value` (of the key or the group) is in the physical range."""
+        lo, hi = self.valid
+        return (lo < value if self.open_low else lo <= value) and value <= hi
 
 
 EFFECTS: dict[str, Effect] = {
@@ -77,6 +95,8 @@ EFFECTS: dict[str, Effect] = {
             (0.3, 1.0),
             (0.75, 0.88),
             (1.0, 0.9, 0.8, 0.65, 0.5),
+            valid=(0.0, 1.0),
+            open_low=True,
         ),
         Effect(
             "motor_lag",

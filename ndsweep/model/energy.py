@@ -16,6 +16,7 @@ def radial_spring_energy(c: Scalar, p: Groups) -> ScalarArray:
 
 
 def kinetic_energy(y: State, p: Groups) -> ScalarArray:
+    """T = (1/2) |dB/dt|^2 + (1/2) I alpha_dot^2, over m g b."""
     q, qd = y[:2], y[2:]
     vb = _rate(centre_of_mass, q, qd, p)
     ad = _rate(platform_angle, q, qd, p)

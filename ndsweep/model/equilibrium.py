@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
 
-from ..types import Coords, Scalar, ScalarArray
+from ..types import Coords, Scalar, ScalarArray, Vec2
 from .groups import Groups
 from .physics import radial_spring
 
 
-def static_forces(q: Coords, p: Groups, torque: Scalar) -> Float[Array, 2]:
+def static_forces(q: Coords, p: Groups, torque: Scalar) -> Vec2:
     """`generalized_forces` at rest (q_dot = 0) in floor contact, unclamped, in closed form
     (the terms of `accelerations` without velocities; cheaper to trace and differentiate)."""
     th, c = q[0], q[1]

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
 
-from ..types import Coords, ScalarArray
+from ..types import Coords, ScalarArray, Vec2
 from .groups import Groups
 
 
-def wheel_centre(q: Coords, p: Groups) -> Float[Array, 2]:
+def wheel_centre(q: Coords, p: Groups) -> Vec2:
     """Front wheel centre F = (r - c)(cos theta, sin theta)."""
     theta, c = q[0], q[1]
     rho = p.r - c
@@ -24,7 +23,7 @@ def platform_angle(q: Coords, p: Groups) -> ScalarArray:
     return jnp.arctan2(sa, jnp.sqrt(1.0 - sa**2))
 
 
-def centre_of_mass(q: Coords, p: Groups) -> Float[Array, 2]:
+def centre_of_mass(q: Coords, p: Groups) -> Vec2:
     """B = F - c_x (cos alpha, sin alpha) + c_y (-sin alpha, cos alpha)."""
     f = wheel_centre(q, p)
     a = platform_angle(q, p)

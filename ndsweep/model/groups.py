@@ -6,6 +6,8 @@ needs is a function of these groups, so two carts with equal groups behave ident
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -32,7 +34,7 @@ GROUP_NAMES = (
 EFFECT_NEUTRAL: dict[str, float] = {g: e.neutral for g, e in EFFECT_BY_GROUP.items()}
 
 
-def _f64(x) -> jax.Array:
+def _f64(x: Any) -> jax.Array:
     return jnp.asarray(x, dtype=jnp.float64)
 
 
@@ -120,7 +122,7 @@ class Groups(eqx.Module):
         """The groups as plain floats (unbatched designs only)."""
         return {n: float(getattr(self, n)) for n in GROUP_NAMES}
 
-    def replace(self, **changes) -> Groups:
+    def replace(self, **changes: Any) -> Groups:
         """A copy with some groups changed."""
         d = {n: getattr(self, n) for n in (*GROUP_NAMES, "clamp_floor")}
         d.update(changes)

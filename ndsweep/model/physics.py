@@ -19,9 +19,9 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
-from jaxtyping import Array, Float
+from jaxtyping import Array
 
-from ..types import Contact, Coords, Scalar, ScalarArray, State
+from ..types import Contact, Coords, Scalar, ScalarArray, State, Vec2
 from .geometry import _bias, _rate, centre_of_mass, floor_penetration, platform_angle, wheel_centre
 from .groups import Groups
 from .inputs import applied_torque
@@ -87,21 +87,19 @@ def drive_with_friction(
     return applied + jnp.where(p.friction_mgb > 0, friction, 0.0)
 
 
-def generalized_forces(
-    t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact
-) -> Float[Array, 2]:
+def generalized_forces(t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact) -> Vec2:
     """Q = -dU/dq + damping + floor + motor torque, for q = (theta, c)."""
     return passive_forces(y, p, contact) + torque * motor_direction(y[:2], p)
 
 
-def motor_direction(q: Coords, p: Groups) -> Float[Array, 2]:
+def motor_direction(q: Coords, p: Groups) -> Vec2:
     """d(alpha - theta)/dq: the motor torque's generalized force per unit torque. The
     wheel's rotation rate relative to the platform is omega = alpha_dot - theta_dot."""
     grad_alpha = jax.grad(lambda qq: platform_angle(qq, p))(q)
     return grad_alpha - jnp.array([1.0, 0.0])
 
 
-def passive_forces(y: State, p: Groups, contact: Contact) -> Float[Array, 2]:
+def passive_forces(y: State, p: Groups, contact: Contact) -> Vec2:
     """Generalized forces of gravity, the radial spring-damper and the floor."""
     q, qd = y[:2], y[2:]
     grad_yb = jax.grad(lambda qq: centre_of_mass(qq, p)[1])(q)
@@ -114,7 +112,7 @@ def passive_forces(y: State, p: Groups, contact: Contact) -> Float[Array, 2]:
 
 def accelerations_lagrange(
     t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact
-) -> Float[Array, 2]:
+) -> Vec2:
     """(theta_ddot, c_ddot) from Lagrange's equations by automatic differentiation of the
     geometry. The definition; `accelerations` is the same in closed form, and faster."""
     q, qd = y[:2], y[2:]
@@ -138,9 +136,7 @@ def accelerations_lagrange(
     )
 
 
-def accelerations(
-    t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact
-) -> Float[Array, 2]:
+def accelerations(t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact) -> Vec2:
     """(theta_ddot, c_ddot) in closed form: the same equations as `accelerations_lagrange`
     (tested to agree), written out so that one evaluation costs one sin, one cos and one
     sqrt instead of the dozens an autodiff expansion recomputes. With rho = r - c:

@@ -3,7 +3,8 @@
 The units of the non-dimensional form are the cart's mass m, wheelbase b and gravity g:
 length b, time sqrt(b/g), torque and energy m g b, force m g. A `Units` (a cart's
 `units`) converts any quantity of a named kind both ways; every SI <-> non-dimensional
-conversion in ndsweep goes through it.
+conversion of a dimensional quantity in ndsweep goes through it. (h/r and b/r are ratios
+of the cart's own lengths, not conversions.)
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ KINDS = (
     "torque",
     "energy",
     "torque_rate",
+    "velocity",
+    "angular_rate",
     "stiffness",
     "damping",
     "inertia",
@@ -71,6 +74,8 @@ class Units:
             "torque": (1.0, self.torque),
             "energy": (1.0, self.torque),
             "torque_rate": (t, self.torque),
+            "velocity": (t, b),
+            "angular_rate": (t, 1.0),
             "stiffness": (b, self.force),
             "damping": (t, m),
             "inertia": (1.0, m * b**2),

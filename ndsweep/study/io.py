@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
-from collections.abc import Callable
 from importlib import metadata as _md
 from pathlib import Path
 
@@ -13,6 +10,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..atomic import atomic_write_bytes
 from ..errors import UserError
 
 METADATA_KEY = b"ndsweep"
@@ -27,21 +25,6 @@ def versions() -> dict[str, str]:
         except _md.PackageNotFoundError:
             out[name] = "unknown"
     return out
-
-
-def atomic_write_bytes(path: str | Path, write: Callable[[str], object]) -> None:
-    """Call `write(tmp_path)` then rename over `path`, so readers never see half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def write_parquet(df: pd.DataFrame, path: str | Path, meta: dict) -> None:

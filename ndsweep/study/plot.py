@@ -9,8 +9,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from ..atomic import atomic_write_bytes
 from ..errors import UserError
-from .io import atomic_write_bytes
 
 PathLike = str | _PathLike
 
@@ -88,7 +88,7 @@ def _fixed_title(meta, used):
     return meta.get("title", "") + ("\n" + ", ".join(fixed) if fixed else "")
 
 
-def _save(fig: Figure, path) -> Figure:
+def _save(fig: Figure, path: PathLike) -> Figure:
     fig.tight_layout()
     atomic_write_bytes(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     return fig

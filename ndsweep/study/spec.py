@@ -39,6 +39,7 @@ import numpy as np
 from ..engine.settings import SolverSettings, ThresholdSettings
 from ..errors import UserError
 from ..model.cart import Cart, load_cart, to_groups
+from ..model.effects import EFFECT_BY_GROUP
 from ..model.groups import EFFECT_NEUTRAL, GROUP_NAMES, Groups
 
 KINDS = ("min_torque", "climb_map", "static")
@@ -174,9 +175,12 @@ def check_group_values(name: str, values: object, source: str) -> None:
         raise UserError(f"{where} must exceed 2 (wheels of radius r, b > 2r), got {v[v <= 2][0]:g}")
     if name in ("K", "K_v", "I_mb2") and np.any(v <= 0):
         raise UserError(f"{where} must be positive, got {v[v <= 0][0]:g}")
-    if name == "efficiency" and np.any((v <= 0) | (v > 1)):
-        raise UserError(f"{where} must lie in (0, 1], got {v[(v <= 0) | (v > 1)][0]:g}")
-    if name in ("D", "preload_mgb", "friction_mgb", "stiffening", "lag") and np.any(v < 0):
+    if name in EFFECT_BY_GROUP:
+        effect = EFFECT_BY_GROUP[name]
+        bad = [x for x in v.ravel() if not effect.is_valid(float(x))]
+        if bad:
+            raise UserError(f"{where} {effect.valid_text}, got {bad[0]:g}")
+    if name in ("D", "preload_mgb") and np.any(v < 0):
         raise UserError(f"{where} must be >= 0, got {v[v < 0][0]:g}")
     if name == "cx_b" and np.any(v >= 1):
         raise UserError(f"{where} must be < 1 (centre of mass ahead of the rear wheel)")
@@ -215,7 +219,9 @@ def _parse_grid(grid_t: dict, source: str) -> dict[str, np.ndarray]:
     return {name: _axis_values(name, spec, source) for name, spec in grid_t.items()}
 
 
-def _base_from_cart(base_t: dict, axes: dict, path: Path, source: str):
+def _base_from_cart(
+    base_t: dict, axes: dict, path: Path, source: str
+) -> tuple[dict[str, float], Cart, dict[str, np.ndarray]]:
     """[base] with a cart: its groups at the step height; a step_height axis becomes h_r."""
     cart = load_cart((path.parent / base_t["cart"]).resolve())
     if "groups" in base_t:
@@ -231,8 +237,9 @@ def _base_from_cart(base_t: dict, axes: dict, path: Path, source: str):
     if "step_height" in axes:  # metres, with a cart: an h_r axis
         if "h_r" in axes:
             raise UserError(f"{source}: grid has both step_height and h_r; give one")
-        axes = {("h_r" if k == "step_height" else k): v for k, v in axes.items()}
-        axes["h_r"] = axes["h_r"] / cart.wheel_radius
+        # as the last axis (whatever its place in the file), over the wheel radius
+        axes = {**axes}
+        axes["h_r"] = axes.pop("step_height") / cart.wheel_radius
     return base, cart, axes
 
 
@@ -276,7 +283,9 @@ def _check_axes(kind: str, base: dict, axes: dict, source: str) -> None:
         )
 
 
-def _parse_input(input_t: dict, kind: str, cart: Cart | None, source: str):
+def _parse_input(
+    input_t: dict, kind: str, cart: Cart | None, source: str
+) -> tuple[tuple[str, ...], float | None]:
     """[input]: the input types and the non-dimensional ramp rate (None without ramps)."""
     types = input_t.get("type", "step")
     types = (types,) if isinstance(types, str) else tuple(types)
@@ -299,7 +308,9 @@ def _parse_input(input_t: dict, kind: str, cart: Cart | None, source: str):
     return types, rate
 
 
-def _parse_solver(solver_t: dict, cart: Cart | None, source: str):
+def _parse_solver(
+    solver_t: dict, cart: Cart | None, source: str
+) -> tuple[SolverSettings, ThresholdSettings, bool]:
     """[solver]: (integrator settings, threshold settings, clamp_floor)."""
     solver_t = dict(solver_t)
     horizon = solver_t.pop("horizon", None)

@@ -20,7 +20,6 @@ import pandas as pd
 import pyarrow as pa
 from tqdm.auto import tqdm
 
-from ..config import ensure_configured
 from ..engine.batch import ramp_thresholds, run_batch, step_thresholds
 from ..engine.status import STATUS_NAMES
 from ..errors import UserError
@@ -179,7 +178,6 @@ def run_study(
         >>> df = ndsweep.run_study("studies/fig7.toml", out="results/fig7.parquet")
         >>> df.pivot_table(index="h_r", columns="K", values="min_torque_Nm")
     """
-    ensure_configured()
     if not isinstance(study, Study):
         study = load_study(study)
     parts = None
