@@ -353,16 +353,15 @@ def cmd_torque(args: argparse.Namespace) -> int:
     cart, p, solver, thresholds, rate = _design(args)
     u = cart.units
     t_static = u.to_si(float(static_torque(p.h_r, p.b_r, p.cx_b)), "torque")
-    search = dataclasses.replace(thresholds, horizon=None)  # the horizon goes in as data
     if args.input == "step":
         horizon = thresholds.step_horizon_for(p)
-        th = min_climb_torque_jit(p, settings=solver, thresholds=search, horizon=horizon)
+        th = min_climb_torque_jit(p, settings=solver, thresholds=thresholds, horizon=horizon)
         t_min = u.to_si(float(th.torque), "torque")
         t_run = t_min + args.margin
         run = simulate_jit(p, step_input(u.to_nd(t_run, "torque")), horizon, settings=solver)
     else:
         horizon = thresholds.ramp_horizon_for(p, rate)
-        th = ramp_threshold_jit(p, rate, settings=solver, thresholds=search, horizon=horizon)
+        th = ramp_threshold_jit(p, rate, settings=solver, thresholds=thresholds, horizon=horizon)
         t_min = u.to_si(float(th.torque), "torque")
         t_run = None
         run = th.run

@@ -91,12 +91,6 @@ def _ramp_block(solver: SolverSettings, thresholds: ThresholdSettings) -> Callab
     return _sharded(jax.vmap(one))
 
 
-def _search(thresholds: ThresholdSettings) -> ThresholdSettings:
-    """The settings a block function specialises on: the search's tolerance and bracket
-    (the horizon is passed as data)."""
-    return ThresholdSettings(tol=thresholds.tol, bracket=thresholds.bracket)
-
-
 @functools.cache
 def _run_block(solver: SolverSettings, lanes: int) -> Callable:
     # Single runs go through a lane pool, which refills a finished lane with the next run
@@ -146,7 +140,7 @@ def step_thresholds(
         >>> step_thresholds(p).torque * cart.units.torque  # N m
     """
     horizon = np.asarray(thresholds.step_horizon_for(p))
-    return _blocks(_step_block(settings, _search(thresholds)), (p, horizon), block)
+    return _blocks(_step_block(settings, thresholds.search()), (p, horizon), block)
 
 
 def ramp_thresholds(
@@ -160,7 +154,7 @@ def ramp_thresholds(
     over m g b per time unit). Arguments and returns as for `step_thresholds`."""
     rate = np.broadcast_to(np.asarray(rate, dtype=np.float64), (batch_size(p),))
     horizon = np.asarray(thresholds.ramp_horizon_for(p, rate))
-    return _blocks(_ramp_block(settings, _search(thresholds)), (p, rate, horizon), block)
+    return _blocks(_ramp_block(settings, thresholds.search()), (p, rate, horizon), block)
 
 
 def run_batch(

@@ -77,6 +77,11 @@ class ThresholdSettings:
     ramp_overshoot: float = 1.5
     ramp_settle: float = 10.0
 
+    def search(self) -> ThresholdSettings:
+        """Only what a compiled search specialises on (tolerance and bracket): the horizon
+        is passed to it as data, so one compile serves every horizon."""
+        return ThresholdSettings(tol=self.tol, bracket=self.bracket)
+
     @property
     def iterations(self) -> int:
         """Halvings needed to shrink the bracket to `tol`."""

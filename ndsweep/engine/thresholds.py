@@ -127,5 +127,31 @@ def ramp_threshold(
     return Threshold(torque=torque, lower=torque, status=status, run=r)
 
 
-min_climb_torque_jit = jax.jit(min_climb_torque, static_argnames=("settings", "thresholds"))
-ramp_threshold_jit = jax.jit(ramp_threshold, static_argnames=("settings", "thresholds"))
+_min_climb_torque = jax.jit(min_climb_torque, static_argnames=("settings", "thresholds"))
+_ramp_threshold = jax.jit(ramp_threshold, static_argnames=("settings", "thresholds"))
+
+
+def min_climb_torque_jit(
+    p: Groups,
+    settings: SolverSettings = SolverSettings(),
+    thresholds: ThresholdSettings = ThresholdSettings(),
+    horizon: Scalar | None = None,
+) -> Threshold:
+    """`min_climb_torque`, jitted. The horizon (by default the rule of `thresholds`) goes in
+    as data, so one compile serves every horizon and every design."""
+    if horizon is None:
+        horizon = thresholds.step_horizon_for(p)
+    return _min_climb_torque(p, settings, thresholds.search(), jnp.asarray(horizon))
+
+
+def ramp_threshold_jit(
+    p: Groups,
+    rate: Scalar,
+    settings: SolverSettings = SolverSettings(),
+    thresholds: ThresholdSettings = ThresholdSettings(),
+    horizon: Scalar | None = None,
+) -> Threshold:
+    """`ramp_threshold`, jitted; the horizon goes in as data (see `min_climb_torque_jit`)."""
+    if horizon is None:
+        horizon = thresholds.ramp_horizon_for(p, rate)
+    return _ramp_threshold(p, rate, settings, thresholds.search(), jnp.asarray(horizon))
