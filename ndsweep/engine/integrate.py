@@ -514,4 +514,15 @@ def simulate(
     return final_result(s)
 
 
-simulate_jit = jax.jit(simulate, static_argnames="settings")
+_simulate = jax.jit(simulate, static_argnames="settings")
+
+
+def simulate_jit(
+    p: Groups,
+    torque_input: Callable,
+    horizon: Scalar,
+    settings: SolverSettings = SolverSettings(),
+) -> RunResult:
+    """`simulate`, jitted. The horizon goes in as a float64 array, so a Python float and an
+    array share one compile."""
+    return _simulate(p, torque_input, jnp.asarray(horizon, dtype=jnp.float64), settings)

@@ -102,6 +102,7 @@ def trajectory(
     """
     if to_horizon:
         settings = dataclasses.replace(settings, energy_stop=False)
+    horizon = jnp.asarray(horizon, dtype=jnp.float64)  # one compile for floats and arrays
     state = initial_state(p, torque_input, settings)
     ts, ys, flags = [], [], []
     while not bool(state.done):
