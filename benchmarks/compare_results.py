@@ -27,8 +27,9 @@ def _column(name: str, a: pd.Series, b: pd.Series) -> str | None:
     same = (x == y) | (np.isnan(x) & np.isnan(y))
     if same.all():
         return None
-    d = np.abs(x - y)[~same]
-    rel = d / np.maximum(np.abs(x[~same]), 1e-300)
+    with np.errstate(invalid="ignore"):  # inf - inf
+        d = np.abs(x - y)[~same]
+        rel = d / np.maximum(np.abs(x[~same]), 1e-300)
     return (
         f"{name}: {int((~same).sum())} rows, max abs {np.nanmax(d):.3g}, rel {np.nanmax(rel):.3g}"
     )
