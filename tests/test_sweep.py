@@ -44,11 +44,12 @@ def fig7_small(tmp_path_factory):
     text = text.replace('cart = "paper_cart.toml"', f'cart = "{ROOT}/studies/paper_cart.toml"')
     text = text.replace("h_r = {linspace = [0.04, 0.44, 11]}", "h_r = [0.06, 0.15, 0.3, 0.44]")
     text = text.replace("K = [40, 146, 500, 2000]", "K = [80, 146, 1000]")
+    text = text.replace("chunk_size = 64", "chunk_size = 6")  # 12 points: two chunks
     d = tmp_path_factory.mktemp("fig7")
     f = d / "fig7.toml"
     f.write_text(text)
     study = load_study(f)
-    clear_compiled()  # so that this run must trace, once
+    # Blocks of 6 are this study's alone: its run must trace exactly once, for two chunks.
     before = TRACE_COUNT["step_thresholds"]
     df = run_study(study, d / "fig7.parquet", progress=False)
     return df, TRACE_COUNT["step_thresholds"] - before, d / "fig7.parquet"
@@ -78,7 +79,7 @@ def test_fig7_trends_match_the_paper(fig7_small):
 def test_study_compiles_once_for_many_chunks(climb_study, tmp_path):
     study = load_study(climb_study)
     assert study.n_points == 9 and study.chunk_size == 4  # 3 chunks
-    clear_compiled()  # so that the first run must trace
+    clear_compiled("run_batch")  # so that the first run must trace
     before = TRACE_COUNT["run_batch"]
     df = run_study(study, tmp_path / "a.parquet", progress=False)
     assert TRACE_COUNT["run_batch"] - before == 1
@@ -88,7 +89,8 @@ def test_study_compiles_once_for_many_chunks(climb_study, tmp_path):
 
 
 def test_min_torque_study_traced_once(fig7_small):
-    _, traces, _ = fig7_small
+    df, traces, _ = fig7_small
+    assert len(df) == 12  # two chunks of 6
     assert traces == 1
 
 

@@ -182,7 +182,10 @@ def run_batch(
     return _blocks(_run_block(settings, lanes), (p, level, horizon), block)
 
 
-def clear_compiled() -> None:
-    """Forget the compiled block functions (the next call of each job traces again)."""
-    for cached in (_step_block, _ramp_block, _run_block):
-        cached.cache_clear()
+def clear_compiled(job: str | None = None) -> None:
+    """Forget the compiled block functions of `job` ("step_thresholds", "ramp_thresholds" or
+    "run_batch"; None: all), so that its next call traces again."""
+    jobs = {"step_thresholds": _step_block, "ramp_thresholds": _ramp_block, "run_batch": _run_block}
+    for name, cached in jobs.items():
+        if job is None or job == name:
+            cached.cache_clear()
