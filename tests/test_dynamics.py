@@ -210,13 +210,14 @@ def test_status_reports(groups, horizon, cart):
     assert ndsweep.STATUS_NAMES[int(run.status)] == "too_many_switches"
 
 
-def test_vmapped_threshold_equals_single(groups, min_torques):
-    hs = sorted(groups)
-    batched = jax.jit(jax.vmap(lambda p: ndsweep.min_climb_torque(p)))(
-        ndsweep.stack([groups[h] for h in hs])
-    )
+def test_batched_threshold_equals_single(groups, min_torques):
+    """The batched engine (vmapped, split over the devices, blocks of 2 padded) gives each
+    design's single-design threshold."""
+    hs = sorted(groups) + [H_HIGH]  # three designs: a padded second block
+    batched = ndsweep.step_thresholds(ndsweep.stack([groups[h] for h in hs]), block=2)
     for i, h in enumerate(hs):
         assert float(batched.torque[i]) == pytest.approx(float(min_torques[h].torque), rel=1e-12)
+        assert int(batched.status[i]) == int(min_torques[h].status)
 
 
 def test_custom_torque_profile(groups, horizon, cart):
