@@ -37,11 +37,17 @@ def _column(name: str, a: pd.Series, b: pd.Series) -> str | None:
 
 def compare(old: Path, new: Path, name: str) -> list[str]:
     a, b = pd.read_parquet(old / f"{name}.parquet"), pd.read_parquet(new / f"{name}.parquet")
-    if list(a.columns) != list(b.columns):
-        return [f"columns differ: {sorted(set(a.columns) ^ set(b.columns))} or their order"]
     if len(a) != len(b):
         return [f"{len(a)} rows vs {len(b)}"]
-    out = [d for c in a.columns if (d := _column(c, a[c], b[c]))]
+    out = []
+    if set(a.columns) - set(b.columns):
+        out.append(f"columns removed: {sorted(set(a.columns) - set(b.columns))}")
+    if set(b.columns) - set(a.columns):
+        out.append(f"columns added: {sorted(set(b.columns) - set(a.columns))}")
+    common = [c for c in a.columns if c in b.columns]
+    if common != [c for c in b.columns if c in a.columns]:
+        out.append("column order changed")
+    out += [d for c in common if (d := _column(c, a[c], b[c]))]
     paths = (old / f"{name}.parquet", new / f"{name}.parquet")
     meta = [json.loads(pq.read_schema(p).metadata[b"ndsweep"]) for p in paths]
     keys = {k for m in meta for k in m} - {"versions"}

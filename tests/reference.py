@@ -22,9 +22,10 @@ from scipy.optimize import fsolve
 
 
 class Cart:
-    def __init__(self, m, b, r, cx, cy, inertia, kc, kv, kd, pre, g=9.81, clamp=False):
+    def __init__(self, m, b, r, cx, cy, inertia, kc, kv, kd, pre, g=9.81, clamp=False, jw=0.0):
         self.m, self.b, self.r, self.cx, self.cy, self.I = m, b, r, cx, cy, inertia
         self.kc, self.kv, self.kd, self.pre, self.g, self.clamp = kc, kv, kd, pre, g, clamp
+        self.jw = jw  # the wheel's spin inertia; it pivots on the corner, spinning at theta_dot
 
     @classmethod
     def of(cls, cart, clamp=False):
@@ -42,6 +43,7 @@ class Cart:
             cart.preload,
             cart.gravity,
             clamp=clamp,
+            jw=cart.wheel_inertia,
         )
 
 
@@ -96,6 +98,7 @@ def forces(y, P, h, torque, contact):
 def rhs(t, y, P, h, torque_fn, contact):
     Q, k = forces(y, P, h, torque_fn(t), contact)
     M = P.m * k["JB"].T @ k["JB"] + P.I * np.outer(k["Ja"], k["Ja"])
+    M[0, 0] += P.jw  # T += J_w theta_dot^2 / 2
     f = Q - P.m * k["JB"].T @ k["bB"] - P.I * k["Ja"] * k["ba"]
     qdd = np.linalg.solve(M, f)
     return np.array([y[2], y[3], qdd[0], qdd[1]])
@@ -105,7 +108,7 @@ def energy(y, P, h, torque, contact):
     """T + U - T_f (alpha - theta): conserved with no damping and constant torque."""
     k = _kin(y, P, h)
     vB = k["JB"] @ y[2:]
-    kin = 0.5 * P.m * vB @ vB + 0.5 * P.I * k["ad"] ** 2
+    kin = 0.5 * P.m * vB @ vB + 0.5 * P.I * k["ad"] ** 2 + 0.5 * P.jw * y[2] ** 2
     U = 0.5 * P.kc * y[1] ** 2 + P.m * P.g * k["yB"]
     if contact:
         U += 0.5 * P.kv * k["delta"] ** 2

@@ -27,6 +27,7 @@ CART_KEYS = {
     "damping": ("N s/m", "damping of both tire dampers, k_d"),
     "preload": ("N m", "preload torque T_pre before the input starts"),
     "gravity": ("m/s^2", "gravitational acceleration g"),
+    "wheel_inertia": ("kg m^2", "spin inertia of the driven wheel about its axle, J_w"),
     # optional effects (ndsweep.effects); the defaults are neutral: the paper's model
     "friction_torque": ("N m", "Coulomb friction torque of the drive T_c (drivetrain_friction)"),
     "drive_efficiency": ("-", "drivetrain efficiency eta, 0 < eta <= 1 (drivetrain_efficiency)"),
@@ -37,6 +38,7 @@ STANDARD_GRAVITY = 9.81
 #: Keys that may be left out, with their defaults (an effect's is its neutral value).
 OPTIONAL_DEFAULTS = {
     "gravity": STANDARD_GRAVITY,
+    "wheel_inertia": 0.0,  # the paper's massless wheel
     **{k: e.neutral for k, e in EFFECT_BY_KEY.items()},
 }
 _OPTIONAL_TEXT_KEYS = ("name",)
@@ -49,6 +51,7 @@ CART_GROUPS = {
     "k_vertical": ("K_v", "stiffness"),
     "damping": ("D", "damping"),
     "pitch_inertia": ("I_mb2", "inertia"),
+    "wheel_inertia": ("Jw_mb2", "inertia"),
     "preload": ("preload_mgb", "torque"),
     "friction_torque": ("friction_mgb", "torque"),
     "tire_stiffening": ("stiffening", "none"),
@@ -73,6 +76,7 @@ class Cart:
     damping: float
     preload: float
     gravity: float = OPTIONAL_DEFAULTS["gravity"]
+    wheel_inertia: float = OPTIONAL_DEFAULTS["wheel_inertia"]
     friction_torque: float = OPTIONAL_DEFAULTS["friction_torque"]
     drive_efficiency: float = OPTIONAL_DEFAULTS["drive_efficiency"]
     motor_lag: float = OPTIONAL_DEFAULTS["motor_lag"]
@@ -96,7 +100,7 @@ class Cart:
         ):
             if getattr(self, key) <= 0:
                 raise UserError(f"cart key '{key}' must be positive, got {getattr(self, key)}")
-        for key in ("damping", "preload"):
+        for key in ("damping", "preload", "wheel_inertia"):
             if getattr(self, key) < 0:
                 raise UserError(f"cart key '{key}' must be >= 0, got {getattr(self, key)}")
         for key, effect in EFFECT_BY_KEY.items():

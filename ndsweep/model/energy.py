@@ -16,11 +16,12 @@ def radial_spring_energy(c: Scalar, p: Groups) -> ScalarArray:
 
 
 def kinetic_energy(y: State, p: Groups) -> ScalarArray:
-    """T = (1/2) |dB/dt|^2 + (1/2) I alpha_dot^2, over m g b."""
+    """T = (1/2) |dB/dt|^2 + (1/2) I alpha_dot^2 + (1/2) J_w theta_dot^2, over m g b (the
+    wheel spins with the line C->F while it pivots on the corner)."""
     q, qd = y[:2], y[2:]
     vb = _rate(centre_of_mass, q, qd, p)
     ad = _rate(platform_angle, q, qd, p)
-    return 0.5 * jnp.sum(vb**2) + 0.5 * p.I_mb2 * ad**2
+    return 0.5 * jnp.sum(vb**2) + 0.5 * p.I_mb2 * ad**2 + 0.5 * p.Jw_mb2 * qd[0] ** 2
 
 
 def spring_energy(y: State, p: Groups, contact: Contact) -> ScalarArray:

@@ -29,9 +29,13 @@ GROUP_NAMES = (
     "stiffening",
     "efficiency",
     "lag",
+    "Jw_mb2",
 )
 #: The groups of the optional effects and their neutral values (from the effects registry).
 EFFECT_NEUTRAL: dict[str, float] = {g: e.neutral for g, e in EFFECT_BY_GROUP.items()}
+#: Groups that may be left out, with their defaults: the effects (neutral), and the wheel's
+#: spin inertia (0: the paper's massless wheel).
+OPTIONAL_GROUPS: dict[str, float] = {**EFFECT_NEUTRAL, "Jw_mb2": 0.0}
 
 
 def _f64(x: Any) -> jax.Array:
@@ -54,6 +58,8 @@ class Groups(eqx.Module):
         stiffening: tire stiffening beta: radial force k_c c (1 + beta c/r) for c > 0.
         efficiency: drivetrain efficiency eta: the wheel gets eta times the commanded torque.
         lag: first-order lag of the applied torque behind the commanded one, tau/sqrt(b/g).
+        Jw_mb2: the wheel's spin inertia about its axle, J_w/(m b^2) (0: a massless wheel,
+            the paper's model).
         clamp_floor: 1.0 to clamp the floor spring-damper force at zero (it cannot pull),
             0.0 for the paper's unclamped spring-damper (the default).
 
@@ -73,6 +79,7 @@ class Groups(eqx.Module):
     stiffening: jax.Array
     efficiency: jax.Array
     lag: jax.Array
+    Jw_mb2: jax.Array
     clamp_floor: jax.Array
 
     def __init__(
@@ -91,6 +98,7 @@ class Groups(eqx.Module):
         efficiency=None,
         lag=None,
         clamp_floor=0.0,
+        Jw_mb2=0.0,
     ):
         self.h_r, self.b_r, self.cx_b, self.cy_b = map(_f64, (h_r, b_r, cx_b, cy_b))
         self.K, self.K_v, self.D, self.I_mb2 = map(_f64, (K, K_v, D, I_mb2))
@@ -101,6 +109,7 @@ class Groups(eqx.Module):
         for name, value in effects.items():
             setattr(self, name, _f64(EFFECT_NEUTRAL[name] if value is None else value))
         self.clamp_floor = _f64(clamp_floor)
+        self.Jw_mb2 = _f64(Jw_mb2)
 
     # Derived lengths, in units of b.
     @property

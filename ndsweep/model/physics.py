@@ -120,7 +120,9 @@ def accelerations_lagrange(
     ja = jax.grad(lambda qq: platform_angle(qq, p))(q)  # 2
     bb = _bias(centre_of_mass, q, qd, p)
     ba = _bias(platform_angle, q, qd, p)
-    mass = jb.T @ jb + p.I_mb2 * jnp.outer(ja, ja)
+    # the wheel spins with the line C->F (it pivots on the corner without slip): + J_w th_d^2 / 2
+    e0 = jnp.array([1.0, 0.0])
+    mass = jb.T @ jb + p.I_mb2 * jnp.outer(ja, ja) + p.Jw_mb2 * jnp.outer(e0, e0)
     rhs = passive_forces(y, p, contact) - jb.T @ bb - p.I_mb2 * ja * ba
     jr = motor_direction(q, p)
     drive = drive_with_friction(
@@ -172,7 +174,7 @@ def accelerations(t: Scalar, y: State, p: Groups, torque: Scalar, contact: Conta
     q1 = -jb11 - radial_spring(c, p) - p.D * cd + n * jf11
     f0 = q0 - (jb00 * bb0 + jb10 * bb1) - p.I_mb2 * ja0 * ba
     f1 = q1 - (jb01 * bb0 + jb11 * bb1) - p.I_mb2 * ja1 * ba
-    m00 = jb00 * jb00 + jb10 * jb10 + p.I_mb2 * ja0 * ja0
+    m00 = jb00 * jb00 + jb10 * jb10 + p.I_mb2 * ja0 * ja0 + p.Jw_mb2  # wheel spin: theta_dot
     m01 = jb00 * jb01 + jb10 * jb11 + p.I_mb2 * ja0 * ja1
     m11 = jb01 * jb01 + jb11 * jb11 + p.I_mb2 * ja1 * ja1
     det = m00 * m11 - m01 * m01

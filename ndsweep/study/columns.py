@@ -16,6 +16,7 @@ _GROUP_SI = (
     ("K_v", "k_vertical_N_m", "k_vertical"),
     ("D", "damping_N_s_m", "damping"),
     ("I_mb2", "pitch_inertia_kg_m2", "pitch_inertia"),
+    ("Jw_mb2", "wheel_inertia_kg_m2", "wheel_inertia"),
     ("preload_mgb", "preload_Nm", "preload"),
 )
 #: Result columns that get an SI twin, where present: (column, SI column, kind).

@@ -69,6 +69,7 @@ LABELS = {
     "K_v": "$K_v = k_v b/(mg)$",
     "D": r"$D = k_d\sqrt{b/g}/m$",
     "I_mb2": "$I/(mb^2)$",
+    "Jw_mb2": "$J_w/(mb^2)$",
     "preload_mgb": r"$T_{pre}/(mgb)$",
     "T_mgb": "$T_f/(mgb)$",
     "T_ratio": r"$T_f/T_{static}$",

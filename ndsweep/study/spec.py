@@ -40,7 +40,7 @@ from ..engine.settings import SolverSettings, ThresholdSettings
 from ..errors import UserError
 from ..model.cart import Cart, load_cart, to_groups
 from ..model.effects import EFFECT_BY_GROUP
-from ..model.groups import EFFECT_NEUTRAL, GROUP_NAMES, Groups
+from ..model.groups import GROUP_NAMES, OPTIONAL_GROUPS, Groups
 
 KINDS = ("min_torque", "climb_map", "static")
 #: Axes a grid may have: every group, and for climb maps the torque (absolute, or as a
@@ -180,7 +180,7 @@ def check_group_values(name: str, values: object, source: str) -> None:
         bad = [x for x in v.ravel() if not effect.is_valid(float(x))]
         if bad:
             raise UserError(f"{where} {effect.valid_text}, got {bad[0]:g}")
-    if name in ("D", "preload_mgb") and np.any(v < 0):
+    if name in ("D", "preload_mgb", "Jw_mb2") and np.any(v < 0):
         raise UserError(f"{where} must be >= 0, got {v[v < 0][0]:g}")
     if name == "cx_b" and np.any(v >= 1):
         raise UserError(f"{where} must be < 1 (centre of mass ahead of the rear wheel)")
@@ -261,8 +261,8 @@ def _base_from_groups(base_t: dict, axes: dict, kind: str, source: str) -> dict[
                     f"{source}: [base.groups] {name} must be a finite number, got {v!r}"
                 )
             base[name] = float(v)
-        elif name in EFFECT_NEUTRAL and name not in axes:
-            base[name] = EFFECT_NEUTRAL[name]
+        elif name in OPTIONAL_GROUPS and name not in axes:
+            base[name] = OPTIONAL_GROUPS[name]
         elif name not in axes and name in needed:
             raise UserError(f"{source}: group '{name}' is neither in [base.groups] nor a grid axis")
         else:
