@@ -348,7 +348,7 @@ def cmd_torque(args: argparse.Namespace) -> int:
     from .engine.status import STATUS_NAMES
     from .engine.thresholds import min_climb_torque_jit, ramp_threshold_jit
     from .model.inputs import step_input
-    from .model.static import static_torque
+    from .model.static import rigid_min_friction, static_torque
 
     cart, p, solver, thresholds, rate = _design(args)
     u = cart.units
@@ -375,6 +375,7 @@ def cmd_torque(args: argparse.Namespace) -> int:
         "t_liftoff_s": u.to_si(float(run.t_liftoff), "time"),
         "t_top_s": u.to_si(float(run.t_top), "time"),
         "max_mu_c": float(run.max_mu_c),
+        "mu_min_quasi_static": float(rigid_min_friction(p.h_r)),
         "min_F_N_N": u.to_si(float(run.min_F_N), "force"),
         "status": STATUS_NAMES[int(th.status)],
         "groups": p.as_dict(),
@@ -404,6 +405,10 @@ def _print_torque(args: argparse.Namespace, cart: Any, p: Any, out: dict) -> Non
     print(
         f"  {at}: lift-off {out['t_liftoff_s']:.3f} s, top {out['t_top_s']:.3f} s "
         f"after the input starts, max mu_c {out['max_mu_c']:.2f}"
+    )
+    print(
+        f"  assumes no slip at the corner: this climb needs mu_c up to {out['max_mu_c']:.2f} "
+        f"(a quasi-static climb needs {out['mu_min_quasi_static']:.2f})"
     )
 
 

@@ -48,6 +48,8 @@ def test_torque_text(capsys):
     code, out, _ = run(capsys, "torque", "--cart", PAPER_CART, "--step-height", 0.016)
     assert code == 0
     assert "static torque" in out and "minimum step torque" in out and "lift-off" in out
+    (line,) = [ln for ln in out.splitlines() if "assumes no slip" in ln]
+    assert "0.79" in line  # sqrt(h/r (2 - h/r)) / (1 - h/r) at 16 mm
 
 
 def test_torque_set_overrides_the_cart(capsys, cart):
@@ -134,7 +136,9 @@ def test_bad_arguments_one_line_exit_2(capsys, argv, needle):
     assert code == 2 and one_line_error(err) and needle in err, err
 
 
-@pytest.mark.parametrize("key, value", [("wheelbase", 0.1), ("k_radial", 0), ("bogus", 1)])
+@pytest.mark.parametrize(
+    "key, value", [("wheelbase", 0.1), ("k_radial", 0), ("bogus", 1), ("wheel_inertia", -1e-3)]
+)
 def test_bad_cart_file_one_line_exit_2(capsys, tmp_path, key, value):
     f = tmp_path / "bad.toml"
     f.write_text(toml({**GOOD, key: value}))

@@ -62,3 +62,23 @@ def test_torque_along_climb_by_virtual_work(cart):
     assert t0 == pytest.approx(float(static_torque(p.h_r, p.b_r, p.cx_b)), rel=1e-12)
     near_top = float(static_torque_along_climb(math.pi / 2 + 0.01, p.h_r, p.b_r, p.cx_b, p.cy_b))
     assert abs(near_top) < 0.1 * t0
+
+
+def test_rigid_min_friction_closed_form_and_quasi_static_limit(cart):
+    """mu_min = |cot theta_0| from statics (docs/model.md). Under a slow ramp on a stiff tire
+    the elastic model is quasi-static until it lifts off: the friction factor it needs is
+    |cot theta| along the way, and mu_min at the start."""
+    h_r = np.array([0.05, 0.2168, 0.5])
+    theta0 = np.asarray(ndsweep.start_angle(h_r))
+    np.testing.assert_allclose(ndsweep.rigid_min_friction(h_r), np.abs(1 / np.tan(theta0)))
+    p = ndsweep.to_groups(cart, H_HIGH).replace(K=2000.0, K_v=2000.0)
+    rate = 1e-3  # the static torque in ~50 time units
+    horizon = ndsweep.ThresholdSettings().ramp_horizon_for(p, rate)
+    df, run = ndsweep.trajectory(p, ndsweep.ramp_input(p.preload_mgb, rate), horizon)
+    assert bool(run.climbed)
+    before = df[df.contact & (df.t < float(run.t_liftoff))]
+    assert len(before) > 100
+    # (within 1 %: the ramp's start excites a small oscillation)
+    np.testing.assert_allclose(before.mu_c, np.abs(1 / np.tan(before.theta)), rtol=1e-2)
+    expected = float(ndsweep.rigid_min_friction(p.h_r))
+    assert before.mu_c.iloc[0] == pytest.approx(expected, rel=0.01)

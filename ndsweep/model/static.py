@@ -49,3 +49,17 @@ def static_torque_along_climb(
     # y_B = r sin(theta) - c_x sin(alpha) + c_y cos(alpha)
     dyb = r * jnp.cos(theta) + (-(cx_b * ca) - cy_b * sa) * dalpha
     return jnp.asarray(-jnp.asarray(dyb) / (1.0 - dalpha))
+
+
+def rigid_min_friction(h_r: ArrayLike) -> Array:
+    """Least corner friction factor F_T/F_N a rigid wheel needs to climb quasi-statically
+    (docs/model.md, "Static rigid model").
+
+    No other contact takes horizontal force (the rear wheel and the floor are frictionless),
+    so at rest the corner's resultant on the wheel is vertical, and its tangential and
+    normal parts stand in the ratio |cot theta|. That ratio is largest at the base of the
+    step: mu_min = |cot theta_0| = sqrt(h/r (2 - h/r)) / (1 - h/r), whatever the cart's mass
+    distribution or torque.
+    """
+    h_r = jnp.asarray(h_r)
+    return jnp.sqrt(h_r * (2.0 - h_r)) / (1.0 - h_r)
