@@ -103,3 +103,32 @@ def test_vanishing_wheel_inertia_recovers_the_massless_wheel(cart, min_torques):
     th = ndsweep.min_climb_torque_jit(p)
     base = min_torques[H_HIGH]
     assert float(th.torque) == pytest.approx(float(base.torque), rel=1e-6)
+
+
+@pytest.mark.parametrize("j_w", [0.0, J_W])
+def test_corner_force_balances_the_carts_horizontal_momentum(cart, j_w):
+    """The corner is the only contact that takes horizontal force (the floor and the rear
+    wheel are frictionless), so m x_B'' = F_N cos(theta) + F_T sin(theta): an independent
+    check of F_T = (T + J_w theta'')/(r - c), from the moments on the wheel."""
+    from ndsweep.model.geometry import centre_of_mass
+    from ndsweep.model.physics import corner_forces
+
+    p = ndsweep.to_groups(cart.replace(wheel_inertia=j_w), H_HIGH)
+    rng = np.random.default_rng(9)
+    for _ in range(8):
+        y = jnp.array(
+            [rng.uniform(1.7, 2.3), rng.uniform(1e-4, 4e-3), rng.normal(), rng.normal(0, 0.05)]
+        )
+        torque, contact = rng.uniform(0.02, 0.06), bool(rng.integers(2))
+        q, qd = y[:2], y[2:]
+        qdd = accelerations(0.0, y, p, torque, contact)
+
+        def velocity(q, qd=qd):
+            return jax.jvp(lambda qq: centre_of_mass(qq, p), (q,), (qd,))[1]
+
+        # B'' = J_B q'' + (d/dt J_B) q'
+        b_dd = jax.jvp(lambda qq: centre_of_mass(qq, p), (q,), (qdd,))[1]
+        b_dd = b_dd + jax.jvp(velocity, (q,), (qd,))[1]
+        fn, ft, _ = corner_forces(y, torque, p, qdd[0])
+        horizontal = fn * jnp.cos(y[0]) + ft * jnp.sin(y[0])
+        np.testing.assert_allclose(b_dd[0], horizontal, rtol=1e-9, atol=1e-12)

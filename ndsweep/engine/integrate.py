@@ -31,7 +31,7 @@ from ..model.equilibrium import equilibrium
 from ..model.geometry import floor_penetration
 from ..model.groups import Groups
 from ..model.inputs import applied_torque
-from ..model.physics import corner_forces, vector_field
+from ..model.physics import accelerations, corner_forces, vector_field
 from ..types import Scalar, State
 from .energy_stop import EnergyStop, cannot_climb, energy_stop_setup
 from .settings import SolverSettings
@@ -116,7 +116,10 @@ def empty_result() -> RunResult:
 # ----------------------------------------------------------------------------- solver
 def _diagnostics(t: Scalar, y: State, args: Args) -> Extremes:
     p, torque_input = args.groups, args.torque_input
-    fn, _, mu = corner_forces(y, applied_torque(p, torque_input, t), p)
+    torque = applied_torque(p, torque_input, t)
+    # the wheel's angular acceleration enters F_T only through J_w (0 for the paper's wheel)
+    theta_ddot = jnp.where(p.Jw_mb2 > 0, accelerations(t, y, p, torque, args.contact)[0], 0.0)
+    fn, _, mu = corner_forces(y, torque, p, theta_ddot)
     return Extremes(max_compression=y[1], max_mu_c=jnp.where(fn > 0, mu, -jnp.inf), min_F_N=fn)
 
 

@@ -19,7 +19,7 @@ from ..model.energy import gravity_energy, kinetic_energy, spring_energy
 from ..model.geometry import centre_of_mass, floor_penetration, platform_angle
 from ..model.groups import Groups
 from ..model.inputs import applied_torque
-from ..model.physics import corner_forces, floor_force
+from ..model.physics import accelerations, corner_forces, floor_force
 from ..model.units import Units
 from ..types import Scalar
 from .integrate import RunResult, advance, final_result, initial_state
@@ -58,7 +58,8 @@ def _derived(t, y, contact, p, torque_input):
     def one(t, y, contact):
         q, qd = y[:2], y[2:]
         torque = applied_torque(p, torque_input, t)
-        fn, ft, mu = corner_forces(y, torque, p)
+        theta_ddot = accelerations(t, y, p, torque, contact)[0]
+        fn, ft, mu = corner_forces(y, torque, p, theta_ddot)
         theta = y[0]
         b = centre_of_mass(q, p)
         return dict(

@@ -38,17 +38,21 @@ def floor_force(q: Coords, qd: Coords, p: Groups, contact: Contact) -> ScalarArr
 
 
 def corner_forces(
-    y: State, torque: Scalar, p: Groups
+    y: State, torque: Scalar, p: Groups, theta_ddot: Scalar = 0.0
 ) -> tuple[ScalarArray, ScalarArray, ScalarArray]:
-    """Forces at the step corner (paper eqs. 30-32).
+    """Forces at the step corner (paper eqs. 30-32; docs/model.md, "Energies and forces").
+
+    The tangential force follows from the moments on the wheel about its axle: the motor's
+    torque spins the wheel up (J_w theta_ddot) and the rest is carried at the corner.
 
     Returns:
-        (F_N, F_T, mu_c): radial normal force K c + D c_dot, tangential force T_f/(r - c),
-        and the friction factor needed to prevent slip F_T/F_N (all over m g).
+        (F_N, F_T, mu_c): radial normal force K c + D c_dot, tangential force
+        (T_f + J_w theta_ddot)/(r - c) (T_f/(r - c) for the paper's massless wheel), and the
+        friction factor needed to prevent slip F_T/F_N (all over m g).
     """
     c, cd = y[1], y[3]
     fn = radial_spring(c, p) + p.D * cd
-    ft = torque / (p.r - c)
+    ft = (torque + p.Jw_mb2 * theta_ddot) / (p.r - c)
     return fn, ft, ft / fn
 
 
