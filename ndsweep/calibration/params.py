@@ -35,7 +35,7 @@ class Param:
 
     def sigma(self, u: float, su: float) -> float:
         """The value's 1-sigma uncertainty, from u's uncertainty su."""
-        return self.value(u) * su if self.log else su
+        return float(self.value(u) * su if self.log else su)
 
     @property
     def unit(self) -> str:
