@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
-from .config import ensure_configured
 from .engine.settings import DEFAULT_HORIZON, ThresholdSettings
 from .errors import UserError
 
@@ -474,8 +473,7 @@ _COMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        args = build_parser().parse_args(argv)
-        ensure_configured()
+        args = build_parser().parse_args(argv)  # (importing the engine layer configured JAX)
         return _COMMANDS[args.command](args)
     except KeyboardInterrupt:
         print(

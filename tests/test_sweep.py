@@ -248,6 +248,7 @@ K = [100, 200]
         (lambda t: t.replace("K = [100, 200]", "K = [100, 'x']"), "not a finite number"),
         (lambda t: t + "[input]\ntype = 'ramp'\n", "ramp_rate"),
         (lambda t: t.replace("K = [100, 200]", "T_mgb = [0.03]"), "climb_map"),
+        (lambda t: t.replace("K = [100, 200]", "Jw_mb2 = [0.0, -1e-4]"), "Jw_mb2 must be >= 0"),
         (lambda t: "kind = [", "not valid TOML"),
     ],
 )

@@ -11,7 +11,7 @@ from typing import Any
 
 from ..errors import UserError
 from .effects import EFFECT_BY_KEY
-from .groups import Groups
+from .groups import OPTIONAL_GROUPS, Groups
 from .units import Units
 
 #: Cart keys, their SI units and a one-line meaning (used for validation and messages).
@@ -38,7 +38,7 @@ STANDARD_GRAVITY = 9.81
 #: Keys that may be left out, with their defaults (an effect's is its neutral value).
 OPTIONAL_DEFAULTS = {
     "gravity": STANDARD_GRAVITY,
-    "wheel_inertia": 0.0,  # the paper's massless wheel
+    "wheel_inertia": OPTIONAL_GROUPS["Jw_mb2"],  # the paper's massless wheel (0 scales to 0)
     **{k: e.neutral for k, e in EFFECT_BY_KEY.items()},
 }
 _OPTIONAL_TEXT_KEYS = ("name",)

@@ -63,7 +63,8 @@ class Groups(eqx.Module):
         clamp_floor: 1.0 to clamp the floor spring-damper force at zero (it cannot pull),
             0.0 for the paper's unclamped spring-damper (the default).
 
-    The effect groups default to their neutral values (`ndsweep.model.effects`).
+    The optional groups default to `OPTIONAL_GROUPS`: the effects to their neutral values
+    (`ndsweep.model.effects`), the wheel's spin inertia to 0.
     """
 
     h_r: jax.Array
@@ -98,18 +99,21 @@ class Groups(eqx.Module):
         efficiency=None,
         lag=None,
         clamp_floor=0.0,
-        Jw_mb2=0.0,
+        Jw_mb2=None,
     ):
         self.h_r, self.b_r, self.cx_b, self.cy_b = map(_f64, (h_r, b_r, cx_b, cy_b))
         self.K, self.K_v, self.D, self.I_mb2 = map(_f64, (K, K_v, D, I_mb2))
         self.preload_mgb = _f64(preload_mgb)
-        effects = dict(
-            friction_mgb=friction_mgb, stiffening=stiffening, efficiency=efficiency, lag=lag
+        optional = dict(
+            friction_mgb=friction_mgb,
+            stiffening=stiffening,
+            efficiency=efficiency,
+            lag=lag,
+            Jw_mb2=Jw_mb2,
         )
-        for name, value in effects.items():
-            setattr(self, name, _f64(EFFECT_NEUTRAL[name] if value is None else value))
+        for name, value in optional.items():
+            setattr(self, name, _f64(OPTIONAL_GROUPS[name] if value is None else value))
         self.clamp_floor = _f64(clamp_floor)
-        self.Jw_mb2 = _f64(Jw_mb2)
 
     # Derived lengths, in units of b.
     @property

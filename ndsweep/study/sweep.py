@@ -43,7 +43,7 @@ _RUN_FIELDS = (
 )
 
 
-def _levels(study: Study, grid: dict, index: np.ndarray, t_static: np.ndarray) -> np.ndarray:
+def _levels(grid: dict, index: np.ndarray, t_static: np.ndarray) -> np.ndarray:
     """The step level of each point of a climb map (over m g b)."""
     if "T_ratio" in grid:
         return grid["T_ratio"][index] * t_static
@@ -63,7 +63,7 @@ def compute_chunk(study: Study, grid: dict, input_type: str, index: np.ndarray) 
         cols["T_ratio"] = grid["T_ratio"][index]
     solver, thresholds, block = study.settings, study.thresholds, study.chunk_size
     if study.kind == "climb_map":
-        level = _levels(study, grid, index, t_static)
+        level = _levels(grid, index, t_static)
         cols["T_mgb"] = level
         run = run_batch(p, level, thresholds.step_horizon_for(p), solver, block=block)
         status = run.status
