@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
+from ..model import contact as fm
+from ..model.energy import radial_spring_energy
 from ..model.equilibrium import equilibrium
 from ..model.geometry import floor_penetration
 from ..model.groups import Groups
@@ -39,12 +41,29 @@ from .status import Status
 
 
 class Args(NamedTuple):
-    """The `args` of the vector field and the events: the design, its torque input, and
-    whether the floor contact is on in the current regime."""
+    """The `args` of the vector field and the events: the design, its torque input,
+    whether the floor contact is on in the current regime, and (friction model) the modes
+    of the corner and the floor (`ndsweep.model.contact`)."""
 
     groups: Groups
     torque_input: Callable
     contact: jax.Array
+    corner: jax.Array = jnp.array(0, jnp.int32)
+    floor_mode: jax.Array = jnp.array(0, jnp.int32)
+
+
+def _friction(y: jax.Array) -> bool:
+    """Whether a state is the friction model's (its length says so; static)."""
+    return y.shape[-1] == fm.FRICTION_STATE
+
+
+def _field(t, y, args: Args):
+    """dy/dt of either model."""
+    if not _friction(y):
+        return vector_field(t, y, args)
+    p = args.groups
+    torque = applied_torque(p, args.torque_input, jnp.asarray(t))
+    return fm.friction_rates(y, p, torque, args.contact, args.corner, args.floor_mode)[0]
 
 
 class RunResult(eqx.Module):
@@ -55,6 +74,13 @@ class RunResult(eqx.Module):
     `max_switch_delta` is the largest |delta| at a switch (a check on the event location).
     `energy_stop` says the run ended before the horizon because it provably could not climb
     (`SolverSettings.energy_stop`).
+
+    Friction model only (zero, or NaN, in the rolling model): the time spent slipping at the
+    corner and at the floor, the slip distances (over b), the peak slip speed (over
+    sqrt(g b)), the number of stick/slip switches and of corner separations, the energy
+    the slip dissipated (over m g b), and `energy_residual`, the energy balance's error
+    (energy now - at the start - drive work - damper work - slip work + the energy lost at
+    separations and impacts).
     """
 
     climbed: jax.Array
@@ -70,6 +96,29 @@ class RunResult(eqx.Module):
     liftoff_torque: jax.Array
     max_switch_delta: jax.Array
     energy_stop: jax.Array
+    slip_time_corner: jax.Array
+    slip_time_floor: jax.Array
+    slip_distance_corner: jax.Array
+    slip_distance_floor: jax.Array
+    max_slip_speed: jax.Array
+    n_slip_switches: jax.Array
+    n_separations: jax.Array
+    slip_work: jax.Array
+    energy_residual: jax.Array
+
+
+#: The friction model's outputs of a run (columns of a study that uses it).
+FRICTION_FIELDS = (
+    "slip_time_corner",
+    "slip_time_floor",
+    "slip_distance_corner",
+    "slip_distance_floor",
+    "max_slip_speed",
+    "n_slip_switches",
+    "n_separations",
+    "slip_work",
+    "energy_residual",
+)
 
 
 class Extremes(eqx.Module):
@@ -77,7 +126,8 @@ class Extremes(eqx.Module):
 
     max_compression: jax.Array  # largest radial compression c
     max_mu_c: jax.Array  # largest friction factor needed at the corner, where F_N > 0
-    min_F_N: jax.Array  # smallest corner normal force F_N
+    min_F_N: jax.Array  # smallest corner normal force F_N (friction model: while in contact)
+    max_slip_speed: jax.Array  # largest slip speed at either contact (friction model)
 
     def merge(self, other: Extremes) -> Extremes:
         """The extremes over both."""
@@ -85,12 +135,15 @@ class Extremes(eqx.Module):
             max_compression=jnp.maximum(self.max_compression, other.max_compression),
             max_mu_c=jnp.maximum(self.max_mu_c, other.max_mu_c),
             min_F_N=jnp.minimum(self.min_F_N, other.min_F_N),
+            max_slip_speed=jnp.maximum(self.max_slip_speed, other.max_slip_speed),
         )
 
     @staticmethod
     def none() -> Extremes:
         """The extremes of no step at all (the identity of `merge`)."""
-        return Extremes(jnp.array(-jnp.inf), jnp.array(-jnp.inf), jnp.array(jnp.inf))
+        return Extremes(
+            jnp.array(-jnp.inf), jnp.array(-jnp.inf), jnp.array(jnp.inf), jnp.array(0.0)
+        )
 
 
 def empty_result() -> RunResult:
@@ -110,6 +163,7 @@ def empty_result() -> RunResult:
         liftoff_torque=f,
         max_switch_delta=f,
         energy_stop=jnp.array(False),
+        **{k: (i if k.startswith("n_") else f) for k in FRICTION_FIELDS},
     )
 
 
@@ -117,10 +171,29 @@ def empty_result() -> RunResult:
 def _diagnostics(t: Scalar, y: State, args: Args) -> Extremes:
     p, torque_input = args.groups, args.torque_input
     torque = applied_torque(p, torque_input, t)
+    if _friction(y):
+        dyn = fm.contact_dynamics(y, p, torque, args.contact, args.corner, args.floor_mode)
+        on = args.corner != fm.CORNER_OFF
+        slip_c = on & (args.corner != fm.CORNER_STICK)
+        slip_f = args.contact & (p.mu_floor > 0) & (args.floor_mode != fm.FLOOR_STICK)
+        speed = jnp.maximum(
+            jnp.where(slip_c, jnp.abs(dyn.v_c), 0.0), jnp.where(slip_f, jnp.abs(dyn.v_f), 0.0)
+        )
+        return Extremes(
+            max_compression=y[1],
+            max_mu_c=jnp.where(on & (dyn.F_N > 0), jnp.abs(dyn.F_T) / dyn.F_N, -jnp.inf),
+            min_F_N=jnp.where(on, dyn.F_N, jnp.inf),
+            max_slip_speed=speed,
+        )
     # the wheel's angular acceleration enters F_T only through J_w (0 for the paper's wheel)
     theta_ddot = jnp.where(p.Jw_mb2 > 0, accelerations(t, y, p, torque, args.contact)[0], 0.0)
     fn, _, mu = corner_forces(y, torque, p, theta_ddot)
-    return Extremes(max_compression=y[1], max_mu_c=jnp.where(fn > 0, mu, -jnp.inf), min_F_N=fn)
+    return Extremes(
+        max_compression=y[1],
+        max_mu_c=jnp.where(fn > 0, mu, -jnp.inf),
+        min_F_N=fn,
+        max_slip_speed=jnp.array(0.0),
+    )
 
 
 class _Track(eqx.Module):
@@ -200,6 +273,20 @@ def _top_value(y):
     return y[0] - jnp.pi / 2
 
 
+def _event_parts(t, y, args: Args, hysteresis) -> jax.Array:
+    """Every event's value (each positive inside the regime): floor contact, top, and, in
+    the friction model, the corner on/off, corner stick/slip and floor stick/slip."""
+    p, contact = args.groups, args.contact
+    parts = [_floor_value(y, p, contact) + hysteresis, _top_value(y)]
+    if _friction(y):
+        torque = applied_torque(p, args.torque_input, jnp.asarray(t))
+        contact_parts = fm.event_parts(
+            y, p, torque, contact, args.corner, args.floor_mode, hysteresis
+        )
+        return jnp.concatenate([jnp.stack(parts), contact_parts])
+    return jnp.stack(parts)
+
+
 def _event_value(y, p, contact, hysteresis):
     # One scalar for both events (bisection needs a scalar): it falls through zero when the
     # floor regime is left or when theta reaches pi/2; which one it was is read off the end
@@ -216,7 +303,7 @@ def _controller(p: Groups, settings: SolverSettings) -> dfx.PIDController:
 
 
 _SOLVER = _TrackingSolver(dfx.Tsit5(scan_kind="lax"))
-_TERM = dfx.ODETerm(vector_field)
+_TERM = dfx.ODETerm(_field)
 _DT_FIRST = 1e-3  # first trial step (non-dimensional); the controller adapts it at once
 
 
@@ -235,6 +322,7 @@ class _Segment(eqx.Module):
     y: jax.Array
     floor_hit: jax.Array
     top_hit: jax.Array
+    which: jax.Array  # the event that ended it (index into `_event_parts`), -1 for none
     result: dfx.RESULTS
     solver_state: tuple
     controller_state: tuple
@@ -257,11 +345,18 @@ def _chunk(
     long the lanes of a vmapped batch wait for each other (a batch resynchronises at every
     chunk, not at every lane's floor-contact switch).
     """
-    args = Args(p, torque_input, s.contact)
+    args = Args(p, torque_input, s.contact, s.corner, s.floor_mode)
+    if settings.friction:
+
+        def cond(t, y, args, **_):
+            return jnp.min(_event_parts(t, y, args, settings.contact_hysteresis))
+    else:
+
+        def cond(t, y, args, **_):
+            return _event_value(y, args.groups, args.contact, settings.contact_hysteresis)
+
     event = dfx.Event(
-        lambda t, y, args, **_: _event_value(
-            y, args.groups, args.contact, settings.contact_hysteresis
-        ),
+        cond,
         # Bisection on the step's bracket, not Newton: at a grazing touch-down Newton can
         # wander off the bracket and fail; the bracket always holds the sign change. The
         # crossing is always downward (flip=True), which also spares optimistix's bracket
@@ -315,12 +410,20 @@ def _chunk(
     # extrapolated to the end of the step it would have tried next.)
     t_end = jnp.where(hit, ts_end[-1], track.t)
     y_end = jnp.where(hit, ys_end[-1], track.y)
-    top_first = jnp.abs(_top_value(y_end)) <= jnp.abs(_floor_value(y_end, p, s.contact))
+    if settings.friction:
+        which = jnp.argmin(_event_parts(t_end, y_end, args, settings.contact_hysteresis))
+        floor_hit, top_hit = hit & (which == 0), hit & (which == 1)
+        which = jnp.where(hit, which, -1).astype(jnp.int32)
+    else:
+        top_first = jnp.abs(_top_value(y_end)) <= jnp.abs(_floor_value(y_end, p, s.contact))
+        floor_hit, top_hit = hit & ~top_first, hit & top_first
+        which = jnp.where(floor_hit, 0, jnp.where(top_hit, 1, -1)).astype(jnp.int32)
     return _Segment(
         t=t_end,
         y=y_end,
-        floor_hit=hit & ~top_first,
-        top_hit=hit & top_first,
+        floor_hit=floor_hit,
+        top_hit=top_hit,
+        which=which,
         result=sol.result,
         solver_state=sol.solver_state,
         controller_state=sol.controller_state,
@@ -334,6 +437,8 @@ class _State(eqx.Module):
     t: jax.Array
     y: jax.Array
     contact: jax.Array
+    corner: jax.Array  # friction model: the corner's mode (`ndsweep.model.contact`)
+    floor_mode: jax.Array  # friction model: the floor's stick/slip mode
     done: jax.Array
     climbed: jax.Array
     status: jax.Array
@@ -345,6 +450,11 @@ class _State(eqx.Module):
     liftoff_torque: jax.Array
     max_switch_delta: jax.Array
     energy_stop: jax.Array
+    slip_time: jax.Array  # (corner, floor)
+    n_slip_switches: jax.Array
+    n_separations: jax.Array
+    lost: jax.Array  # energy lost at separations (spring energy released) and impacts
+    energy0: jax.Array  # the energy at the start
     stop_test: EnergyStop
     # integrator carry between chunks
     dt: jax.Array
@@ -356,7 +466,7 @@ class _State(eqx.Module):
 
 def _cannot_climb(s: _State, p: Groups, settings: SolverSettings) -> jax.Array:
     """True where the run provably cannot climb any more (see SolverSettings.energy_stop)."""
-    if not settings.energy_stop:
+    if not settings.energy_stop or settings.friction:
         return jnp.array(False)
     return cannot_climb(s.stop_test, s.t, s.y, s.contact, p, settings.energy_margin)
 
@@ -383,12 +493,18 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
     )
     nan = jnp.array(jnp.nan)
     t0 = jnp.array(0.0)
-    args = Args(p, torque_input, jnp.array(True))
+    corner = floor_mode = jnp.array(0, jnp.int32)
+    lost = energy0 = jnp.array(0.0)
+    if settings.friction:
+        y0, ok, corner, floor_mode, lost, energy0 = _friction_start(p, torque_input, y0, ok)
+    args = Args(p, torque_input, jnp.array(True), corner, floor_mode)
     solver_state = jax.tree.map(jnp.asarray, _SOLVER.init(_TERM, t0, t0 + _DT_FIRST, y0, args))
     s = _State(
         t=t0,
         y=y0,
         contact=jnp.array(True),
+        corner=corner,
+        floor_mode=floor_mode,
         done=~ok,
         climbed=jnp.array(False),
         status=jnp.where(ok, Status.OK, Status.NO_EQUILIBRIUM).astype(jnp.int32),
@@ -400,7 +516,14 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
         liftoff_torque=nan,
         max_switch_delta=jnp.array(0.0),
         energy_stop=jnp.array(False),
-        stop_test=energy_stop_setup(p, torque_input, q0, settings.energy_stop),
+        slip_time=jnp.zeros(2),
+        n_slip_switches=jnp.array(0, jnp.int32),
+        n_separations=jnp.array(0, jnp.int32),
+        lost=lost,
+        energy0=energy0,
+        stop_test=energy_stop_setup(
+            p, torque_input, q0, settings.energy_stop and not settings.friction
+        ),
         dt=jnp.array(_DT_FIRST),
         restart=jnp.array(True),
         regime_steps=jnp.array(0, jnp.int32),
@@ -408,6 +531,40 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
         controller_state=_fresh_controller_state(p, settings, t0, y0, args),
     )
     return _with_energy_stop(s, p, settings)
+
+
+def _friction_start(p: Groups, torque_input: Callable, y_rest: State, ok_rest: jax.Array):
+    """The friction model's start: at rest against the corner under the preload (v0 = 0,
+    the rolling model's equilibrium, the floor carrying no tangential force), or rolling
+    into the corner at v0 (`ndsweep.model.contact.approach_state`). Returns (y0, ok, corner
+    mode, floor mode, energy lost in an impact at the touch, energy at the start)."""
+    standing = jnp.concatenate([y_rest, jnp.zeros(fm.FRICTION_STATE - 4)])
+    approach = fm.approach_state(p)
+    moving = p.v0_gb > 0
+    y0 = jnp.where(moving, approach, standing)
+    delta = p.e - (p.r - y0[1]) * jnp.sin(y0[0])
+    ok = jnp.where(moving, jnp.all(jnp.isfinite(approach)) & (delta > 0), ok_rest)
+    y0, lost = _touch(y0, p, jnp.array(True))
+    torque = applied_torque(p, torque_input, jnp.array(0.0))
+    corner, floor_mode = fm.select_modes(y0, p, torque, jnp.array(True), jnp.array(True))
+    y0 = _rolling_if_stuck(y0, corner)
+    energy0 = fm.contact_energy(y0, p, jnp.array(True), jnp.array(True)) + lost
+    return y0, ok, corner, floor_mode, lost, energy0
+
+
+def _touch(y: State, p: Groups, touches: jax.Array) -> tuple[State, jax.Array]:
+    """y after the wheel touches the corner (where `touches`): with mu_corner = inf a
+    slipping wheel is stopped by a plastic tangential impact; with finite friction it
+    slips on. Returns the state and the kinetic energy the impact took."""
+    v_c = (p.r - y[1]) * (y[2] - y[4])
+    hit = touches & ~jnp.isfinite(p.mu_corner) & (jnp.abs(v_c) > fm.V_TOL)
+    y_hit, loss = fm.corner_impact(y, p)
+    return jnp.where(hit, y_hit, y), jnp.where(hit, loss, 0.0)
+
+
+def _rolling_if_stuck(y: State, corner: jax.Array) -> State:
+    """y with omega = theta_dot exactly where the corner sticks."""
+    return jnp.where(corner == fm.CORNER_STICK, y.at[4].set(y[2]), y)
 
 
 def _status(seg: _Segment, regime_steps: jax.Array, settings: SolverSettings) -> jax.Array:
@@ -445,13 +602,58 @@ def advance(
     status = jnp.where(too_many & ~failed, Status.TOO_MANY_SWITCHES, status).astype(jnp.int32)
     delta = jnp.abs(floor_penetration(seg.y[:2], p))
     chunk_full = seg.result == dfx.RESULTS.max_steps_reached
-    horizon_reached = ~chunk_full & ~seg.floor_hit & ~seg.top_hit
+    horizon_reached = ~chunk_full & (seg.which < 0)
     track = _track(seg.solver_state)
+    contact = jnp.where(switch, ~s.contact, s.contact)
+    y, corner, floor_mode = seg.y, s.corner, s.floor_mode
+    slip_time, n_slip, n_sep, lost = s.slip_time, s.n_slip_switches, s.n_separations, s.lost
+    restart = switch
+    if settings.friction:
+        changed = ~top & ~failed & (seg.which >= 2)  # a corner or friction event
+        corner_was_on = s.corner != fm.CORNER_OFF
+        toggle_corner = changed & (seg.which == 2)
+        corner_on = jnp.where(toggle_corner, ~corner_was_on, corner_was_on)
+        separated = toggle_corner & corner_was_on
+        released = radial_spring_energy(jnp.maximum(y[1], 0.0), p)
+        y, impact = _touch(y, p, toggle_corner & ~corner_was_on)
+        restart = switch | changed
+        torque = applied_torque(p, torque_input, seg.t)
+        new_corner, new_floor = fm.select_modes(y, p, torque, contact, corner_on)
+        corner = jnp.where(restart, new_corner, s.corner).astype(jnp.int32)
+        floor_mode = jnp.where(restart, new_floor, s.floor_mode).astype(jnp.int32)
+        y = jnp.where(restart, _rolling_if_stuck(y, corner), y)
+        # time in this chunk's modes; stick <-> slip changes of a contact that stays on
+        dt = seg.t - s.t
+        slip_c = corner_was_on & (s.corner != fm.CORNER_STICK)
+        slip_f = s.contact & (p.mu_floor > 0) & (s.floor_mode != fm.FLOOR_STICK)
+        slip_time = slip_time + jnp.stack([jnp.where(slip_c, dt, 0.0), jnp.where(slip_f, dt, 0.0)])
+        flip_c = (
+            corner_was_on
+            & corner_on
+            & ((s.corner == fm.CORNER_STICK) != (corner == fm.CORNER_STICK))
+        )
+        floor_friction = s.contact & contact & (p.mu_floor > 0)
+        flip_f = floor_friction & (
+            (s.floor_mode == fm.FLOOR_STICK) != (floor_mode == fm.FLOOR_STICK)
+        )
+        n_slip = (
+            n_slip + (flip_c & restart).astype(jnp.int32) + (flip_f & restart).astype(jnp.int32)
+        )
+        n_sep = n_sep + separated.astype(jnp.int32)
+        lost = lost + jnp.where(separated, released, 0.0) + impact
+        too_many = too_many | (n_slip > settings.max_switches)
+        status = jnp.where(too_many & ~failed, Status.TOO_MANY_SWITCHES, status).astype(jnp.int32)
     new = dataclasses.replace(
         s,
         t=seg.t,
-        y=seg.y,
-        contact=jnp.where(switch, ~s.contact, s.contact),
+        y=y,
+        contact=contact,
+        corner=corner,
+        floor_mode=floor_mode,
+        slip_time=slip_time,
+        n_slip_switches=n_slip,
+        n_separations=n_sep,
+        lost=lost,
         done=top | failed | too_many | horizon_reached,
         climbed=top,
         status=status,
@@ -465,8 +667,8 @@ def advance(
             switch, jnp.maximum(s.max_switch_delta, delta), s.max_switch_delta
         ),
         dt=track.dt,
-        restart=switch,
-        regime_steps=jnp.where(switch, 0, regime_steps).astype(jnp.int32),
+        restart=restart,
+        regime_steps=jnp.where(restart, 0, regime_steps).astype(jnp.int32),
         solver_state=seg.solver_state,
         controller_state=seg.controller_state,
     )
@@ -476,10 +678,34 @@ def advance(
     return new, seg.traj
 
 
-def final_result(s: _State) -> RunResult:
-    """The `RunResult` of a finished run state (CORNER_SEPARATION if F_N went negative)."""
-    sep = (s.status == Status.OK) & (s.extremes.min_F_N < 0)
+def final_result(s: _State, p: Groups | None = None) -> RunResult:
+    """The `RunResult` of a finished run state (rolling model: CORNER_SEPARATION if F_N
+    went negative; the friction model's corner cannot pull, it separates). The friction
+    model's energy balance needs the groups `p`."""
+    friction = _friction(s.y)
+    sep = (s.status == Status.OK) & (s.extremes.min_F_N < 0) & (not friction)
     status = jnp.where(sep, Status.CORNER_SEPARATION, s.status).astype(jnp.int32)
+    nan = jnp.array(jnp.nan)
+    if friction:
+        assert p is not None, "the friction model's result needs the groups"
+        y = s.y
+        energy = fm.contact_energy(y, p, s.contact, s.corner != fm.CORNER_OFF)
+        works = y[5] + y[6] + y[7] + y[8]
+        out = dict(
+            slip_time_corner=s.slip_time[0],
+            slip_time_floor=s.slip_time[1],
+            slip_distance_corner=y[9],
+            slip_distance_floor=y[10],
+            max_slip_speed=s.extremes.max_slip_speed,
+            n_slip_switches=s.n_slip_switches,
+            n_separations=s.n_separations,
+            slip_work=-(y[7] + y[8]),
+            energy_residual=energy + s.lost - s.energy0 - works,
+        )
+    else:
+        zero, izero = jnp.array(0.0), jnp.array(0, jnp.int32)
+        out = {k: (izero if k.startswith("n_") else zero) for k in FRICTION_FIELDS}
+        out["energy_residual"] = nan
     return RunResult(
         climbed=s.climbed,
         status=status,
@@ -494,6 +720,7 @@ def final_result(s: _State) -> RunResult:
         liftoff_torque=s.liftoff_torque,
         max_switch_delta=s.max_switch_delta,
         energy_stop=s.energy_stop,
+        **out,
     )
 
 
@@ -514,7 +741,7 @@ def simulate(
         lambda s: advance(s, p, torque_input, horizon, settings, False)[0],
         s0,
     )
-    return final_result(s)
+    return final_result(s, p)
 
 
 _simulate = jax.jit(simulate, static_argnames="settings")

@@ -58,7 +58,7 @@ def simulate_pool(
         results = jax.tree.map(
             lambda r, x: r.at[jnp.where(finished, task, n)].set(x, mode="drop"),
             results,
-            jax.vmap(final_result)(state),
+            jax.vmap(final_result)(state, take(p, task)),
         )
         # Each finished lane takes the next queued run, in lane order.
         new_task = queued + jnp.cumsum(finished) - 1

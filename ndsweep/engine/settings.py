@@ -39,6 +39,14 @@ class SolverSettings:
             `ndsweep.engine.energy_stop.barrier`). Only for step inputs (and ramps past their cap).
         energy_margin: how far below that barrier the energy must be (over m g b), to
             cover the integration error in the energy and the barrier's minimisation.
+        contact: the contact model: "rolling" (the corner cannot slip, the floor is
+            frictionless, the run starts at rest against the corner: the paper's model) or
+            "friction" (docs/model.md, "Contacts with friction": Coulomb friction at both
+            contacts, the wheel's spin a degree of freedom, a unilateral corner, an approach
+            speed). Studies, the CLI and `discover` choose "friction" for designs that need
+            it (`ndsweep.model.groups.needs_friction_model`). The energy stop is not
+            rigorous there (the drive can pump energy into a slipping wheel), so the
+            friction model never uses it.
     """
 
     rtol: float = 1e-7
@@ -51,6 +59,25 @@ class SolverSettings:
     contact_hysteresis: float = 1e-11
     energy_stop: bool = True
     energy_margin: float = 1e-6
+    contact: str = "rolling"
+
+    def __post_init__(self):
+        if self.contact not in ("rolling", "friction"):
+            raise ValueError(f"contact must be 'rolling' or 'friction', got {self.contact!r}")
+
+    @property
+    def friction(self) -> bool:
+        """Whether runs use the friction model."""
+        return self.contact == "friction"
+
+    def for_groups(self, groups) -> SolverSettings:
+        """These settings, with the contact model the designs `groups` need (the friction
+        model, without the energy stop, if any design has friction or an approach speed)."""
+        from ..model.groups import needs_friction_model
+
+        if self.friction or not needs_friction_model(groups):
+            return self
+        return dataclasses.replace(self, contact="friction", energy_stop=False)
 
 
 @dataclasses.dataclass(frozen=True)

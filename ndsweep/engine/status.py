@@ -17,6 +17,7 @@ class Status(enum.IntEnum):
     NO_EQUILIBRIUM = 5
     SOLVER_FAILURE = 6
     NO_CLIMB_IN_BRACKET = 7
+    SLIPS = 8
 
     @property
     def message(self) -> str:
@@ -35,4 +36,6 @@ STATUS_MESSAGES: dict[Status, str] = {
     Status.NO_EQUILIBRIUM: "no rest state in floor contact under the preload",
     Status.SOLVER_FAILURE: "another solver or root-finder failure",
     Status.NO_CLIMB_IN_BRACKET: "threshold search: even the bracket's top torque did not climb",
+    Status.SLIPS: "threshold search: no torque in the bracket climbed, and the tire slipped "
+    "on the corner (traction ran out)",
 }

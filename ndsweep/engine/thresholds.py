@@ -8,6 +8,8 @@ horizon of every run follows `ThresholdSettings`.
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -74,6 +76,9 @@ def min_climb_torque(
     def run(level):
         return simulate(p, step_input(level), horizon, settings)
 
+    if settings.friction:
+        return _min_climb_torque_friction(run, lo, hi, thresholds)
+
     # One loop, one traced simulation: pass 0 tries the bracket's top, then the halvings.
     def halve(i, carry):
         lo, hi, best, top_climbed = carry
@@ -123,7 +128,8 @@ def ramp_threshold(
         horizon = thresholds.ramp_horizon_for(p, rate)
     r = simulate(p, ramp_input(p.preload_mgb, rate), horizon, settings)
     torque = jnp.where(r.climbed, r.liftoff_torque, jnp.nan)
-    status = jnp.where(r.climbed, r.status, Status.NO_CLIMB_IN_BRACKET).astype(jnp.int32)
+    why = _not_climbed_status(r) if settings.friction else Status.NO_CLIMB_IN_BRACKET
+    status = jnp.where(r.climbed, r.status, why).astype(jnp.int32)
     return Threshold(torque=torque, lower=torque, status=status, run=r)
 
 
@@ -155,3 +161,61 @@ def ramp_threshold_jit(
     if horizon is None:
         horizon = thresholds.ramp_horizon_for(p, rate)
     return _ramp_threshold(p, rate, settings, thresholds.search(), jnp.asarray(horizon))
+
+
+#: Levels the friction model's search scans before it bisects (see below).
+SCAN_LEVELS = 8
+
+
+def _not_climbed_status(r: RunResult) -> jax.Array:
+    """Why a search found no climb: the run's own failure, SLIPS if the tire slipped on
+    the corner, else NO_CLIMB_IN_BRACKET."""
+    slipped = (r.slip_time_corner > 0) | (r.slip_time_floor > 0)
+    why = jnp.where(slipped, Status.SLIPS, Status.NO_CLIMB_IN_BRACKET)
+    return jnp.where(r.status == Status.OK, why, r.status).astype(jnp.int32)
+
+
+def _min_climb_torque_friction(run, lo, hi, thresholds: ThresholdSettings) -> Threshold:
+    """The friction model's minimum step torque. With slip, more torque can spin the wheel
+    instead of lifting it: the torques that climb may be a window below the bracket's top,
+    not everything above a threshold. So the search first scans SCAN_LEVELS levels evenly
+    up to the top and takes the lowest that climbs, then bisects between it and the level
+    below it, to `tol` of the static torque."""
+    levels = lo + (hi - lo) * jnp.arange(1, SCAN_LEVELS + 1) / SCAN_LEVELS
+
+    def scan(k, carry):
+        first, best, top = carry
+        r = run(levels[k])
+        take = r.climbed & (first < 0)
+        best = jax.tree.map(lambda a, b: jnp.where(take, a, b), r, best)
+        first = jnp.where(take, k, first)
+        top = jax.tree.map(lambda a, b: jnp.where(k == SCAN_LEVELS - 1, a, b), r, top)
+        return first, best, top
+
+    first, best, top = jax.lax.fori_loop(
+        0, SCAN_LEVELS, scan, (jnp.array(-1), empty_result(), empty_result())
+    )
+    found = first >= 0
+    hi = jnp.where(found, levels[jnp.maximum(first, 0)], hi)
+    lo = jnp.where(first > 0, levels[jnp.maximum(first - 1, 0)], lo)
+    # the scan's spacing is (bracket - preload share) / SCAN_LEVELS of the static torque
+    halvings = max(1, math.ceil(math.log2(thresholds.bracket / SCAN_LEVELS / thresholds.tol)))
+
+    def halve(_, carry):
+        lo, hi, best = carry
+        mid = 0.5 * (lo + hi)
+        r = run(mid)
+        up = r.climbed & found
+        lo = jnp.where(up, lo, mid)
+        hi = jnp.where(up, mid, hi)
+        best = jax.tree.map(lambda a, b: jnp.where(up, a, b), r, best)
+        return lo, hi, best
+
+    lo, hi, best = jax.lax.fori_loop(0, halvings, halve, (lo, hi, best))
+    status = jnp.where(found, best.status, _not_climbed_status(top)).astype(jnp.int32)
+    return Threshold(
+        torque=jnp.where(found, hi, jnp.nan),
+        lower=jnp.where(found, lo, jnp.nan),
+        status=status,
+        run=jax.tree.map(lambda a, b: jnp.where(found, a, b), best, top),
+    )

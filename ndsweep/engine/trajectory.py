@@ -132,7 +132,7 @@ def trajectory(
     )
     df = pd.DataFrame({k: np.asarray(cols[k]) for k in TRAJECTORY_COLUMNS})
     df["contact"] = df["contact"].astype(bool)
-    return df, final_result(state)
+    return df, final_result(state, p)
 
 
 def trajectory_to_si(df: pd.DataFrame, units: Units, t_offset: float = 0.0) -> pd.DataFrame:

@@ -28,6 +28,13 @@ CART_KEYS = {
     "preload": ("N m", "preload torque T_pre before the input starts"),
     "gravity": ("m/s^2", "gravitational acceleration g"),
     "wheel_inertia": ("kg m^2", "spin inertia of the driven wheel about its axle, J_w"),
+    # the contact model (docs/model.md, "Contacts with friction")
+    "corner_friction": (
+        "-",
+        "friction coefficient of tire on step corner, mu_corner (inf: no slip)",
+    ),
+    "floor_friction": ("-", "friction coefficient of tire on the lower floor, mu_floor"),
+    "approach_speed": ("m/s", "speed v0 at which the wheel rolls into the corner"),
     # optional effects (ndsweep.effects); the defaults are neutral: the paper's model
     "friction_torque": ("N m", "Coulomb friction torque of the drive T_c (drivetrain_friction)"),
     "drive_efficiency": ("-", "drivetrain efficiency eta, 0 < eta <= 1 (drivetrain_efficiency)"),
@@ -39,6 +46,9 @@ STANDARD_GRAVITY = 9.81
 OPTIONAL_DEFAULTS = {
     "gravity": STANDARD_GRAVITY,
     "wheel_inertia": OPTIONAL_GROUPS["Jw_mb2"],  # the paper's massless wheel (0 scales to 0)
+    "corner_friction": OPTIONAL_GROUPS["mu_corner"],  # no slip (dimensionless)
+    "floor_friction": OPTIONAL_GROUPS["mu_floor"],  # frictionless floor (dimensionless)
+    "approach_speed": OPTIONAL_GROUPS["v0_gb"],  # standing start (0 scales to 0)
     **{k: e.neutral for k, e in EFFECT_BY_KEY.items()},
 }
 _OPTIONAL_TEXT_KEYS = ("name",)
@@ -52,6 +62,9 @@ CART_GROUPS = {
     "damping": ("D", "damping"),
     "pitch_inertia": ("I_mb2", "inertia"),
     "wheel_inertia": ("Jw_mb2", "inertia"),
+    "corner_friction": ("mu_corner", "none"),
+    "floor_friction": ("mu_floor", "none"),
+    "approach_speed": ("v0_gb", "velocity"),
     "preload": ("preload_mgb", "torque"),
     "friction_torque": ("friction_mgb", "torque"),
     "tire_stiffening": ("stiffening", "none"),
@@ -77,6 +90,9 @@ class Cart:
     preload: float
     gravity: float = OPTIONAL_DEFAULTS["gravity"]
     wheel_inertia: float = OPTIONAL_DEFAULTS["wheel_inertia"]
+    corner_friction: float = OPTIONAL_DEFAULTS["corner_friction"]
+    floor_friction: float = OPTIONAL_DEFAULTS["floor_friction"]
+    approach_speed: float = OPTIONAL_DEFAULTS["approach_speed"]
     friction_torque: float = OPTIONAL_DEFAULTS["friction_torque"]
     drive_efficiency: float = OPTIONAL_DEFAULTS["drive_efficiency"]
     motor_lag: float = OPTIONAL_DEFAULTS["motor_lag"]
@@ -86,8 +102,12 @@ class Cart:
     def __post_init__(self):
         for key in CART_KEYS:
             v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise UserError(f"cart key '{key}' must be a finite number, got {v!r}")
+            bad_type = isinstance(v, bool) or not isinstance(v, (int, float))
+            if bad_type or not (math.isfinite(v) or (key == "corner_friction" and v == math.inf)):
+                what = (
+                    "a number > 0 (inf: no slip)" if key == "corner_friction" else "a finite number"
+                )
+                raise UserError(f"cart key '{key}' must be {what}, got {v!r}")
             object.__setattr__(self, key, float(v))
         for key in (
             "mass",
@@ -100,9 +120,13 @@ class Cart:
         ):
             if getattr(self, key) <= 0:
                 raise UserError(f"cart key '{key}' must be positive, got {getattr(self, key)}")
-        for key in ("damping", "preload", "wheel_inertia"):
+        for key in ("damping", "preload", "wheel_inertia", "floor_friction", "approach_speed"):
             if getattr(self, key) < 0:
                 raise UserError(f"cart key '{key}' must be >= 0, got {getattr(self, key)}")
+        if self.corner_friction <= 0:
+            raise UserError(
+                f"cart key 'corner_friction' must be > 0 (inf: no slip), got {self.corner_friction}"
+            )
         for key, effect in EFFECT_BY_KEY.items():
             if not effect.is_valid(getattr(self, key)):
                 raise UserError(f"cart key '{key}' {effect.valid_text}, got {getattr(self, key)}")

@@ -30,12 +30,29 @@ GROUP_NAMES = (
     "efficiency",
     "lag",
     "Jw_mb2",
+    "mu_corner",
+    "mu_floor",
+    "v0_gb",
 )
 #: The groups of the optional effects and their neutral values (from the effects registry).
 EFFECT_NEUTRAL: dict[str, float] = {g: e.neutral for g, e in EFFECT_BY_GROUP.items()}
-#: Groups that may be left out, with their defaults: the effects (neutral), and the wheel's
-#: spin inertia (0: the paper's massless wheel).
-OPTIONAL_GROUPS: dict[str, float] = {**EFFECT_NEUTRAL, "Jw_mb2": 0.0}
+#: Groups that may be left out, with their defaults: the effects (neutral), the wheel's
+#: spin inertia (0: the paper's massless wheel), and the contact model's friction
+#: coefficients and approach speed (docs/model.md, "Contacts with friction"): a corner that
+#: cannot slip (mu = inf), a frictionless floor (the paper's vertical floor force) and a
+#: standing start against the corner. At these defaults the model is the rolling model.
+OPTIONAL_GROUPS: dict[str, float] = {
+    **EFFECT_NEUTRAL,
+    "Jw_mb2": 0.0,
+    "mu_corner": float("inf"),
+    "mu_floor": 0.0,
+    "v0_gb": 0.0,
+}
+#: The groups of the contact model: a design whose values differ from these defaults needs
+#: the friction model (`needs_friction_model`).
+CONTACT_DEFAULTS: dict[str, float] = {
+    g: OPTIONAL_GROUPS[g] for g in ("mu_corner", "mu_floor", "v0_gb")
+}
 
 
 def _f64(x: Any) -> jax.Array:
@@ -60,6 +77,11 @@ class Groups(eqx.Module):
         lag: first-order lag of the applied torque behind the commanded one, tau/sqrt(b/g).
         Jw_mb2: the wheel's spin inertia about its axle, J_w/(m b^2) (0: a massless wheel,
             the paper's model).
+        mu_corner: Coulomb friction coefficient of tire on step corner (inf: no slip).
+        mu_floor: Coulomb friction coefficient of tire on the lower floor (0: frictionless,
+            the paper's vertical floor force).
+        v0_gb: approach speed v0/sqrt(g b): the wheel rolls into the corner at v0 (0: it
+            starts at rest against the corner).
         clamp_floor: 1.0 to clamp the floor spring-damper force at zero (it cannot pull),
             0.0 for the paper's unclamped spring-damper (the default).
 
@@ -81,6 +103,9 @@ class Groups(eqx.Module):
     efficiency: jax.Array
     lag: jax.Array
     Jw_mb2: jax.Array
+    mu_corner: jax.Array
+    mu_floor: jax.Array
+    v0_gb: jax.Array
     clamp_floor: jax.Array
 
     def __init__(
@@ -100,6 +125,9 @@ class Groups(eqx.Module):
         lag=None,
         clamp_floor=0.0,
         Jw_mb2=None,
+        mu_corner=None,
+        mu_floor=None,
+        v0_gb=None,
     ):
         self.h_r, self.b_r, self.cx_b, self.cy_b = map(_f64, (h_r, b_r, cx_b, cy_b))
         self.K, self.K_v, self.D, self.I_mb2 = map(_f64, (K, K_v, D, I_mb2))
@@ -110,6 +138,9 @@ class Groups(eqx.Module):
             efficiency=efficiency,
             lag=lag,
             Jw_mb2=Jw_mb2,
+            mu_corner=mu_corner,
+            mu_floor=mu_floor,
+            v0_gb=v0_gb,
         )
         for name, value in optional.items():
             setattr(self, name, _f64(OPTIONAL_GROUPS[name] if value is None else value))
@@ -140,3 +171,17 @@ class Groups(eqx.Module):
         d = {n: getattr(self, n) for n in (*GROUP_NAMES, "clamp_floor")}
         d.update(changes)
         return Groups(**d)
+
+
+def needs_friction_model(groups: Any) -> bool:
+    """Whether any design of `groups` (a `Groups`, batched or not, or a mapping of group
+    names to values) has a contact group away from its default: a finite corner friction,
+    floor friction, or an approach speed. Such designs run the friction model
+    (`SolverSettings.contact`); the others the rolling model."""
+    import numpy as np
+
+    for name, default in CONTACT_DEFAULTS.items():
+        value = getattr(groups, name, None) if not isinstance(groups, dict) else groups.get(name)
+        if value is not None and np.any(np.asarray(value, dtype=float) != default):
+            return True
+    return False

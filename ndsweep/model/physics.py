@@ -15,6 +15,7 @@ matrix is solved in closed form. Tests check this against a hand-derived numpy v
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -142,15 +143,38 @@ def accelerations_lagrange(
     )
 
 
-def accelerations(t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact) -> Vec2:
-    """(theta_ddot, c_ddot) in closed form: the same equations as `accelerations_lagrange`
-    (tested to agree), written out so that one evaluation costs one sin, one cos and one
-    sqrt instead of the dozens an autodiff expansion recomputes. With rho = r - c:
+class Kinematics(NamedTuple):
+    """The velocity-dependent geometry of one state (docs/model.md, "Equations of motion"):
+    rho = r - c, sin/cos theta, y_F's rate, sin/cos alpha and alpha's rate, the Jacobians of
+    F, alpha and B (entries jXij: row x/y, column theta/c) and their velocity-squared
+    terms b_F, b_alpha, b_B."""
 
-        F_dd = J_F q_dd + b_F,  alpha_dd = J_a q_dd + b_a,  B = F + u(alpha),
-        B_dd = (J_F + u' J_a) q_dd + b_F + u' b_a - u alpha_d^2,
-        (J_B^T J_B + I J_a J_a^T) q_dd = Q - J_B^T b_B - I J_a b_a.
-    """
+    rho: jax.Array
+    s: jax.Array
+    co: jax.Array
+    yf_dot: jax.Array
+    sa: jax.Array
+    ca: jax.Array
+    ad: jax.Array
+    jf00: jax.Array
+    jf01: jax.Array
+    jf10: jax.Array
+    jf11: jax.Array
+    bf0: jax.Array
+    bf1: jax.Array
+    ja0: jax.Array
+    ja1: jax.Array
+    ba: jax.Array
+    jb00: jax.Array
+    jb01: jax.Array
+    jb10: jax.Array
+    jb11: jax.Array
+    bb0: jax.Array
+    bb1: jax.Array
+
+
+def kinematics(y: State, p: Groups) -> Kinematics:
+    """`Kinematics` of state y = (theta, c, theta_dot, c_dot, ...) in closed form."""
     th, c, thd, cd = y[0], y[1], y[2], y[3]
     rho = p.r - c
     s, co = jnp.sin(th), jnp.cos(th)
@@ -170,6 +194,46 @@ def accelerations(t: Scalar, y: State, p: Groups, torque: Scalar, contact: Conta
     jb10, jb11 = jf10 + up1 * ja0, jf11 + up1 * ja1
     bb0 = bf0 + up0 * ba - u0 * ad * ad
     bb1 = bf1 + up1 * ba - u1 * ad * ad
+    return Kinematics(
+        rho,
+        s,
+        co,
+        yf_dot,
+        sa,
+        ca,
+        ad,
+        jf00,
+        jf01,
+        jf10,
+        jf11,
+        bf0,
+        bf1,
+        ja0,
+        ja1,
+        ba,
+        jb00,
+        jb01,
+        jb10,
+        jb11,
+        bb0,
+        bb1,
+    )
+
+
+def accelerations(t: Scalar, y: State, p: Groups, torque: Scalar, contact: Contact) -> Vec2:
+    """(theta_ddot, c_ddot) in closed form: the same equations as `accelerations_lagrange`
+    (tested to agree), written out so that one evaluation costs one sin, one cos and one
+    sqrt instead of the dozens an autodiff expansion recomputes. With rho = r - c:
+
+        F_dd = J_F q_dd + b_F,  alpha_dd = J_a q_dd + b_a,  B = F + u(alpha),
+        B_dd = (J_F + u' J_a) q_dd + b_F + u' b_a - u alpha_d^2,
+        (J_B^T J_B + I J_a J_a^T) q_dd = Q - J_B^T b_B - I J_a b_a.
+    """
+    k = kinematics(y, p)
+    c, thd, cd = y[1], y[2], y[3]
+    rho, s, yf_dot, ad, ba = k.rho, k.s, k.yf_dot, k.ad, k.ba
+    jf10, jf11, ja0, ja1 = k.jf10, k.jf11, k.ja0, k.ja1
+    jb00, jb01, jb10, jb11, bb0, bb1 = k.jb00, k.jb01, k.jb10, k.jb11, k.bb0, k.bb1
     # Generalized forces: gravity, radial spring-damper, motor, floor.
     n = p.K_v * (p.e - rho * s) - p.D * yf_dot
     n = jnp.where(p.clamp_floor > 0.5, jnp.maximum(n, 0.0), n)
@@ -197,6 +261,6 @@ def accelerations(t: Scalar, y: State, p: Groups, torque: Scalar, contact: Conta
 def vector_field(t: ArrayLike, y: State, args: tuple) -> State:
     """dy/dt for diffrax. args = (groups, torque_input, contact) (`engine.integrate.Args`)."""
     t = jnp.asarray(t)
-    p, torque_input, contact = args
+    p, torque_input, contact = args[0], args[1], args[2]
     acc = accelerations(t, y, p, applied_torque(p, torque_input, t), contact)
     return jnp.concatenate([y[2:], acc])

@@ -1,0 +1,363 @@
+"""Friction-limited, unilateral contacts (docs/model.md, "Contacts with friction").
+
+The friction model adds the wheel's spin to the state and lets both contacts slip:
+
+    y = (theta, c, theta_dot, c_dot, omega, W_drive, W_damp, W_slip_corner, W_slip_floor,
+         S_corner, S_floor)
+
+omega is the wheel's absolute spin rate (counter-clockwise positive; rolling forward is
+omega < 0, and rolling on the corner without slip is omega = theta_dot). The W are the work
+integrals of the drive, the dampers and the two friction forces, the S the slip distances.
+The generalized coordinates are (theta, c, phi) with phi_dot = omega; the mass matrix is the
+rolling model's M_q (without J_w) and J_w on phi.
+
+Each contact is in a mode: the corner sticks (omega = theta_dot, its tangential force a
+constraint force), slips (F_T = +-mu_corner F_N) or is off (no force at all); the floor,
+while in contact, sticks (x_F_dot + omega d = 0) or slips (F_x = -+mu_floor N). While the
+corner sticks, omega is eliminated and the equations are the rolling model's with J_w added
+to the (theta, theta) entry; at most one constraint force (the floor's, when it sticks) is
+solved for, by a scalar Schur complement.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..types import Scalar, State
+from .groups import Groups
+from .physics import Kinematics, kinematics, radial_spring
+
+#: Corner modes.
+CORNER_STICK, CORNER_SLIP_POS, CORNER_SLIP_NEG, CORNER_OFF = 0, 1, 2, 3
+#: Floor friction modes (while the floor contact is on).
+FLOOR_STICK, FLOOR_SLIP_POS, FLOOR_SLIP_NEG = 0, 1, 2
+#: Length of the friction model's state.
+FRICTION_STATE = 11
+#: A slip speed below this (over sqrt(g b)) counts as zero when a mode is chosen.
+V_TOL = 1e-9
+
+
+class ContactDynamics(NamedTuple):
+    """The accelerations and contact forces of one state in given modes (over m g)."""
+
+    acc: jax.Array  # (theta_ddot, c_ddot, omega_dot)
+    F_N: jax.Array  # corner normal force, as applied (>= 0; 0 when off)
+    F_N_kv: jax.Array  # the spring-damper's value f_c(c) + D c_dot (it may be < 0)
+    F_T: jax.Array  # corner tangential force (> 0 drives the climb)
+    n: jax.Array  # floor normal force, as applied (0 when off)
+    F_x: jax.Array  # floor tangential force on the tire, along +x
+    v_c: jax.Array  # corner slip speed rho (theta_dot - omega)
+    v_f: jax.Array  # floor slip speed x_F_dot + omega d
+    drive: jax.Array  # torque on the wheel (applied plus the drive's friction)
+    power: jax.Array  # (drive, dampers, corner friction, floor friction) power
+
+
+def _sign(mode: jax.Array) -> jax.Array:
+    """+1 for a SLIP_POS mode, -1 for SLIP_NEG (equal codes at both contacts)."""
+    return jnp.where(mode == CORNER_SLIP_NEG, -1.0, 1.0)
+
+
+def _drive(applied, p, omega, jr, minv, f, bias):
+    """The applied torque plus the drive's Coulomb friction (Karnopp), as
+    `physics.drive_with_friction`, for generalized vectors of any length."""
+    from .physics import STICK_RATE
+
+    mf, mj = minv(f), minv(jr)
+    hold = -(sum(a * b for a, b in zip(jr, mf, strict=True)) + bias) / sum(
+        a * b for a, b in zip(jr, mj, strict=True)
+    )
+    stick = jnp.clip(hold - applied, -p.friction_mgb, p.friction_mgb)
+    slip = -p.friction_mgb * jnp.sign(omega)
+    friction = jnp.where(jnp.abs(omega) > STICK_RATE, slip, stick)
+    return applied + jnp.where(p.friction_mgb > 0, friction, 0.0)
+
+
+def _inv2(m00, m01, m11):
+    det = m00 * m11 - m01 * m01
+
+    def minv(v):
+        return ((m11 * v[0] - m01 * v[1]) / det, (m00 * v[1] - m01 * v[0]) / det)
+
+    return minv
+
+
+def contact_dynamics(
+    y: State,
+    p: Groups,
+    torque: Scalar,
+    floor_on: jax.Array,
+    corner_mode: jax.Array,
+    floor_mode: jax.Array,
+) -> ContactDynamics:
+    """Accelerations and forces of the friction model in the given modes (closed form;
+    docs/model.md, "Contacts with friction"). `torque` is the applied torque."""
+    k: Kinematics = kinematics(y, p)
+    c, thd, cd, om = y[1], y[2], y[3], y[4]
+    rho, s = k.rho, k.s
+    corner_on = corner_mode != CORNER_OFF
+    stick_c = corner_mode == CORNER_STICK
+    # Normal forces: the corner's clamped spring-damper, the floor's as in the rolling model.
+    fn_kv = radial_spring(c, p) + p.D * cd
+    fn = jnp.where(corner_on, jnp.maximum(fn_kv, 0.0), 0.0)
+    delta = p.e - rho * s
+    n = p.K_v * delta - p.D * k.yf_dot
+    n = jnp.where(p.clamp_floor > 0.5, jnp.maximum(n, 0.0), n)
+    n = jnp.where(floor_on, n, 0.0)
+    d = rho * s + p.h  # the wheel centre's height over the floor: the floor's lever arm
+    has_floor_friction = floor_on & (p.mu_floor > 0)
+    stick_f = has_floor_friction & (floor_mode == FLOOR_STICK)
+    fx_slip = jnp.where(
+        has_floor_friction, -_sign(floor_mode) * p.mu_floor * jnp.maximum(n, 0.0), 0.0
+    )
+    # Generalized forces on (theta, c) other than the drive and the tangential forces.
+    q0 = -k.jb10 + n * k.jf10
+    q1 = -k.jb11 - fn + n * k.jf11
+    f0 = q0 - (k.jb00 * k.bb0 + k.jb10 * k.bb1) - p.I_mb2 * k.ja0 * k.ba
+    f1 = q1 - (k.jb01 * k.bb0 + k.jb11 * k.bb1) - p.I_mb2 * k.ja1 * k.ba
+    m00 = k.jb00 * k.jb00 + k.jb10 * k.jb10 + p.I_mb2 * k.ja0 * k.ja0
+    m01 = k.jb00 * k.jb01 + k.jb10 * k.jb11 + p.I_mb2 * k.ja0 * k.ja1
+    m11 = k.jb01 * k.jb01 + k.jb11 * k.jb11 + p.I_mb2 * k.ja1 * k.ja1
+    jw = p.Jw_mb2
+
+    # A: the corner sticks, omega = theta_dot is eliminated (the rolling model + J_w).
+    minv_a = _inv2(m00 + jw, m01, m11)
+    wa = (k.jf00 + d, k.jf01)  # d v_f / d(theta_dot, c_dot) with omega = theta_dot
+    drive_a = _drive(
+        torque, p, k.ad - thd, (k.ja0 - 1.0, k.ja1), minv_a,
+        (f0 + fx_slip * wa[0], f1 + fx_slip * wa[1]), k.ba,
+    )  # fmt: skip
+    fa = (f0 + drive_a * (k.ja0 - 1.0), f1 + drive_a * k.ja1)
+    ma_f, ma_w = minv_a(fa), minv_a(wa)
+    lam_a = -(wa[0] * ma_f[0] + wa[1] * ma_f[1] + k.bf0 + thd * k.yf_dot) / (
+        wa[0] * ma_w[0] + wa[1] * ma_w[1]
+    )
+    fx_a = jnp.where(stick_f, lam_a, fx_slip)
+    acc_a = minv_a((fa[0] + fx_a * wa[0], fa[1] + fx_a * wa[1]))
+    ft_a = (jw * acc_a[0] + drive_a - fx_a * d) / rho
+
+    # B: the corner slips or is off; omega is free (3 degrees of freedom).
+    ft_b = jnp.where(corner_on, _sign(corner_mode) * p.mu_corner * fn, 0.0)
+    ft_b = jnp.where(stick_c, 0.0, ft_b)  # (unused where the corner sticks; keeps it finite)
+    minv_q = _inv2(m00, m01, m11)
+    jw_safe = jnp.where(jw > 0, jw, 1.0)
+
+    def minv_b(v):
+        vq = minv_q(v[:2])
+        return (vq[0], vq[1], v[2] / jw_safe)
+
+    wb = (k.jf00, k.jf01, d)
+    fb0 = (f0 - rho * ft_b, f1, rho * ft_b)
+    drive_b = _drive(
+        torque, p, k.ad - om, (k.ja0, k.ja1, -1.0), minv_b,
+        (fb0[0] + fx_slip * wb[0], fb0[1] + fx_slip * wb[1], fb0[2] + fx_slip * wb[2]), k.ba,
+    )  # fmt: skip
+    fb = (fb0[0] + drive_b * k.ja0, fb0[1] + drive_b * k.ja1, fb0[2] - drive_b)
+    mb_f, mb_w = minv_b(fb), minv_b(wb)
+    lam_b = -(sum(a * b for a, b in zip(wb, mb_f, strict=True)) + k.bf0 + om * k.yf_dot) / sum(
+        a * b for a, b in zip(wb, mb_w, strict=True)
+    )
+    fx_b = jnp.where(stick_f, lam_b, fx_slip)
+    acc_b = minv_b((fb[0] + fx_b * wb[0], fb[1] + fx_b * wb[1], fb[2] + fx_b * wb[2]))
+
+    acc = jnp.where(
+        stick_c,
+        jnp.stack([acc_a[0], acc_a[1], acc_a[0]]),
+        jnp.stack([acc_b[0], acc_b[1], acc_b[2]]),
+    )
+    ft = jnp.where(stick_c, ft_a, ft_b)
+    fx = jnp.where(stick_c, fx_a, fx_b)
+    drive = jnp.where(stick_c, drive_a, drive_b)
+    v_c = rho * (thd - om)
+    xf_dot = k.jf00 * thd + k.jf01 * cd
+    v_f = xf_dot + om * d
+    # Powers: drive on the relative rotation; the dampers' share of the normal forces (the
+    # springs are in the potential); the friction forces on the slip speeds (<= 0).
+    p_drive = drive * (k.ad - om)
+    p_damp = (
+        -(fn - jnp.where(corner_on, radial_spring(c, p), 0.0)) * cd
+        + (n - jnp.where(floor_on, p.K_v * delta, 0.0)) * k.yf_dot
+    )
+    p_corner = jnp.where(stick_c, 0.0, -ft * v_c)
+    p_floor = jnp.where(stick_f, 0.0, fx * v_f)
+    return ContactDynamics(
+        acc=acc,
+        F_N=fn,
+        F_N_kv=fn_kv,
+        F_T=ft,
+        n=n,
+        F_x=fx,
+        v_c=v_c,
+        v_f=v_f,
+        drive=drive,
+        power=jnp.stack([p_drive, p_damp, p_corner, p_floor]),
+    )
+
+
+def friction_rates(
+    y: State, p: Groups, torque: Scalar, floor_on, corner_mode, floor_mode
+) -> tuple[State, ContactDynamics]:
+    """dy/dt of the friction model's state, and the dynamics it came from."""
+    dyn = contact_dynamics(y, p, torque, floor_on, corner_mode, floor_mode)
+    slip_c = (corner_mode == CORNER_SLIP_POS) | (corner_mode == CORNER_SLIP_NEG)
+    slip_f = floor_on & (p.mu_floor > 0) & (floor_mode != FLOOR_STICK)
+    rates = jnp.concatenate(
+        [
+            y[2:4],
+            dyn.acc[:2],
+            dyn.acc[2:],
+            dyn.power,
+            jnp.stack(
+                [
+                    jnp.where(slip_c, jnp.abs(dyn.v_c), 0.0),
+                    jnp.where(slip_f, jnp.abs(dyn.v_f), 0.0),
+                ]
+            ),
+        ]
+    )
+    return rates, dyn
+
+
+def event_parts(
+    y: State,
+    p: Groups,
+    torque: Scalar,
+    floor_on,
+    corner_mode,
+    floor_mode,
+    hysteresis: float,
+) -> jax.Array:
+    """The friction model's contact events, each positive inside the current modes and
+    falling through 0 when they must change: (corner on/off, corner stick/slip, floor
+    stick/slip). The floor contact and top events are the rolling model's."""
+    dyn = contact_dynamics(y, p, torque, floor_on, corner_mode, floor_mode)
+    corner_on = corner_mode != CORNER_OFF
+    stick_c = corner_mode == CORNER_STICK
+    inf = jnp.inf
+    # on: separates when F_N falls to 0; off: touches again once c > 0 and F_N > 0.
+    touch = jnp.where(corner_on, dyn.F_N_kv, -jnp.maximum(-y[1], -dyn.F_N_kv)) + hysteresis
+    finite_mu = jnp.isfinite(p.mu_corner)
+    mu_fn = jnp.where(finite_mu, p.mu_corner, 0.0) * dyn.F_N
+    corner = jnp.where(
+        stick_c,
+        jnp.where(finite_mu, mu_fn - jnp.abs(dyn.F_T), inf),
+        _sign(corner_mode) * dyn.v_c,
+    )
+    corner = jnp.where(corner_on, corner + hysteresis, inf)
+    has_floor_friction = floor_on & (p.mu_floor > 0)
+    floor = jnp.where(
+        floor_mode == FLOOR_STICK,
+        p.mu_floor * jnp.maximum(dyn.n, 0.0) - jnp.abs(dyn.F_x),
+        _sign(floor_mode) * dyn.v_f,
+    )
+    floor = jnp.where(has_floor_friction, floor + hysteresis, inf)
+    return jnp.stack([touch, corner, floor])
+
+
+def select_modes(
+    y: State, p: Groups, torque: Scalar, floor_on, corner_on
+) -> tuple[jax.Array, jax.Array]:
+    """The consistent (corner, floor) modes at state y: a contact slipping faster than
+    V_TOL slips on in that direction; one at rest sticks if its constraint force is inside
+    its friction cone, else it slips the way that force pushes it (two passes, so that each
+    contact sees the other's final mode)."""
+    v_c = (p.r - y[1]) * (y[2] - y[4])
+    k = kinematics(y, p)
+    v_f = k.jf00 * y[2] + k.jf01 * y[3] + y[4] * (k.rho * k.s + p.h)
+    slip_dir_c = jnp.where(v_c > 0, CORNER_SLIP_POS, CORNER_SLIP_NEG)
+    slip_dir_f = jnp.where(v_f > 0, FLOOR_SLIP_POS, FLOOR_SLIP_NEG)
+    corner = jnp.where(jnp.abs(v_c) > V_TOL, slip_dir_c, CORNER_STICK)
+    corner = jnp.where(corner_on, corner, CORNER_OFF).astype(jnp.int32)
+    floor_friction = floor_on & (p.mu_floor > 0)
+    floor = jnp.where(jnp.abs(v_f) > V_TOL, slip_dir_f, FLOOR_STICK)
+    floor = jnp.where(floor_friction, floor, FLOOR_SLIP_POS).astype(jnp.int32)
+
+    def check(_, modes):
+        corner, floor = modes
+        dyn = contact_dynamics(y, p, torque, floor_on, corner, floor)
+        over_c = (corner == CORNER_STICK) & (jnp.abs(dyn.F_T) > p.mu_corner * dyn.F_N)
+        corner = jnp.where(over_c, jnp.where(dyn.F_T > 0, CORNER_SLIP_POS, CORNER_SLIP_NEG), corner)
+        over_f = (floor == FLOOR_STICK) & (jnp.abs(dyn.F_x) > p.mu_floor * jnp.maximum(dyn.n, 0.0))
+        floor = jnp.where(over_f, jnp.where(dyn.F_x > 0, FLOOR_SLIP_NEG, FLOOR_SLIP_POS), floor)
+        floor = jnp.where(floor_friction, floor, FLOOR_SLIP_POS)
+        return corner.astype(jnp.int32), floor.astype(jnp.int32)
+
+    return jax.lax.fori_loop(0, 2, check, (corner, floor))
+
+
+def corner_impact(y: State, p: Groups) -> tuple[State, jax.Array]:
+    """The plastic tangential impact of a wheel that touches the corner again with
+    mu_corner = inf while slipping: the impulse along the corner's tangential constraint
+    that stops the slip (docs/model.md, "Contacts with friction"). Returns the new state
+    and the kinetic energy it took."""
+    k = kinematics(y, p)
+    m00 = k.jb00 * k.jb00 + k.jb10 * k.jb10 + p.I_mb2 * k.ja0 * k.ja0
+    m01 = k.jb00 * k.jb01 + k.jb10 * k.jb11 + p.I_mb2 * k.ja0 * k.ja1
+    m11 = k.jb01 * k.jb01 + k.jb11 * k.jb11 + p.I_mb2 * k.ja1 * k.ja1
+    minv_q = _inv2(m00, m01, m11)
+    rho = k.rho
+    w = (rho, 0.0 * rho, -rho)
+    mq = minv_q((w[0], w[1]))
+    mw = (mq[0], mq[1], w[2] / p.Jw_mb2)
+    v = rho * (y[2] - y[4])
+    lam = -v / (w[0] * mw[0] + w[2] * mw[2])
+    du = jnp.stack([mw[0], mw[1], mw[2]]) * lam
+    u = jnp.stack([y[2], y[3], y[4]])
+    u_new = u + du
+    u_new = u_new.at[2].set(u_new[0])  # exactly rolling (round-off)
+    # the kinetic energy it takes: (1/2) v^2 / (W M^-1 W^T)
+    loss = 0.5 * v * v / (w[0] * mw[0] + w[2] * mw[2])
+    return y.at[2:5].set(u_new), loss
+
+
+def contact_energy(y: State, p: Groups, floor_on, corner_on) -> jax.Array:
+    """Kinetic energy (with the wheel's spin J_w omega^2/2) + gravity + the springs of the
+    contacts that are on, over m g b."""
+    from .energy import radial_spring_energy
+    from .geometry import _rate, centre_of_mass, platform_angle
+
+    q, qd = y[:2], y[2:4]
+    vb = _rate(centre_of_mass, q, qd, p)
+    ad = _rate(platform_angle, q, qd, p)
+    delta = p.e - (p.r - y[1]) * jnp.sin(y[0])
+    return (
+        0.5 * jnp.sum(vb**2)
+        + 0.5 * p.I_mb2 * ad**2
+        + 0.5 * p.Jw_mb2 * y[4] ** 2
+        + centre_of_mass(q, p)[1]
+        + jnp.where(corner_on, radial_spring_energy(y[1], p), 0.0)
+        + jnp.where(floor_on, 0.5 * p.K_v * delta**2, 0.0)
+    )
+
+
+def floor_rest(p: Groups, iterations: int = 30) -> jax.Array:
+    """The wheel centre's height y_F of the cart standing at rest on the lower floor, away
+    from the corner, with no torque (vertical balance of weight and floor spring)."""
+
+    def dv(yf):  # d/dy_F of gravity + floor spring, the platform pivoting on the rear wheel
+        sa = yf - p.e
+        ca = jnp.sqrt(1.0 - sa * sa)
+        return 1.0 - p.cx_b - p.cy_b * sa / ca - p.K_v * (p.e - yf)
+
+    def newton(_, yf):
+        return yf - dv(yf) / jax.grad(dv)(yf)
+
+    return jax.lax.fori_loop(0, iterations, newton, p.e - (1.0 - p.cx_b) / p.K_v)
+
+
+def approach_state(p: Groups) -> State:
+    """The friction model's state at the instant a wheel rolling at v0 on the lower floor
+    first touches the corner (c = 0): the cart level at its floor rest height, moving as a
+    rigid body at v0 toward the step, the wheel rolling (omega = -v0/d)."""
+    yf = floor_rest(p)
+    r = p.r
+    xf = -jnp.sqrt(r * r - yf * yf)
+    v0 = p.v0_gb
+    th = jnp.arctan2(yf, xf)
+    thd = -yf * v0 / (r * r)
+    cd = -xf * v0 / r
+    om = -v0 / (yf + p.h)
+    z = jnp.zeros_like(th)
+    return jnp.stack([th, z, thd, cd, om, z, z, z, z, z, z])
