@@ -43,6 +43,24 @@ def _number(text):
     return v
 
 
+def _friction_coefficient(text: str) -> float:
+    """A friction coefficient: a number > 0, or inf (no slip)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0 (inf: no slip), got {text}")
+    return v
+
+
+def _non_negative(text: str) -> float:
+    v = _number(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
 def _add_design_args(p):
     p.add_argument("--cart", required=True, help="cart file (TOML, SI units)")
     p.add_argument("--step-height", required=True, type=_positive, help="step height h [m]")
@@ -70,6 +88,20 @@ def _add_design_args(p):
         "--clamp-floor",
         action="store_true",
         help="clamp the floor spring-damper force at zero (it cannot pull)",
+    )
+    p.add_argument(
+        "--mu",
+        type=_friction_coefficient,
+        help="Coulomb friction coefficient of the tire at both contacts, corner and floor "
+        "(friction model; default: no slip at the corner, a frictionless floor)",
+    )
+    p.add_argument("--mu-corner", type=_friction_coefficient, help="corner friction only")
+    p.add_argument("--mu-floor", type=_non_negative, help="floor friction only")
+    p.add_argument(
+        "--approach-speed",
+        type=_non_negative,
+        help="the wheel rolls into the corner at this speed [m/s] (default 0: it starts at "
+        "rest against the corner)",
     )
     p.add_argument("--rtol", type=_positive, default=1e-7, help="solver rtol (default 1e-7)")
 
@@ -329,11 +361,27 @@ def _design(args):
     from .engine.settings import SolverSettings, ThresholdSettings
     from .model.cart import load_cart, to_groups
 
-    cart = load_cart(args.cart, parse_set_options(args.set))
+    overrides = parse_set_options(args.set)
+    for key, value in (
+        ("corner_friction", args.mu),
+        ("floor_friction", args.mu),
+        ("corner_friction", args.mu_corner),
+        ("floor_friction", args.mu_floor),
+        ("approach_speed", args.approach_speed),
+    ):
+        if value is not None:
+            overrides[key] = value
+    cart = load_cart(args.cart, overrides)
     groups = to_groups(cart, args.step_height, clamp_floor=args.clamp_floor)
     if args.input == "ramp" and args.ramp_rate is None:
         raise UserError("--input ramp needs --ramp-rate [N m/s]")
-    solver = SolverSettings(rtol=args.rtol, atol=args.rtol * 1e-2)
+    solver = SolverSettings(rtol=args.rtol, atol=args.rtol * 1e-2).for_groups(groups)
+    if solver.friction and not cart.wheel_inertia > 0:
+        raise UserError(
+            f"{args.cart}: wheel_inertia must be > 0 with friction or an approach speed, got "
+            f"{cart.wheel_inertia:g} (a massless wheel would spin up at once when it slips; "
+            "the paper cart's wheel has about 8e-4 kg m^2: --set wheel_inertia=8e-4)"
+        )
     horizon = None if args.horizon is None else cart.units.to_nd(args.horizon, "time")
     thresholds = ThresholdSettings(
         tol=getattr(args, "tol", ThresholdSettings().tol), horizon=horizon
@@ -378,11 +426,29 @@ def cmd_torque(args: argparse.Namespace) -> int:
         "min_F_N_N": u.to_si(float(run.min_F_N), "force"),
         "status": STATUS_NAMES[int(th.status)],
         "groups": p.as_dict(),
+        "contact_model": solver.contact,
     }
+    if solver.friction:
+        out.update(
+            mu_corner=cart.corner_friction,
+            mu_floor=cart.floor_friction,
+            approach_speed_m_s=cart.approach_speed,
+            slip_time_corner_s=u.to_si(float(run.slip_time_corner), "time"),
+            slip_time_floor_s=u.to_si(float(run.slip_time_floor), "time"),
+            slip_distance_corner_m=u.to_si(float(run.slip_distance_corner), "length"),
+            slip_distance_floor_m=u.to_si(float(run.slip_distance_floor), "length"),
+            max_slip_speed_m_s=u.to_si(float(run.max_slip_speed), "velocity"),
+            n_slip_switches=int(run.n_slip_switches),
+            n_separations=int(run.n_separations),
+            slip_work_J=u.to_si(float(run.slip_work), "energy"),
+        )
     if args.input == "ramp":
         out["ramp_rate_Nm_s"] = args.ramp_rate
     if args.json:
-        clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
+        clean = {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in out.items()
+        }
         print(json.dumps(clean))
     else:
         _print_torque(args, cart, p, out)
@@ -405,9 +471,23 @@ def _print_torque(args: argparse.Namespace, cart: Any, p: Any, out: dict) -> Non
         f"  {at}: lift-off {out['t_liftoff_s']:.3f} s, top {out['t_top_s']:.3f} s "
         f"after the input starts, max mu_c {out['max_mu_c']:.2f}"
     )
+    if out["contact_model"] == "friction":
+        print(
+            f"  friction model: mu_corner {out['mu_corner']:g}, mu_floor {out['mu_floor']:g}, "
+            f"approach speed {out['approach_speed_m_s']:g} m/s"
+        )
+        print(
+            f"  {at}: the corner slips {out['slip_time_corner_s']:.3f} s "
+            f"({1e3 * out['slip_distance_corner_m']:.2f} mm), the floor "
+            f"{out['slip_time_floor_s']:.3f} s ({1e3 * out['slip_distance_floor_m']:.2f} mm); "
+            f"{out['n_slip_switches']} stick/slip switches, "
+            f"{out['n_separations']} corner separations"
+        )
+        return
     print(
         f"  assumes no slip at the corner: this climb needs mu_c up to {out['max_mu_c']:.2f} "
-        f"(a quasi-static climb needs {out['mu_min_quasi_static']:.2f})"
+        f"(a quasi-static climb needs {out['mu_min_quasi_static']:.2f}); --mu answers for "
+        "a given friction"
     )
 
 

@@ -120,8 +120,19 @@ class SlipCart:
         from tests.reference import Cart
 
         return Cart(
-            self.m, self.b, self.r, self.cx, self.cy, self.I, self.kc, self.kv, self.kd, pre,
-            self.g, clamp=clamp, jw=self.jw,
+            self.m,
+            self.b,
+            self.r,
+            self.cx,
+            self.cy,
+            self.I,
+            self.kc,
+            self.kv,
+            self.kd,
+            pre,
+            self.g,
+            clamp=clamp,
+            jw=self.jw,
         )
 
 
@@ -148,12 +159,36 @@ def _kin(y, P, h):
     bB = bF + up * ba - u * ad**2
     d = yF + h
     return dict(
-        th=th, c=c, thd=thd, cd=cd, w=w, rho=rho, xF=xF, yF=yF, vF=vF, JF=JF, bF=bF,
-        sa=sa, ca=ca, a=math.atan2(sa, ca), Ja=Ja, ad=ad, ba=ba, JB=JB, bB=bB,
-        yB=yF + u[1], vB=JB @ np.array([thd, cd]),
-        delta=e - yF, ddelta=-vF[1], d=d,
-        A_c=np.array([rho, 0.0, -rho]), adot_c=-cd * (thd - w), v_c=rho * (thd - w),
-        A_f=np.array([JF[0, 0], JF[0, 1], d]), adot_f=bF[0] + w * vF[1], v_f=vF[0] + w * d,
+        th=th,
+        c=c,
+        thd=thd,
+        cd=cd,
+        w=w,
+        rho=rho,
+        xF=xF,
+        yF=yF,
+        vF=vF,
+        JF=JF,
+        bF=bF,
+        sa=sa,
+        ca=ca,
+        a=math.atan2(sa, ca),
+        Ja=Ja,
+        ad=ad,
+        ba=ba,
+        JB=JB,
+        bB=bB,
+        yB=yF + u[1],
+        vB=JB @ np.array([thd, cd]),
+        delta=e - yF,
+        ddelta=-vF[1],
+        d=d,
+        A_c=np.array([rho, 0.0, -rho]),
+        adot_c=-cd * (thd - w),
+        v_c=rho * (thd - w),
+        A_f=np.array([JF[0, 0], JF[0, 1], d]),
+        adot_f=bF[0] + w * vF[1],
+        v_f=vF[0] + w * d,
     )
 
 
@@ -216,9 +251,20 @@ def _solve(y, P, h, torque, cm, fm):
     for i, key in enumerate(stick):
         f[key] = sol[3 + i]
     return dict(
-        k=k, qdd=qdd, F_N=F_N, n=n, N_c=N["c"], N_f=N["f"], F_T=-f["c"], F_x=f["f"],
-        f_c=f["c"], f_f=f["f"], v_c=k["v_c"], v_f=k["v_f"],
-        vd_c=float(A["c"] @ qdd + adot["c"]), vd_f=float(A["f"] @ qdd + adot["f"]),
+        k=k,
+        qdd=qdd,
+        F_N=F_N,
+        n=n,
+        N_c=N["c"],
+        N_f=N["f"],
+        F_T=-f["c"],
+        F_x=f["f"],
+        f_c=f["c"],
+        f_f=f["f"],
+        v_c=k["v_c"],
+        v_f=k["v_f"],
+        vd_c=float(A["c"] @ qdd + adot["c"]),
+        vd_f=float(A["f"] @ qdd + adot["f"]),
     )
 
 
@@ -377,8 +423,11 @@ def simulate(
     Returns dict(t_top, t_end, y_end, events=[(t, kind)], motor_work, friction_work,
     damper_work, switch_work, impulse_work, modes=[(t, corner_mode, floor_mode)], sol,
     energy_error). sol(t) -> y (5 states) on [0, t_end]; sol(t, full=True) adds the three work
-    integrals. The balance E(t_end) - E(0) = motor + friction + damper + switch works holds;
-    energy_error is its residual.
+    integrals. At an event instant with a plastic impact sol gives the state before it (but an
+    impact at t = 0 is already applied in sol(0)). max_step (default 1e-3 s) bounds the steps so
+    that a short bounce or slip reversal cannot hide inside one step.
+    The balance E(t_end) - E(0) = motor + friction + damper + switch works holds; energy_error
+    is its residual.
     """
     y = np.zeros(8)
     y[:5] = np.asarray(y0, dtype=float)[:5]
@@ -426,12 +475,10 @@ def simulate(
         return y, corner_on, modes
 
     prev = ("off" if not corner_on else None, "off" if not floor_on else None)
-    y, corner_on, modes = settle(
-        t, y, corner_on, floor_on, prev, ("fresh", "fresh"), {"c", "f"}
-    )
+    y, corner_on, modes = settle(t, y, corner_on, floor_on, prev, ("fresh", "fresh"), {"c", "f"})
     modes_log.append((t, *modes))
     t_top = None
-    last = (None, None, 0)
+    last_fired, repeats = None, 0
     n_events = 0
     while True:
         cm, fm = modes
@@ -444,7 +491,7 @@ def simulate(
 
         evs, kinds = [], []
 
-        def add(fun, direction, kind):
+        def add(fun, direction, kind, evs=evs, kinds=kinds):
             fun.terminal, fun.direction = True, direction
             evs.append(fun)
             kinds.append(kind)
@@ -469,20 +516,29 @@ def simulate(
                     add(cone, -1, (key, "slip-" if s > 0 else "slip+"))
             else:
                 sg = _sign(mode)
-                vel = (lambda tt, Y: _kin(Y, P, h)["v_c"]) if key == "c" else (
-                    lambda tt, Y: _kin(Y, P, h)["v_f"]
+                vel = (
+                    (lambda tt, Y: _kin(Y, P, h)["v_c"])
+                    if key == "c"
+                    else (lambda tt, Y: _kin(Y, P, h)["v_f"])
                 )
                 add(vel, -1 if sg > 0 else 1, (key, "zero"))
 
         sol = solve_ivp(
-            rhs, (t, t_end), y, method=method, events=evs, rtol=rtol, atol=atol,
-            dense_output=True, max_step=max_step,
+            rhs,
+            (t, t_end),
+            y,
+            method=method,
+            events=evs,
+            rtol=rtol,
+            atol=atol,
+            dense_output=True,
+            max_step=max_step,
         )
         if sol.t[-1] > t:
             segs.append((t, sol.t[-1], sol.sol, None))
         if sol.status == -1:
             raise RuntimeError(sol.message)
-        t_new, y_new = sol.t[-1], sol.y[:, -1].copy()
+        t_new, y_new = float(sol.t[-1]), sol.y[:, -1].copy()
         if sol.status == 0:
             t, y = t_new, y_new
             break
@@ -493,17 +549,16 @@ def simulate(
         ]
         if not fired:  # pragma: no cover - scipy should always report the terminal event
             raise RuntimeError("terminal stop without a reported event")
-        same = (fired[0], t_new)
-        if last[0] == fired[0] and t_new - (last[1] or 0.0) < 1e-12:
-            last = (fired[0], t_new, last[2] + 1)
-            if last[2] > 5:
-                raise RuntimeError(f"event {fired[0]} repeats at t = {t_new}")
-        else:
-            last = (*same, 0)
+        # guard: the same event firing again and again at one instant means a regime that
+        # leaves itself at once (a modelling inconsistency); stop loudly instead of looping
+        repeats = repeats + 1 if (fired == last_fired and t_new - t <= 1e-12) else 0
+        last_fired = fired
+        if repeats > 5:
+            raise RuntimeError(f"event {fired} repeats at t = {t_new}")
         t, y = t_new, y_new
         n_events += 1
         if "top" in fired:
-            t_top = t
+            t_top = float(t)
             events.append((t, "top"))
             break
         why = [None, None]
@@ -546,17 +601,17 @@ def simulate(
     balance = E1 - E0 - y[5] - y[6] - y[7] - switch_work
     return dict(
         t_top=t_top,
-        t_end=t,
+        t_end=float(t),
         y_end=y[:5].copy(),
         events=events,
-        motor_work=y[5],
-        friction_work=y[6],
-        damper_work=y[7],
+        motor_work=float(y[5]),
+        friction_work=float(y[6]),
+        damper_work=float(y[7]),
         switch_work=switch_work,
         impulse_work=impulse_work,
         modes=modes_log,
         sol=dense,
-        energy_error=balance,
+        energy_error=float(balance),
         corner_on=modes[0] != "off",
         floor_on=modes[1] != "off",
     )

@@ -203,6 +203,7 @@ class _Track(eqx.Module):
     t: jax.Array
     y: jax.Array
     extremes: Extremes
+    before: Extremes  # the extremes before the last step (an event may end the chunk in it)
 
 
 def _track(solver_state: tuple) -> _Track:
@@ -241,8 +242,9 @@ class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         return self.solver.error_order(terms)
 
     def init(self, terms, t0, t1, y0, args):
+        first = _diagnostics(t0, y0, args)
         track = _Track(
-            dt=jnp.asarray(t1 - t0), t=jnp.asarray(t0), y=y0, extremes=_diagnostics(t0, y0, args)
+            dt=jnp.asarray(t1 - t0), t=jnp.asarray(t0), y=y0, extremes=first, before=first
         )
         return self.solver.init(terms, t0, t1, y0, args), track
 
@@ -256,6 +258,7 @@ class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
             t=jnp.asarray(t1),
             y=y1,
             extremes=track.extremes.merge(_diagnostics(t1, y1, args)),
+            before=track.extremes,
         )
         return y1, err, dense, (inner, track), result
 
@@ -323,6 +326,7 @@ class _Segment(eqx.Module):
     floor_hit: jax.Array
     top_hit: jax.Array
     which: jax.Array  # the event that ended it (index into `_event_parts`), -1 for none
+    extremes: Extremes  # the running extremes of its accepted steps (up to its end)
     result: dfx.RESULTS
     solver_state: tuple
     controller_state: tuple
@@ -418,14 +422,25 @@ def _chunk(
         top_first = jnp.abs(_top_value(y_end)) <= jnp.abs(_floor_value(y_end, p, s.contact))
         floor_hit, top_hit = hit & ~top_first, hit & top_first
         which = jnp.where(floor_hit, 0, jnp.where(top_hit, 1, -1)).astype(jnp.int32)
+    extremes = track.extremes
+    if settings.friction:
+        # The step that holds the event ends past it, in modes that no longer hold there:
+        # its extremes are those before it and at the event.
+        at_event = track.before.merge(_diagnostics(t_end, y_end, args))
+        extremes = jax.tree.map(lambda a, b: jnp.where(hit, a, b), at_event, extremes)
+        inner, _ = sol.solver_state
+        solver_state = (inner, dataclasses.replace(track, extremes=extremes, before=extremes))
+    else:
+        solver_state = sol.solver_state
     return _Segment(
         t=t_end,
         y=y_end,
+        extremes=extremes,
         floor_hit=floor_hit,
         top_hit=top_hit,
         which=which,
         result=sol.result,
-        solver_state=sol.solver_state,
+        solver_state=solver_state,
         controller_state=sol.controller_state,
         steps=sol.stats["num_steps"],
         traj=traj,
@@ -660,7 +675,7 @@ def advance(
         n_switches=n_switches,
         t_liftoff=jnp.where(liftoff & jnp.isnan(s.t_liftoff), seg.t, s.t_liftoff),
         t_top=jnp.where(top, seg.t, s.t_top),
-        extremes=s.extremes.merge(track.extremes),
+        extremes=s.extremes.merge(seg.extremes),
         steps=s.steps + seg.steps.astype(jnp.int32),
         liftoff_torque=jnp.where(liftoff, torque_input(seg.t), s.liftoff_torque),
         max_switch_delta=jnp.where(

@@ -46,6 +46,18 @@ TRAJECTORY_COLUMNS = {
     "x_B": ("length", "x_B_m"),
     "y_B": ("length", "y_B_m"),
 }
+#: The friction model's extra columns (docs/model.md, "Contacts with friction").
+FRICTION_COLUMNS = {
+    "omega": ("angular_rate", "omega_rad_s"),
+    "corner_mode": ("none", "corner_mode"),
+    "floor_mode": ("none", "floor_mode"),
+    "F_x": ("force", "F_x_N"),
+    "v_corner": ("velocity", "v_corner_m_s"),
+    "v_floor": ("velocity", "v_floor_m_s"),
+}
+#: Names of the corner and floor modes in the columns `corner_mode` and `floor_mode`.
+CORNER_MODE_NAMES = ("stick", "slip+", "slip-", "off")
+FLOOR_MODE_NAMES = ("stick", "slip+", "slip-")
 
 
 @functools.partial(jax.jit, static_argnames="settings")
@@ -86,6 +98,50 @@ def _derived(t, y, contact, p, torque_input):
     return jax.vmap(one)(t, y, contact)
 
 
+@jax.jit
+def _derived_friction(t, y, contact, corner, floor_mode, p, torque_input):
+    from ..model.contact import CORNER_OFF, contact_dynamics, contact_energy
+
+    def one(t, y, contact, corner, floor_mode):
+        q = y[:2]
+        torque = applied_torque(p, torque_input, t)
+        dyn = contact_dynamics(y, p, torque, contact, corner, floor_mode)
+        theta = y[0]
+        b = centre_of_mass(q, p)
+        on = corner != CORNER_OFF
+        e_total = contact_energy(y, p, contact, on)
+        e_gravity = gravity_energy(y, p)
+        e_kinetic = contact_energy(y, p, False, False) - e_gravity
+        return dict(
+            t=t,
+            theta=theta,
+            c=y[1],
+            delta=floor_penetration(q, p),
+            contact=contact.astype(jnp.float64),
+            alpha=platform_angle(q, p),
+            torque=torque,
+            F_N=dyn.F_N,
+            F_T=dyn.F_T,
+            mu_c=jnp.where(dyn.F_N > 0, dyn.F_T / jnp.where(dyn.F_N > 0, dyn.F_N, 1.0), 0.0),
+            Fy_radial=dyn.F_N * jnp.sin(theta),
+            Fy_tangential=-dyn.F_T * jnp.cos(theta),
+            Fy_floor=dyn.n,
+            E_kinetic=e_kinetic,
+            E_spring=e_total - e_kinetic - e_gravity,
+            E_gravity=e_gravity,
+            x_B=b[0],
+            y_B=b[1],
+            omega=y[4],
+            corner_mode=corner.astype(jnp.float64),
+            floor_mode=floor_mode.astype(jnp.float64),
+            F_x=dyn.F_x,
+            v_corner=dyn.v_c,
+            v_floor=dyn.v_f,
+        )
+
+    return jax.vmap(one)(t, y, contact, corner, floor_mode)
+
+
 def trajectory(
     p: Groups,
     torque_input: Callable,
@@ -107,7 +163,7 @@ def trajectory(
     state = initial_state(p, torque_input, settings)
     ts, ys, flags = [], [], []
     while not bool(state.done):
-        contact = bool(state.contact)
+        contact = (bool(state.contact), int(state.corner), int(state.floor_mode))
         state, ((t_steps, y_steps), _) = _segment_with_steps(
             state, p, torque_input, horizon, settings
         )
@@ -120,17 +176,22 @@ def trajectory(
         first = np.sort(t_all.size - 1 - first)
         ts.append(t_all[first])
         ys.append(y_all[first])
-        flags.append(np.full(first.size, contact))
+        flags.append(np.tile(np.array(contact, dtype=np.int64), (first.size, 1)))
     if not ts:  # no equilibrium: nothing was integrated
-        ts, ys, flags = [np.zeros(1)], [np.asarray(state.y)[None]], [np.ones(1, bool)]
-    cols = _derived(
-        jnp.asarray(np.concatenate(ts)),
-        jnp.asarray(np.concatenate(ys)),
-        jnp.asarray(np.concatenate(flags)),
-        p,
-        torque_input,
-    )
-    df = pd.DataFrame({k: np.asarray(cols[k]) for k in TRAJECTORY_COLUMNS})
+        ts, ys = [np.zeros(1)], [np.asarray(state.y)[None]]
+        flags = [np.array([[1, int(state.corner), int(state.floor_mode)]])]
+    t_all, y_all, f_all = (jnp.asarray(np.concatenate(a)) for a in (ts, ys, flags))
+    contact = f_all[:, 0].astype(bool)
+    if settings.friction:
+        cols = _derived_friction(
+            t_all, y_all, contact, f_all[:, 1].astype(jnp.int32), f_all[:, 2].astype(jnp.int32),
+            p, torque_input,
+        )  # fmt: skip
+        names = {**TRAJECTORY_COLUMNS, **FRICTION_COLUMNS}
+    else:
+        cols = _derived(t_all, y_all, contact, p, torque_input)
+        names = TRAJECTORY_COLUMNS
+    df = pd.DataFrame({k: np.asarray(cols[k]) for k in names})
     df["contact"] = df["contact"].astype(bool)
     return df, final_result(state, p)
 
@@ -144,7 +205,8 @@ def trajectory_to_si(df: pd.DataFrame, units: Units, t_offset: float = 0.0) -> p
         t_offset: shifts time [s], e.g. 3.0 to match the paper's plots (step at 3 s).
     """
     out = pd.DataFrame()
-    for col, (kind, si_name) in TRAJECTORY_COLUMNS.items():
-        out[si_name] = units.to_si(df[col], kind)
+    for col, (kind, si_name) in {**TRAJECTORY_COLUMNS, **FRICTION_COLUMNS}.items():
+        if col in df:
+            out[si_name] = units.to_si(df[col], kind)
     out["t_s"] += t_offset
     return out

@@ -256,35 +256,95 @@ def event_parts(
     return jnp.stack([touch, corner, floor])
 
 
+def _slip_rates(y: State, p: Groups, dyn: ContactDynamics) -> tuple[jax.Array, jax.Array]:
+    """The rates of the slip speeds (v_c, v_f) at state y under dynamics dyn (at v = 0)."""
+    k = kinematics(y, p)
+    th_dd, c_dd, om_dot = dyn.acc[0], dyn.acc[1], dyn.acc[2]
+    vc_dot = -y[3] * (y[2] - y[4]) + k.rho * (th_dd - om_dot)
+    xf_dd = k.jf00 * th_dd + k.jf01 * c_dd + k.bf0
+    vf_dot = xf_dd + om_dot * (k.rho * k.s + p.h) + y[4] * k.yf_dot
+    return vc_dot, vf_dot
+
+
+#: The (corner, floor) modes a contact at rest may take, most sticking first.
+_CANDIDATES = jnp.array(
+    [
+        (CORNER_STICK, FLOOR_STICK),
+        (CORNER_SLIP_POS, FLOOR_STICK),
+        (CORNER_SLIP_NEG, FLOOR_STICK),
+        (CORNER_STICK, FLOOR_SLIP_POS),
+        (CORNER_STICK, FLOOR_SLIP_NEG),
+        (CORNER_SLIP_POS, FLOOR_SLIP_POS),
+        (CORNER_SLIP_POS, FLOOR_SLIP_NEG),
+        (CORNER_SLIP_NEG, FLOOR_SLIP_POS),
+        (CORNER_SLIP_NEG, FLOOR_SLIP_NEG),
+    ],
+    dtype=jnp.int32,
+)
+
+
 def select_modes(
     y: State, p: Groups, torque: Scalar, floor_on, corner_on
 ) -> tuple[jax.Array, jax.Array]:
-    """The consistent (corner, floor) modes at state y: a contact slipping faster than
-    V_TOL slips on in that direction; one at rest sticks if its constraint force is inside
-    its friction cone, else it slips the way that force pushes it (two passes, so that each
-    contact sees the other's final mode)."""
+    """The consistent (corner, floor) modes at state y (docs/model.md, "Events and mode
+    changes"). A contact slipping faster than V_TOL slips on in that direction. For the
+    contacts at rest every combination is tried, the most sticking first, and the first
+    consistent one is taken: each sticking contact's constraint force inside its friction
+    cone, each contact that starts to slip accelerating in its slip direction (the two
+    contacts are chosen together: one's slip changes the other's force). If none is
+    consistent (a degenerate point), the contacts are settled one after the other."""
     v_c = (p.r - y[1]) * (y[2] - y[4])
     k = kinematics(y, p)
     v_f = k.jf00 * y[2] + k.jf01 * y[3] + y[4] * (k.rho * k.s + p.h)
-    slip_dir_c = jnp.where(v_c > 0, CORNER_SLIP_POS, CORNER_SLIP_NEG)
-    slip_dir_f = jnp.where(v_f > 0, FLOOR_SLIP_POS, FLOOR_SLIP_NEG)
-    corner = jnp.where(jnp.abs(v_c) > V_TOL, slip_dir_c, CORNER_STICK)
-    corner = jnp.where(corner_on, corner, CORNER_OFF).astype(jnp.int32)
+    moving_c = jnp.abs(v_c) > V_TOL
+    moving_f = jnp.abs(v_f) > V_TOL
+    slip_c = jnp.where(v_c > 0, CORNER_SLIP_POS, CORNER_SLIP_NEG)
+    slip_f = jnp.where(v_f > 0, FLOOR_SLIP_POS, FLOOR_SLIP_NEG)
     floor_friction = floor_on & (p.mu_floor > 0)
-    floor = jnp.where(jnp.abs(v_f) > V_TOL, slip_dir_f, FLOOR_STICK)
-    floor = jnp.where(floor_friction, floor, FLOOR_SLIP_POS).astype(jnp.int32)
 
-    def check(_, modes):
+    def fixed(modes):
+        corner, floor = modes[0], modes[1]
+        corner = jnp.where(moving_c, slip_c, corner)
+        corner = jnp.where(corner_on, corner, CORNER_OFF)
+        floor = jnp.where(moving_f, slip_f, floor)
+        floor = jnp.where(floor_friction, floor, FLOOR_SLIP_POS)
+        return corner.astype(jnp.int32), floor.astype(jnp.int32)
+
+    def consistent(modes):
+        corner, floor = fixed(modes)
+        dyn = contact_dynamics(y, p, torque, floor_on, corner, floor)
+        vc_dot, vf_dot = _slip_rates(y, p, dyn)
+        ok_c = jnp.where(
+            corner == CORNER_STICK,
+            jnp.abs(dyn.F_T) <= p.mu_corner * dyn.F_N,
+            moving_c | (corner == CORNER_OFF) | (_sign(corner) * vc_dot >= 0),
+        )
+        ok_f = jnp.where(
+            floor == FLOOR_STICK,
+            jnp.abs(dyn.F_x) <= p.mu_floor * jnp.maximum(dyn.n, 0.0),
+            moving_f | ~floor_friction | (_sign(floor) * vf_dot >= 0),
+        )
+        return ok_c & ok_f
+
+    ok = jax.vmap(consistent)(_CANDIDATES)
+    first = jnp.argmax(ok)
+    chosen = fixed(_CANDIDATES[first])
+
+    def settle(_, modes):  # the fallback: make each violated stick slip, twice
         corner, floor = modes
         dyn = contact_dynamics(y, p, torque, floor_on, corner, floor)
         over_c = (corner == CORNER_STICK) & (jnp.abs(dyn.F_T) > p.mu_corner * dyn.F_N)
         corner = jnp.where(over_c, jnp.where(dyn.F_T > 0, CORNER_SLIP_POS, CORNER_SLIP_NEG), corner)
         over_f = (floor == FLOOR_STICK) & (jnp.abs(dyn.F_x) > p.mu_floor * jnp.maximum(dyn.n, 0.0))
         floor = jnp.where(over_f, jnp.where(dyn.F_x > 0, FLOOR_SLIP_NEG, FLOOR_SLIP_POS), floor)
-        floor = jnp.where(floor_friction, floor, FLOOR_SLIP_POS)
         return corner.astype(jnp.int32), floor.astype(jnp.int32)
 
-    return jax.lax.fori_loop(0, 2, check, (corner, floor))
+    fallback = jax.lax.fori_loop(0, 2, settle, fixed(_CANDIDATES[0]))
+    any_ok = jnp.any(ok)
+    return (
+        jnp.where(any_ok, chosen[0], fallback[0]).astype(jnp.int32),
+        jnp.where(any_ok, chosen[1], fallback[1]).astype(jnp.int32),
+    )
 
 
 def corner_impact(y: State, p: Groups) -> tuple[State, jax.Array]:

@@ -18,6 +18,7 @@ _GROUP_SI = (
     ("I_mb2", "pitch_inertia_kg_m2", "pitch_inertia"),
     ("Jw_mb2", "wheel_inertia_kg_m2", "wheel_inertia"),
     ("preload_mgb", "preload_Nm", "preload"),
+    ("v0_gb", "approach_speed_m_s", "approach_speed"),
 )
 #: Result columns that get an SI twin, where present: (column, SI column, kind).
 _RESULT_SI = (
@@ -28,6 +29,13 @@ _RESULT_SI = (
     ("t_top", "t_top_s", "time"),
     ("max_compression", "max_compression_m", "length"),
     ("min_F_N", "min_F_N_N", "force"),
+    # the friction model's outputs
+    ("slip_time_corner", "slip_time_corner_s", "time"),
+    ("slip_time_floor", "slip_time_floor_s", "time"),
+    ("slip_distance_corner", "slip_distance_corner_m", "length"),
+    ("slip_distance_floor", "slip_distance_floor_m", "length"),
+    ("max_slip_speed", "max_slip_speed_m_s", "velocity"),
+    ("slip_work", "slip_work_J", "energy"),
 )
 
 

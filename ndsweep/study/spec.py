@@ -47,6 +47,8 @@ KINDS = ("min_torque", "climb_map", "static")
 #: ratio of the rigid static torque).
 TORQUE_AXES = ("T_mgb", "T_ratio")
 AXES = GROUP_NAMES + TORQUE_AXES
+#: Axes in SI units (they need a cart): their group, and the kind of quantity.
+SI_AXES = {"step_height": ("h_r", "length"), "approach_speed": ("v0_gb", "velocity")}
 _TOP_KEYS = {"kind", "title", "description", "base", "grid", "input", "solver", "run", "plot"}
 _BASE_KEYS = {"cart", "step_height", "groups", "clamp_floor"}
 _THRESHOLD_KEYS = {"horizon", "horizon_s", "tol", "bracket", "clamp_floor"}
@@ -149,7 +151,8 @@ def _axis_values(name, spec, source):
     else:
         raise UserError(f"{where}: expected a list or a linspace/logspace table")
     for v in vals:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        bad = isinstance(v, bool) or not isinstance(v, (int, float))
+        if bad or not (math.isfinite(v) or (name == "mu_corner" and v == math.inf)):
             raise UserError(f"{where}: {v!r} is not a finite number")
     return np.asarray(vals, dtype=float)
 
@@ -180,12 +183,26 @@ def check_group_values(name: str, values: object, source: str) -> None:
         bad = [x for x in v.ravel() if not effect.is_valid(float(x))]
         if bad:
             raise UserError(f"{where} {effect.valid_text}, got {bad[0]:g}")
-    if name in ("D", "preload_mgb", "Jw_mb2") and np.any(v < 0):
+    if name in ("D", "preload_mgb", "Jw_mb2", "mu_floor", "v0_gb") and np.any(v < 0):
         raise UserError(f"{where} must be >= 0, got {v[v < 0][0]:g}")
+    if name == "mu_corner" and np.any(~(v > 0)):
+        raise UserError(f"{where} must be > 0 (inf: no slip), got {v[~(v > 0)][0]:g}")
     if name == "cx_b" and np.any(v >= 1):
         raise UserError(f"{where} must be < 1 (centre of mass ahead of the rear wheel)")
     if name in TORQUE_AXES and np.any(v <= 0):
         raise UserError(f"{where} must be positive")
+
+
+def check_friction_inertia(groups: dict, settings: SolverSettings, source: str) -> None:
+    """The friction model needs a wheel with spin inertia: a massless wheel would spin up
+    at once the moment it slips (UserError otherwise)."""
+    jw = np.asarray(groups.get("Jw_mb2", OPTIONAL_GROUPS["Jw_mb2"]), dtype=float)
+    if settings.friction and np.any(~(jw > 0)):
+        raise UserError(
+            f"{source}: wheel_inertia (group Jw_mb2) must be > 0 with friction or an approach "
+            f"speed, got {jw[~(jw > 0)].ravel()[0]:g} (a massless wheel would spin up at once "
+            "when it slips; the paper cart's wheel has about 8e-4 kg m^2)"
+        )
 
 
 def _read_toml(path: Path) -> tuple[str, dict]:
@@ -212,9 +229,10 @@ def _table(data: dict, name: str, allowed: set[str] | None, source: str) -> dict
 def _parse_grid(grid_t: dict, source: str) -> dict[str, np.ndarray]:
     """[grid]: the axes (a step_height axis, in metres, stays under its own name)."""
     for name in grid_t:
-        if name not in AXES and name != "step_height":
+        if name not in AXES and name not in SI_AXES:
             raise UserError(
-                f"{source}: unknown grid axis '{name}' (known: {', '.join(AXES)}, step_height)"
+                f"{source}: unknown grid axis '{name}' (known: {', '.join(AXES)}, "
+                f"{', '.join(SI_AXES)})"
             )
     return {name: _axis_values(name, spec, source) for name, spec in grid_t.items()}
 
@@ -234,11 +252,15 @@ def _base_from_cart(
     if isinstance(h, bool) or not isinstance(h, (int, float)):
         raise UserError(f"{source}: [base] step_height must be a number")
     base = to_groups(cart, float(h)).as_dict()
+    axes = {**axes}
+    if "approach_speed" in axes:  # m/s, with a cart: a v0_gb axis
+        if "v0_gb" in axes:
+            raise UserError(f"{source}: grid has both approach_speed and v0_gb; give one")
+        axes["v0_gb"] = cart.units.to_nd(axes.pop("approach_speed"), "velocity")
     if "step_height" in axes:  # metres, with a cart: an h_r axis
         if "h_r" in axes:
             raise UserError(f"{source}: grid has both step_height and h_r; give one")
         # as the last axis (whatever its place in the file), over the wheel radius
-        axes = {**axes}
         axes["h_r"] = axes.pop("step_height") / cart.wheel_radius
     return base, cart, axes
 
@@ -249,16 +271,19 @@ def _base_from_groups(base_t: dict, axes: dict, kind: str, source: str) -> dict[
     if not isinstance(groups_t, dict):
         raise UserError(f"{source}: [base] needs 'cart' or a [base.groups] table")
     _check_unknown(groups_t, set(GROUP_NAMES), "[base.groups]", source)
-    if "step_height" in axes:
-        raise UserError(f"{source}: a step_height axis needs a cart; use h_r")
+    for name, (group, _) in SI_AXES.items():
+        if name in axes:
+            raise UserError(f"{source}: a {name} axis needs a cart; use {group}")
     needed = ("h_r", "b_r", "cx_b") if kind == "static" else GROUP_NAMES
     base = {}
     for name in GROUP_NAMES:
         if name in groups_t:
             v = groups_t[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            bad = isinstance(v, bool) or not isinstance(v, (int, float))
+            if bad or not (math.isfinite(v) or (name == "mu_corner" and v == math.inf)):
                 raise UserError(
-                    f"{source}: [base.groups] {name} must be a finite number, got {v!r}"
+                    f"{source}: [base.groups] {name} must be a finite number"
+                    f"{' or inf' if name == 'mu_corner' else ''}, got {v!r}"
                 )
             base[name] = float(v)
         elif name in OPTIONAL_GROUPS and name not in axes:
@@ -384,6 +409,9 @@ def load_study(path: str | Path) -> Study:
     settings, thresholds, clamp = _parse_solver(solver_t, cart, source)
     if base_t.get("clamp_floor") or clamp:
         base["clamp_floor"] = 1.0
+    if kind != "static":
+        settings = settings.for_groups({**base, **axes})
+        check_friction_inertia({**base, **axes}, settings, source)
     return Study(
         kind=kind,
         title=str(data.get("title", path.stem)),

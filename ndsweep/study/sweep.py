@@ -21,6 +21,7 @@ import pyarrow as pa
 from tqdm.auto import tqdm
 
 from ..engine.batch import ramp_thresholds, run_batch, step_thresholds
+from ..engine.integrate import FRICTION_FIELDS
 from ..engine.status import STATUS_NAMES
 from ..errors import UserError
 from ..model.groups import GROUP_NAMES
@@ -78,7 +79,8 @@ def compute_chunk(study: Study, grid: dict, input_type: str, index: np.ndarray) 
         cols["min_torque_lower_mgb"] = th.lower
         status, run = th.status, th.run
     cols["status"] = np.asarray(STATUS_NAMES, dtype=object)[status]
-    for field in _RUN_FIELDS:
+    fields = _RUN_FIELDS + (FRICTION_FIELDS if study.settings.friction else ())
+    for field in fields:
         cols[field] = np.asarray(getattr(run, field))
     return pd.DataFrame(cols)
 
