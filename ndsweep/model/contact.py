@@ -237,7 +237,7 @@ def event_parts(
     stick_c = corner_mode == CORNER_STICK
     inf = jnp.inf
     # on: separates when F_N falls to 0; off: touches again once c > 0 and F_N > 0.
-    touch = jnp.where(corner_on, dyn.F_N_kv, -jnp.maximum(-y[1], -dyn.F_N_kv)) + hysteresis
+    touch = jnp.where(corner_on, dyn.F_N_kv, jnp.maximum(-y[1], -dyn.F_N_kv)) + hysteresis
     finite_mu = jnp.isfinite(p.mu_corner)
     mu_fn = jnp.where(finite_mu, p.mu_corner, 0.0) * dyn.F_N
     corner = jnp.where(
