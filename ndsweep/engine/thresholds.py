@@ -181,7 +181,7 @@ def _min_climb_torque_friction(run, lo, hi, thresholds: ThresholdSettings) -> Th
     not everything above a threshold. So the search first scans SCAN_LEVELS levels evenly
     up to the top and takes the lowest that climbs, then bisects between it and the level
     below it, to `tol` of the static torque."""
-    levels = lo + (hi - lo) * jnp.arange(1, SCAN_LEVELS + 1) / SCAN_LEVELS
+    levels = lo + (hi - lo) * jnp.arange(1.0, SCAN_LEVELS + 1) / SCAN_LEVELS
 
     def scan(k, carry):
         first, best, top = carry

@@ -1,0 +1,330 @@
+"""The friction model (docs/model.md, "Contacts with friction"): against an independent
+SI reference written from the model's statement alone (tests/reference_slip.py), its limit
+cases (no slip, quasi-static rigid climb, standing start), a closed-form slip, the energy
+balance and the friction law at every accepted step."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+import ndsweep
+from ndsweep.engine.integrate import advance, final_result, initial_state, simulate_jit
+from ndsweep.engine.settings import SolverSettings
+from ndsweep.engine.status import STATUS_NAMES
+from ndsweep.engine.thresholds import min_climb_torque_jit, ramp_threshold_jit
+from ndsweep.engine.trajectory import trajectory
+from ndsweep.model import contact as fm
+from ndsweep.model.inputs import step_input
+from ndsweep.model.static import rigid_min_friction, static_torque
+
+from . import reference as ref
+from . import reference_slip as rs
+from .helpers import H_HIGH, H_LOW, PAPER_CART
+
+JW = 8e-4  # kg m^2, the paper cart's wheel (studies/wheel_inertia.py)
+FRICTION = SolverSettings(contact="friction", energy_stop=False)
+ROLLING = SolverSettings(energy_stop=False)
+HORIZON = ndsweep.DEFAULT_HORIZON
+
+
+@pytest.fixture(scope="module")
+def wheel_cart():
+    return ndsweep.load_cart(PAPER_CART).replace(wheel_inertia=JW)
+
+
+def _groups(cart, h, **groups):
+    return ndsweep.to_groups(cart, h).replace(**groups)
+
+
+def _slip_cart(cart, mu_c, mu_f):
+    return rs.SlipCart(
+        cart.mass,
+        cart.wheelbase,
+        cart.wheel_radius,
+        cart.cm_behind,
+        cart.cm_above,
+        cart.pitch_inertia,
+        cart.k_radial,
+        cart.k_vertical,
+        cart.damping,
+        cart.wheel_inertia,
+        mu_c,
+        mu_f,
+        cart.gravity,
+    )
+
+
+def _standing_start(cart, h):
+    """The rest state under the preload, from the independent no-slip reference."""
+    th, c = ref.equilibrium(ref.Cart.of(cart), h)[:2]
+    return np.array([th, c, 0.0, 0.0, 0.0])
+
+
+def _rolling_start(cart, h, v0):
+    """The state at which a cart rolling at v0 first touches the corner, derived here in SI:
+    the front wheel's centre at its floor rest height (vertical balance of weight and floor
+    spring, the platform pivoting on the rear wheel), |CF| = r, moving at v0 horizontally."""
+    m, b, r, g = cart.mass, cart.wheelbase, cart.wheel_radius, cart.gravity
+    e = r - h
+
+    def balance(yf):  # d(gravity + floor spring)/dy_F at rest
+        sa = (yf - e) / b
+        ca = math.sqrt(1 - sa * sa)
+        return m * g * (1 - cart.cm_behind / b - cart.cm_above / b * sa / ca) - cart.k_vertical * (
+            e - yf
+        )
+
+    yf = brentq(balance, e - 0.01, e)
+    xf = -math.sqrt(r * r - yf * yf)
+    return np.array([math.atan2(yf, xf), 0.0, -yf * v0 / r**2, -xf * v0 / r, -v0 / (yf + h)])
+
+
+CASES = {
+    # both contacts slip in turn, the floor pushes the wheel into the corner at first
+    "mu 0.8 both, 16 mm, 4.5 N m": dict(h=H_HIGH, mu_c=0.8, mu_f=0.8, torque=4.5, v0=0.0),
+    # the corner slips, the wheel spins up and gives its energy back to the climb
+    "mu_c 0.8, 8.42 mm, 2.3 N m": dict(h=H_LOW, mu_c=0.8, mu_f=0.0, torque=2.3, v0=0.0),
+    # rolling in at 0.2 m/s: slip at the touch, a separation and a second touch
+    "approach 0.2 m/s, mu 0.8": dict(h=H_HIGH, mu_c=0.8, mu_f=0.8, torque=4.5, v0=0.2),
+    # no slip at the corner, the floor takes traction and slips
+    "mu_c inf, mu_f 0.6": dict(h=H_HIGH, mu_c=math.inf, mu_f=0.6, torque=4.2, v0=0.0),
+}
+
+
+@pytest.fixture(scope="module")
+def runs(wheel_cart):
+    """ndsweep's run of each case."""
+    u = wheel_cart.units
+    out = {}
+    for name, c in CASES.items():
+        p = _groups(
+            wheel_cart,
+            c["h"],
+            mu_corner=c["mu_c"],
+            mu_floor=c["mu_f"],
+            v0_gb=u.to_nd(c["v0"], "velocity"),
+        )
+        out[name] = simulate_jit(p, step_input(u.to_nd(c["torque"], "torque")), HORIZON, FRICTION)
+    return out
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_against_independent_reference(name, wheel_cart, runs):
+    """The time to the top agrees with the independent SI reference (its own derivation,
+    mode choice and events, scipy DOP853 at rtol 1e-10) to 1e-5."""
+    c = CASES[name]
+    cart = wheel_cart
+    if c["v0"] > 0:
+        y0 = _rolling_start(cart, c["h"], c["v0"])
+    else:
+        y0 = _standing_start(cart, c["h"])
+    P = _slip_cart(cart, c["mu_c"], c["mu_f"])
+    out = rs.simulate(P, c["h"], lambda t: c["torque"], y0, 1.0, rtol=1e-10, atol=1e-12)
+    r = runs[name]
+    assert out["t_top"] is not None and bool(r.climbed)
+    t_top = float(r.t_top) * cart.units.time
+    assert t_top == pytest.approx(out["t_top"], rel=1e-5)
+
+
+def test_cases_exercise_every_switch(runs):
+    """The cases above cover stick/slip switches at both contacts and a separation (so
+    that the reference comparison and the energy balance cover them too)."""
+    assert all(int(r.n_slip_switches) > 0 for r in runs.values())
+    assert any(int(r.n_separations) > 0 for r in runs.values())
+    assert any(float(r.slip_time_floor) > 0 for r in runs.values())
+    assert any(float(r.slip_time_corner) > 0 for r in runs.values())
+
+
+def test_energy_balance_closes(runs):
+    """E(t) - E(0) = drive + damper + slip work - separation and impact losses, to 1e-6
+    m g b, and slip only dissipates."""
+    for name, r in runs.items():
+        assert abs(float(r.energy_residual)) < 1e-6, name
+        assert float(r.slip_work) >= 0, name
+
+
+def test_friction_law_at_every_step(wheel_cart):
+    """|F_T| <= mu_c F_N and |F_x| <= mu_f N at every accepted step (1e-9 relative), F_N >= 0,
+    and a sticking contact does not slide."""
+    c = CASES["approach 0.2 m/s, mu 0.8"]
+    u = wheel_cart.units
+    p = _groups(wheel_cart, c["h"], mu_corner=0.8, mu_floor=0.8, v0_gb=u.to_nd(0.2, "velocity"))
+    df, run = trajectory(p, step_input(u.to_nd(4.5, "torque")), HORIZON, FRICTION)
+    assert bool(run.climbed) and int(run.n_separations) > 0
+    assert (df.F_N >= 0).all()
+    assert (df.F_T.abs() <= 0.8 * df.F_N * (1 + 1e-9) + 1e-15).all()
+    n = np.maximum(df.Fy_floor, 0.0)
+    assert (df.F_x.abs() <= 0.8 * n * (1 + 1e-9) + 1e-15).all()
+    off = df.corner_mode == fm.CORNER_OFF
+    assert off.any() and (df.F_N[off] == 0).all() and (df.F_T[off] == 0).all()
+    stuck = df.corner_mode == fm.CORNER_STICK
+    assert stuck.any() and (df.v_corner[stuck].abs() < 1e-9).all()
+    floor_stuck = df.contact & (df.floor_mode == fm.FLOOR_STICK)
+    assert floor_stuck.any() and (df.v_floor[floor_stuck].abs() < 1e-7).all()
+
+
+def test_no_slip_limit_is_the_rolling_model(wheel_cart):
+    """mu_corner = inf, a frictionless floor and a standing start: the friction model is
+    the rolling model (with J_w): equal top times to 1e-6 and the same thresholds."""
+    u = wheel_cart.units
+    for h in (H_LOW, H_HIGH):
+        p = ndsweep.to_groups(wheel_cart, h)
+        for torque in (3.0, 4.0, 5.0):
+            ti = step_input(u.to_nd(torque, "torque"))
+            a = simulate_jit(p, ti, HORIZON, ROLLING)
+            b = simulate_jit(p, ti, HORIZON, FRICTION)
+            assert bool(a.climbed) == bool(b.climbed)
+            if bool(a.climbed):
+                assert float(b.t_top) == pytest.approx(float(a.t_top), rel=1e-6)
+            assert int(b.n_slip_switches) == 0 and float(b.slip_time_corner) == 0
+        ta = min_climb_torque_jit(p, ROLLING)
+        tb = min_climb_torque_jit(p, FRICTION)
+        tol = 1e-4 * float(static_torque(p.h_r, p.b_r, p.cx_b))
+        assert abs(float(ta.torque) - float(tb.torque)) <= tol
+
+
+def test_quasi_static_rigid_limit(wheel_cart):
+    """A very stiff tire on a slow ramp: with mu_c just above the rigid wheel's least
+    friction |cot theta_0| it climbs at the no-slip threshold; just below, it slips and
+    cannot climb."""
+    stiff = wheel_cart.replace(
+        k_radial=20 * wheel_cart.k_radial, k_vertical=20 * wheel_cart.k_vertical
+    )
+    p = ndsweep.to_groups(stiff, H_HIGH)
+    mu0 = float(rigid_min_friction(p.h_r))
+    rate = 0.01 * float(static_torque(p.h_r, p.b_r, p.cx_b))
+    no_slip = ramp_threshold_jit(p, rate, FRICTION)
+    above = ramp_threshold_jit(p.replace(mu_corner=1.03 * mu0), rate, FRICTION)
+    below = ramp_threshold_jit(p.replace(mu_corner=0.97 * mu0), rate, FRICTION)
+    assert bool(no_slip.run.climbed) and bool(above.run.climbed)
+    assert float(above.torque) == pytest.approx(float(no_slip.torque), rel=1e-3)
+    assert float(above.run.slip_time_corner) > 0  # it did slip, and still climbed
+    assert not bool(below.run.climbed)
+    assert STATUS_NAMES[int(below.status)] == "slips"
+
+
+def _run_from(p, y, corner, floor_mode, horizon, torque=0.0):
+    """Run the friction model from a given state and modes (the engine's own loop)."""
+    ti = step_input(torque)
+    s = initial_state(p, ti, FRICTION)
+    y = jnp.asarray(y)
+    s = dataclasses.replace(
+        s,
+        y=y,
+        corner=jnp.array(corner, jnp.int32),
+        floor_mode=jnp.array(floor_mode, jnp.int32),
+        energy0=fm.contact_energy(y, p, True, corner != fm.CORNER_OFF),
+        done=jnp.array(False),
+        restart=jnp.array(True),
+    )
+    step = jax.jit(lambda s: advance(s, p, ti, horizon, FRICTION, False)[0])
+    while not bool(s.done):
+        s = step(s)
+    return final_result(s, p)
+
+
+def _spun_wheel(cart, w0):
+    """(groups, state): the cart at rest on the floor away from the corner, its wheel spun
+    backwards at w0 [rad/s]."""
+    p = ndsweep.to_groups(cart, H_HIGH)
+    yf = float(fm.floor_rest(p))
+    xf = -1.2 * float(p.r)  # the tire is clear of the corner
+    y = np.zeros(fm.FRICTION_STATE)
+    y[0], y[1] = math.atan2(yf, xf), float(p.r) - math.hypot(xf, yf)
+    y[4] = cart.units.to_nd(w0, "angular_rate")
+    return p, y
+
+
+def test_wheel_spun_on_the_floor_closed_form(wheel_cart):
+    """A wheel spun backwards on the floor, away from the corner, with no torque: the floor's
+    friction mu N decelerates the spin, J_w omega' = -mu N d, until the wheel rolls, after
+    t* = omega_0 d / (mu N (d^2/J_w + 1/m)) (the cart is pushed back too). A light wheel
+    (J_w = 8e-6 kg m^2) stops slipping before the load on the floor changes: the closed form
+    holds to 1e-3. With the paper's wheel the load shifts during the slip; there the engine
+    matches the independent reference."""
+    light = wheel_cart.replace(floor_friction=0.5, wheel_inertia=8e-6)
+    u = light.units
+    p, y = _spun_wheel(light, 20.0)
+    run = _run_from(p, y, fm.CORNER_OFF, fm.FLOOR_SLIP_POS, 1.0)
+    t_slip = float(run.slip_time_floor) * u.time
+    d = (float(fm.floor_rest(p)) + float(p.h)) * light.wheelbase
+    n_floor = light.k_vertical * (float(p.e) - float(fm.floor_rest(p))) * light.wheelbase
+    t_star = 20.0 * d / (0.5 * n_floor * (d * d / light.wheel_inertia + 1 / light.mass))
+    assert t_slip == pytest.approx(t_star, rel=1e-3)
+    assert int(run.n_slip_switches) == 1  # slip -> stick once, then it rolls
+
+    cart = wheel_cart.replace(floor_friction=0.5)
+    p, y = _spun_wheel(cart, 20.0)
+    run = _run_from(p, y, fm.CORNER_OFF, fm.FLOOR_SLIP_POS, 1.0)
+    P = _slip_cart(cart, math.inf, 0.5)
+    y_si = np.array([y[0], y[1] * cart.wheelbase, 0.0, 0.0, 20.0])
+    out = rs.simulate(P, H_HIGH, lambda t: 0.0, y_si, 0.02, rtol=1e-11, atol=1e-13)
+    t_ref = out["modes"][1][0]  # the first change of modes: the floor sticks
+    assert float(run.slip_time_floor) * cart.units.time == pytest.approx(t_ref, rel=1e-5)
+
+
+def test_approach_speed_lowers_the_torque(wheel_cart):
+    """The minimum step torque does not grow with the approach speed at small v0 (as the
+    paper says), and a rolling start at v0 -> 0 with no preload is the standing start
+    with no preload (both touch the corner at rest with no force)."""
+    u = wheel_cart.units
+    base = _groups(wheel_cart, H_HIGH, mu_corner=1.2, mu_floor=1.2)
+    speeds = (1e-6, 0.02, 0.05, 0.1)
+    torques = [
+        float(min_climb_torque_jit(base.replace(v0_gb=u.to_nd(v, "velocity")), FRICTION).torque)
+        for v in speeds
+    ]
+    assert all(np.isfinite(torques))
+    assert all(b <= a for a, b in zip(torques, torques[1:], strict=False)), torques
+    assert torques[-1] < torques[0] - 0.05 / u.torque  # and it does lower it
+    no_pre = base.replace(preload_mgb=0.0)
+    standing = min_climb_torque_jit(no_pre, FRICTION)
+    creeping = min_climb_torque_jit(no_pre.replace(v0_gb=u.to_nd(1e-6, "velocity")), FRICTION)
+    tol = 2e-4 * float(static_torque(base.h_r, base.b_r, base.cx_b))
+    assert abs(float(standing.torque) - float(creeping.torque)) <= tol
+
+
+def test_slips_status_in_a_search(wheel_cart):
+    """At 16 mm with mu = 0.5 no torque in the bracket climbs and the tire slipped: status
+    `slips`, not `no_climb_in_bracket`; the no-slip search of the same design finds one."""
+    p = _groups(wheel_cart, H_HIGH, mu_corner=0.5, mu_floor=0.5)
+    th = min_climb_torque_jit(p, FRICTION)
+    assert STATUS_NAMES[int(th.status)] == "slips" and math.isnan(float(th.torque))
+    assert (
+        STATUS_NAMES[int(min_climb_torque_jit(ndsweep.to_groups(wheel_cart, H_HIGH)).status)]
+        == "ok"
+    )
+
+
+def _cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "ndsweep.cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ("--mu", "0"),
+        ("--mu-corner", "-0.5"),
+        ("--approach-speed", "-1"),
+        ("--set", "wheel_inertia=-1"),
+        ("--set", "corner_friction=0"),
+        ("--mu", "0.8"),  # the paper cart's wheel is massless: friction needs J_w > 0
+    ],
+)
+def test_bad_friction_input_is_one_line(extra):
+    r = _cli("torque", "--cart", str(PAPER_CART), "--step-height", "0.016", *extra)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    # argparse's refusals print the usage first; the error itself is one line
+    assert r.stderr.strip().splitlines()[-1].startswith("ndsweep")
