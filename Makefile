@@ -22,7 +22,7 @@ demo: $(STAMP)
 
 # Every shipped study, results and pictures under results/.
 studies: $(STAMP)
-	for s in fig2 fig7 table2 design_map climb_map; do \
+	for s in fig2 fig7 table2 design_map climb_map friction_map fig7_friction approach; do \
 		$(VENV)/bin/ndsweep run studies/$$s.toml --out results/$$s.parquet \
 			--plot results/$$s.png --no-progress || exit 1; done
 	$(VENV)/bin/ndsweep discover studies/data/table2.csv --cart studies/paper_cart.toml \

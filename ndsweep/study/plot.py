@@ -76,6 +76,10 @@ LABELS = {
     "static_torque_mgb": r"$T_{static}/(mgb)$",
     "min_torque_mgb": r"$T_{min}/(mgb)$",
     "max_mu_c": r"max $\mu_c$ needed",
+    "mu_corner": r"$\mu$ (corner)",
+    "mu_floor": r"$\mu$ (floor)",
+    "v0_gb": r"$v_0/\sqrt{gb}$",
+    "slip_time_corner": r"time slipping at the corner $t\sqrt{g/b}$",
 }
 
 
@@ -83,7 +87,7 @@ def _fixed_title(meta, used):
     base = meta.get("base", {})
     fixed = [
         f"{k}={base[k]:.4g}"
-        for k in ("h_r", "b_r", "cx_b", "cy_b", "K", "K_v", "D", "I_mb2", "preload_mgb")
+        for k in ("h_r", "b_r", "cx_b", "cy_b", "K", "K_v", "D", "I_mb2", "preload_mgb", "Jw_mb2")
         if k not in used and k in base and base[k] == base[k]
     ]
     return meta.get("title", "") + ("\n" + ", ".join(fixed) if fixed else "")
@@ -96,11 +100,33 @@ def _save(fig: Figure, path: PathLike) -> Figure:
 
 
 def plot_curves(
-    df: pd.DataFrame, meta: dict, x: str, hue: str | None, y: str, path: PathLike
+    df: pd.DataFrame,
+    meta: dict,
+    x: str,
+    hue: str | None,
+    y: str,
+    path: PathLike,
+    facet: str | None = None,
 ) -> Figure:
-    """Curves of y against x, one per hue value, with the static torque dashed."""
-    fig = Figure(figsize=(7.5, 5))
-    ax = fig.subplots()
+    """Curves of y against x, one per hue value, with the static torque dashed; one panel
+    per value of `facet` (sharing the y axis), if given."""
+    panels = [(None, df)] if facet is None else list(df.groupby(facet, sort=True))[::-1]
+    fig = Figure(figsize=(6.0 * len(panels) if facet else 7.5, 5))
+    axes = fig.subplots(1, len(panels), squeeze=False, sharey=True)[0]
+    for ax, (fv, sub) in zip(axes, panels, strict=True):
+        _draw_curves(ax, sub, x, hue, y)
+        if facet is not None:
+            name = LABELS.get(facet, facet)
+            ax.set_title(f"{name} = {fv:g}" + (" (no slip)" if np.isinf(fv) else ""), fontsize=10)
+    fixed = _fixed_title(meta, {x, hue, facet})
+    if facet is None:
+        axes[0].set_title(fixed, fontsize=9)
+    else:
+        fig.suptitle(fixed, fontsize=9)
+    return _save(fig, path)
+
+
+def _draw_curves(ax, df: pd.DataFrame, x: str, hue: str | None, y: str) -> None:
     groups = [(None, df)] if hue is None else list(df.groupby(hue, sort=True))
     inputs = sorted(df["input"].unique()) if "input" in df else [None]
     for i, (hv, sub) in enumerate(groups):
@@ -128,8 +154,6 @@ def plot_curves(
     ax.set_ylabel(LABELS.get(y, y))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title(_fixed_title(meta, {x, hue}), fontsize=9)
-    return _save(fig, path)
 
 
 def plot_maps(
@@ -227,13 +251,16 @@ def plot_result(
         if y2 is None:
             raise UserError("a map needs two varying axes (--x and --y)")
         fields = ["min_torque_mgb", "max_mu_c"] if kind == "min_torque" else ["static_torque_mgb"]
+        if kind == "min_torque" and "slip_time_corner" in df:  # the friction model
+            fields = ["min_torque_mgb", "slip_time_corner"]
         return plot_maps(df, meta, x, y2, fields, path)
-    hue = hue or defaults.get("hue") or next((a for a in axes if a != x), None)
+    facet = defaults.get("facet")
+    hue = hue or defaults.get("hue") or next((a for a in axes if a not in (x, facet)), None)
     value = y or ("min_torque_mgb" if kind == "min_torque" else "static_torque_mgb")
-    others = [a for a in axes if a not in (x, hue)]
+    others = [a for a in axes if a not in (x, hue, facet)]
     if others:
         raise UserError(
             f"axes {', '.join(others)} also vary: choose --x and --hue, or run a "
             f"study that fixes them"
         )
-    return plot_curves(df, meta, x, hue, value, path)
+    return plot_curves(df, meta, x, hue, value, path, facet=facet)

@@ -48,14 +48,21 @@ KINDS = ("min_torque", "climb_map", "static")
 TORQUE_AXES = ("T_mgb", "T_ratio")
 AXES = GROUP_NAMES + TORQUE_AXES
 #: Axes in SI units (they need a cart): their group, and the kind of quantity.
-SI_AXES = {"step_height": ("h_r", "length"), "approach_speed": ("v0_gb", "velocity")}
+SI_AXES = {
+    "step_height": ("h_r", "length"),
+    "approach_speed": ("v0_gb", "velocity"),
+    "wheel_inertia": ("Jw_mb2", "inertia"),
+}
+#: An axis that sets two groups at once: the tire's friction at both contacts.
+#: (mu = inf stands for the no-slip model: a corner that cannot slip, a frictionless floor.)
+TIED_AXES = {"mu": ("mu_corner", "mu_floor")}
 _TOP_KEYS = {"kind", "title", "description", "base", "grid", "input", "solver", "run", "plot"}
 _BASE_KEYS = {"cart", "step_height", "groups", "clamp_floor"}
 _THRESHOLD_KEYS = {"horizon", "horizon_s", "tol", "bracket", "clamp_floor"}
 _SOLVER_KEYS = {f.name for f in dataclasses.fields(SolverSettings)} | _THRESHOLD_KEYS
 _INPUT_KEYS = {"type", "ramp_rate", "ramp_rate_Nm_s"}
 _RUN_KEYS = {"chunk_size"}
-_PLOT_KEYS = {"style", "x", "y", "hue"}
+_PLOT_KEYS = {"style", "x", "y", "hue", "facet"}
 DEFAULT_CHUNK_SIZE = 256
 
 
@@ -76,6 +83,8 @@ class Study:
         thresholds: threshold search and horizon settings.
         chunk_size: grid points per compiled call.
         plot: defaults for `ndsweep plot`.
+        tied: groups that follow an axis (group -> axis): a `mu` axis sets both the corner's
+            and the floor's friction coefficient, and is stored as the `mu_corner` axis.
     """
 
     kind: str
@@ -90,6 +99,7 @@ class Study:
     thresholds: ThresholdSettings
     chunk_size: int
     plot: dict[str, str]
+    tied: dict[str, str] = dataclasses.field(default_factory=dict)
 
     @property
     def n_points(self) -> int:
@@ -112,8 +122,11 @@ class Study:
         """The batched groups of the grid points `index` of the flattened `grid`."""
         cols = {}
         for name in GROUP_NAMES:
-            if name in grid:
-                cols[name] = np.asarray(grid[name][index], dtype=float)
+            source = self.tied.get(name, name)
+            if source in grid:
+                cols[name] = np.asarray(grid[source][index], dtype=float)
+                if name != source:  # mu = inf is the no-slip model: a frictionless floor
+                    cols[name] = np.where(np.isinf(cols[name]), OPTIONAL_GROUPS[name], cols[name])
             else:
                 cols[name] = np.full(index.size, self.base[name])
         cols["clamp_floor"] = np.full(index.size, self.base.get("clamp_floor", 0.0))
@@ -152,7 +165,7 @@ def _axis_values(name, spec, source):
         raise UserError(f"{where}: expected a list or a linspace/logspace table")
     for v in vals:
         bad = isinstance(v, bool) or not isinstance(v, (int, float))
-        if bad or not (math.isfinite(v) or (name == "mu_corner" and v == math.inf)):
+        if bad or not (math.isfinite(v) or (name in ("mu_corner", "mu") and v == math.inf)):
             raise UserError(f"{where}: {v!r} is not a finite number")
     return np.asarray(vals, dtype=float)
 
@@ -229,10 +242,10 @@ def _table(data: dict, name: str, allowed: set[str] | None, source: str) -> dict
 def _parse_grid(grid_t: dict, source: str) -> dict[str, np.ndarray]:
     """[grid]: the axes (a step_height axis, in metres, stays under its own name)."""
     for name in grid_t:
-        if name not in AXES and name not in SI_AXES:
+        if name not in AXES and name not in SI_AXES and name not in TIED_AXES:
             raise UserError(
                 f"{source}: unknown grid axis '{name}' (known: {', '.join(AXES)}, "
-                f"{', '.join(SI_AXES)})"
+                f"{', '.join(SI_AXES)}, {', '.join(TIED_AXES)})"
             )
     return {name: _axis_values(name, spec, source) for name, spec in grid_t.items()}
 
@@ -253,10 +266,12 @@ def _base_from_cart(
         raise UserError(f"{source}: [base] step_height must be a number")
     base = to_groups(cart, float(h)).as_dict()
     axes = {**axes}
-    if "approach_speed" in axes:  # m/s, with a cart: a v0_gb axis
-        if "v0_gb" in axes:
-            raise UserError(f"{source}: grid has both approach_speed and v0_gb; give one")
-        axes["v0_gb"] = cart.units.to_nd(axes.pop("approach_speed"), "velocity")
+    for name in ("approach_speed", "wheel_inertia"):  # SI, with a cart: a group axis
+        group, kind = SI_AXES[name]
+        if name in axes:
+            if group in axes:
+                raise UserError(f"{source}: grid has both {name} and {group}; give one")
+            axes[group] = cart.units.to_nd(axes.pop(name), kind)
     if "step_height" in axes:  # metres, with a cart: an h_r axis
         if "h_r" in axes:
             raise UserError(f"{source}: grid has both step_height and h_r; give one")
@@ -369,7 +384,7 @@ def _parse_run(run_t: dict, source: str) -> int:
 
 
 def _parse_plot(plot_t: dict, axes: dict, source: str) -> dict[str, str]:
-    for key in ("x", "y", "hue"):
+    for key in ("x", "y", "hue", "facet"):
         if key in plot_t and plot_t[key] not in axes:
             raise UserError(f"{source}: [plot] {key} = '{plot_t[key]}' is not a grid axis")
     return dict(plot_t)
@@ -399,10 +414,19 @@ def load_study(path: str | Path) -> Study:
         raise UserError(f"{source}: 'kind' must be one of {', '.join(KINDS)}, got {kind!r}")
     base_t = _table(data, "base", _BASE_KEYS, source)
     axes = _parse_grid(_table(data, "grid", None, source), source)
+    tied: dict[str, str] = {}
+    for name, (lead, follower) in TIED_AXES.items():
+        if name in axes:
+            if lead in axes or follower in axes:
+                raise UserError(f"{source}: grid has '{name}' and {lead} or {follower}; give one")
+            axes = {(lead if k == name else k): v for k, v in axes.items()}
+            tied[follower] = lead
     if "cart" in base_t:
         base, cart, axes = _base_from_cart(base_t, axes, path, source)
     else:
         base, cart = _base_from_groups(base_t, axes, kind, source), None
+    for follower in tied:
+        base[follower] = float("nan")
     _check_axes(kind, base, axes, source)
     types, rate = _parse_input(_table(data, "input", _INPUT_KEYS, source), kind, cart, source)
     solver_t = _table(data, "solver", _SOLVER_KEYS, source)
@@ -410,8 +434,13 @@ def load_study(path: str | Path) -> Study:
     if base_t.get("clamp_floor") or clamp:
         base["clamp_floor"] = 1.0
     if kind != "static":
-        settings = settings.for_groups({**base, **axes})
-        check_friction_inertia({**base, **axes}, settings, source)
+        grid_groups = {
+            **base,
+            **axes,
+            **{f: np.nan_to_num(axes[lead], posinf=0.0) for f, lead in tied.items()},
+        }
+        settings = settings.for_groups(grid_groups)
+        check_friction_inertia(grid_groups, settings, source)
     return Study(
         kind=kind,
         title=str(data.get("title", path.stem)),
@@ -425,4 +454,5 @@ def load_study(path: str | Path) -> Study:
         thresholds=thresholds,
         chunk_size=_parse_run(_table(data, "run", _RUN_KEYS, source), source),
         plot=_parse_plot(_table(data, "plot", _PLOT_KEYS, source), axes, source),
+        tied=tied,
     )
