@@ -201,6 +201,58 @@ def memory(tmp, sizes):
     return out
 
 
+def friction_cost(n):
+    """The friction model's cost per trajectory against the rolling model's, on the same
+    torques (3 to 6 N m, 16 mm, the paper cart with its wheel's J_w = 8e-4 kg m^2, 3 s),
+    both without the energy stop (the friction model has none): no slip (mu = inf, through
+    the friction model: it must agree with the rolling model on every climbed flag) and
+    mu = 0.8 at corner and floor."""
+    cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml").replace(wheel_inertia=8e-4)
+    u = cart.units
+    p = ndsweep.to_groups(cart, 0.016)
+    horizon = u.to_nd(3.0, "time")
+    levels = u.to_nd(np.random.default_rng(1).uniform(3.0, 6.0, n), "torque")
+    rolling = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL, energy_stop=False)
+    friction = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL, energy_stop=False, contact="friction")
+    cases = {
+        "rolling": (p, rolling),
+        "friction, mu = inf": (p, friction),
+        "friction, mu = 0.8": (p.replace(mu_corner=0.8, mu_floor=0.8), friction),
+    }
+    out = {}
+    for name, (groups, settings) in cases.items():
+        batch = jax.tree.map(lambda x, groups=groups: np.full(n, x), groups)
+        run = ndsweep.run_batch(batch, levels, np.full(n, horizon), settings, block=n)  # compile
+        t0 = time.perf_counter()
+        run = ndsweep.run_batch(batch, levels, np.full(n, horizon), settings, block=n)
+        per = (time.perf_counter() - t0) / n
+        out[name] = dict(
+            seconds_per_trajectory=per,
+            climbed_fraction=float(np.mean(run.climbed)),
+            mean_steps=float(np.mean(run.steps)),
+            climbed=np.asarray(run.climbed),
+        )
+    agree = float(np.mean(out["rolling"]["climbed"] == out["friction, mu = inf"]["climbed"]))
+    base = out["rolling"]["seconds_per_trajectory"]
+    rows = []
+    for name, r in out.items():
+        rows.append(
+            dict(
+                model=name,
+                seconds_per_trajectory=r["seconds_per_trajectory"],
+                cost_vs_rolling=r["seconds_per_trajectory"] / base,
+                climbed_fraction=r["climbed_fraction"],
+                mean_steps=r["mean_steps"],
+            )
+        )
+        print(
+            f"{name:20s}: {r['seconds_per_trajectory'] * 1e3:7.3f} ms/trajectory, "
+            f"{r['seconds_per_trajectory'] / base:5.2f}x rolling, {r['mean_steps']:.0f} steps, "
+            f"{100 * r['climbed_fraction']:.1f} % climb"
+        )
+    return dict(batch=n, climbed_agreement_no_slip=agree, rows=rows)
+
+
 def main():
     quick = "--quick" in sys.argv
     ndsweep.configure()  # before the first JAX computation: one CPU device per core
@@ -216,6 +268,7 @@ def main():
             throughput=throughput(
                 [1, 16, 256, 2048] if not quick else [1, 64], 24 if not quick else 6
             ),
+            friction=friction_cost(2048 if not quick else 64),
             fig7=fig7_times(tmp),
             memory=memory(tmp, [10_000, 100_000] if not quick else [2_500]),
         )
@@ -237,6 +290,20 @@ def main():
         f"\nfig7 study: cold {result['fig7']['cold_seconds']:.1f} s, warm "
         f"{result['fig7']['warm_seconds']:.1f} s"
     )
+    f = result["friction"]
+    print(
+        f"\n| model (batch {f['batch']}, energy stop off) | ms / trajectory | cost vs rolling | "
+        f"steps | climb |"
+    )
+    print("|---|---|---|---|---|")
+    for r in f["rows"]:
+        print(
+            f"| {r['model']} | {r['seconds_per_trajectory'] * 1e3:.3f} | "
+            f"{r['cost_vs_rolling']:.2f}x | {r['mean_steps']:.0f} | "
+            f"{100 * r['climbed_fraction']:.1f} % |"
+        )
+    agree = 100 * f["climbed_agreement_no_slip"]
+    print(f"no-slip friction model agrees with rolling on {agree:.1f} % of the climbed flags")
     for m in result["memory"]:
         print(
             f"climb map, {m['points']} points: peak RSS {m['peak_rss_MB']:.0f} MB, "

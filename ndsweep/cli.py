@@ -217,6 +217,12 @@ def _add_fit_commands(sub: Any) -> None:
             + (" (default: k_vertical)" if name == "discover" else ", e.g. k_vertical,k_radial"),
         )
         p.add_argument("--sd", type=_positive, help="torque sd [N m] for rows without one")
+        p.add_argument(
+            "--set",
+            action="append",
+            metavar="KEY=VALUE",
+            help="override a cart key (repeatable), e.g. --set wheel_inertia=8e-4",
+        )
         if name == "discover":
             p.add_argument(
                 "--effects",
@@ -281,7 +287,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from .calibration.discover import calibrate
     from .model.cart import load_cart
 
-    cart = load_cart(args.cart)
+    cart = load_cart(args.cart, parse_set_options(args.set))
     free = _keys(args.free, "--free")
     rep = calibrate(args.data, cart, free, sd=args.sd)
     f = rep.fit
@@ -304,7 +310,7 @@ def cmd_discover(args: argparse.Namespace) -> int:
     from .model.cart import load_cart
     from .model.effects import get_effect
 
-    cart = load_cart(args.cart)
+    cart = load_cart(args.cart, parse_set_options(args.set))
     free = _keys(args.free, "--free")
     effects = _keys(args.effects, "--effects") if args.effects else None
     for e in effects or []:

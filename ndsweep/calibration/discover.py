@@ -227,6 +227,11 @@ def discover(
             f"({len(free) + 1}: {', '.join(free)} and the effect's)"
         )
     say = log or (lambda _: None)
+    if "corner_slip" in effects and not cart.wheel_inertia > 0:
+        effects.remove("corner_slip")
+        say("corner_slip left out: it needs the wheel's spin inertia (cart key wheel_inertia)")
+        if not effects:
+            raise UserError("corner_slip needs the cart's wheel_inertia > 0")
     say("calibrating the baseline")
     base = fit(rows, cart, list(free), "baseline", settings)
     cands = []

@@ -28,13 +28,18 @@ class Param:
     log: bool
     grid: tuple[float, ...]  # in u
     step: float  # forward-difference step in u
+    inverse: bool = False  # u = 1/value (an effect whose neutral value is inf)
 
     def value(self, u: float) -> float:
         """The cart key's value at fit coordinate u."""
+        if self.inverse:
+            return math.inf if u <= 0 else 1.0 / float(u)
         return self.start * math.exp(u) if self.log else float(u)
 
     def sigma(self, u: float, su: float) -> float:
         """The value's 1-sigma uncertainty, from u's uncertainty su."""
+        if self.inverse:
+            return math.inf if u <= 0 else float(su / (u * u))
         return float(self.value(u) * su if self.log else su)
 
     @property
@@ -48,6 +53,10 @@ def make_param(cart: Cart, key: str) -> Param:
     neutral value, within its registry bounds). UserError for a key that cannot be fitted."""
     if key in EFFECT_BY_KEY:
         e = EFFECT_BY_KEY[key]
+        if e.inverse:  # fit coordinate 1/value: the neutral inf is 0
+            lo, hi = sorted(1.0 / b for b in e.bounds)
+            grid = tuple(1.0 / g for g in e.grid)
+            return Param(key, 0.0, lo, hi, False, grid, 0.02 * (hi - lo), inverse=True)
         span = e.bounds[1] - e.bounds[0]
         return Param(key, e.neutral, *e.bounds, False, e.grid, 0.02 * span)
     if key not in FIT_KEYS:

@@ -45,11 +45,12 @@ def predict(
         if not idx:
             continue
         p = stack([to_groups(carts[i], heights[i]) for i in idx])
+        settings_k = settings.for_groups(p)  # the friction model where a row needs it
         if kind == "step":
-            th = step_thresholds(p, settings, thresholds, block=BLOCK)
+            th = step_thresholds(p, settings_k, thresholds, block=BLOCK)
         else:
             rate = np.array([carts[i].units.to_nd(rates[i], "torque_rate") for i in idx])
-            th = ramp_thresholds(p, rate, settings, thresholds, block=BLOCK)
+            th = ramp_thresholds(p, rate, settings_k, thresholds, block=BLOCK)
         out[idx] = np.array(
             [carts[i].units.to_si(t, "torque") for i, t in zip(idx, th.torque, strict=True)]
         )

@@ -26,6 +26,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
+from jax.typing import ArrayLike
 
 from ..model import contact as fm
 from ..model.energy import radial_spring_energy
@@ -57,7 +58,7 @@ def _friction(y: jax.Array) -> bool:
     return y.shape[-1] == fm.FRICTION_STATE
 
 
-def _field(t, y, args: Args):
+def _field(t: ArrayLike, y: State, args: Args) -> State:
     """dy/dt of either model."""
     if not _friction(y):
         return vector_field(t, y, args)
@@ -276,7 +277,7 @@ def _top_value(y):
     return y[0] - jnp.pi / 2
 
 
-def _event_parts(t, y, args: Args, hysteresis) -> jax.Array:
+def _event_parts(t: ArrayLike, y: State, args: Args, hysteresis: float) -> jax.Array:
     """Every event's value (each positive inside the regime): floor contact, top, and, in
     the friction model, the corner on/off, corner stick/slip and floor stick/slip."""
     p, contact = args.groups, args.contact
@@ -548,7 +549,9 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
     return _with_energy_stop(s, p, settings)
 
 
-def _friction_start(p: Groups, torque_input: Callable, y_rest: State, ok_rest: jax.Array):
+def _friction_start(
+    p: Groups, torque_input: Callable, y_rest: State, ok_rest: jax.Array
+) -> tuple[State, jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
     """The friction model's start: at rest against the corner under the preload (v0 = 0,
     the rolling model's equilibrium, the floor carrying no tangential force), or rolling
     into the corner at v0 (`ndsweep.model.contact.approach_state`). Returns (y0, ok, corner

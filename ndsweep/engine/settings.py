@@ -70,7 +70,7 @@ class SolverSettings:
         """Whether runs use the friction model."""
         return self.contact == "friction"
 
-    def for_groups(self, groups) -> SolverSettings:
+    def for_groups(self, groups: object) -> SolverSettings:
         """These settings, with the contact model the designs `groups` need (the friction
         model, without the energy stop, if any design has friction or an approach speed)."""
         from ..model.groups import needs_friction_model

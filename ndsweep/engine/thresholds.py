@@ -9,6 +9,7 @@ horizon of every run follows `ThresholdSettings`.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -48,8 +49,8 @@ def min_climb_torque(
     horizon: Scalar | None = None,
 ) -> Threshold:
     """Minimum step torque that climbs, by bisection between the preload (assumed not to
-    climb) and `thresholds.bracket` times the rigid static torque, to `thresholds.tol` of
-    the static torque.
+    climb; 0 for a rolling approach, v0 > 0) and `thresholds.bracket` times the rigid static
+    torque, to `thresholds.tol` of the static torque.
 
     **Arguments:**
         p: the groups of one design.
@@ -68,7 +69,8 @@ def min_climb_torque(
         >>> float(th.torque) * cart.units.torque  # N m
     """
     t_static = static_torque(p.h_r, p.b_r, p.cx_b)
-    lo = p.preload_mgb
+    # A rolling approach holds no preload before the touch: its search starts from 0.
+    lo = jnp.where(p.v0_gb > 0, 0.0, p.preload_mgb) if settings.friction else p.preload_mgb
     hi = thresholds.bracket * t_static
     if horizon is None:
         horizon = thresholds.step_horizon_for(p)
@@ -175,7 +177,12 @@ def _not_climbed_status(r: RunResult) -> jax.Array:
     return jnp.where(r.status == Status.OK, why, r.status).astype(jnp.int32)
 
 
-def _min_climb_torque_friction(run, lo, hi, thresholds: ThresholdSettings) -> Threshold:
+def _min_climb_torque_friction(
+    run: Callable[[jax.Array], RunResult],
+    lo: jax.Array,
+    hi: jax.Array,
+    thresholds: ThresholdSettings,
+) -> Threshold:
     """The friction model's minimum step torque. With slip, more torque can spin the wheel
     instead of lifting it: the torques that climb may be a window below the bracket's top,
     not everything above a threshold. So the search first scans SCAN_LEVELS levels evenly

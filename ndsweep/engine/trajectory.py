@@ -180,16 +180,16 @@ def trajectory(
     if not ts:  # no equilibrium: nothing was integrated
         ts, ys = [np.zeros(1)], [np.asarray(state.y)[None]]
         flags = [np.array([[1, int(state.corner), int(state.floor_mode)]])]
-    t_all, y_all, f_all = (jnp.asarray(np.concatenate(a)) for a in (ts, ys, flags))
-    contact = f_all[:, 0].astype(bool)
+    t_cat, y_cat, f_all = (jnp.asarray(np.concatenate(a)) for a in (ts, ys, flags))
+    contact_all = f_all[:, 0].astype(bool)
     if settings.friction:
         cols = _derived_friction(
-            t_all, y_all, contact, f_all[:, 1].astype(jnp.int32), f_all[:, 2].astype(jnp.int32),
+            t_cat, y_cat, contact_all, f_all[:, 1].astype(jnp.int32), f_all[:, 2].astype(jnp.int32),
             p, torque_input,
         )  # fmt: skip
         names = {**TRAJECTORY_COLUMNS, **FRICTION_COLUMNS}
     else:
-        cols = _derived(t_all, y_all, contact, p, torque_input)
+        cols = _derived(t_cat, y_cat, contact_all, p, torque_input)
         names = TRAJECTORY_COLUMNS
     df = pd.DataFrame({k: np.asarray(cols[k]) for k in names})
     df["contact"] = df["contact"].astype(bool)

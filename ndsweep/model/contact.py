@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from ..types import Scalar, State
 from .groups import Groups
@@ -197,7 +198,12 @@ def contact_dynamics(
 
 
 def friction_rates(
-    y: State, p: Groups, torque: Scalar, floor_on, corner_mode, floor_mode
+    y: State,
+    p: Groups,
+    torque: Scalar,
+    floor_on: jax.Array,
+    corner_mode: jax.Array,
+    floor_mode: jax.Array,
 ) -> tuple[State, ContactDynamics]:
     """dy/dt of the friction model's state, and the dynamics it came from."""
     dyn = contact_dynamics(y, p, torque, floor_on, corner_mode, floor_mode)
@@ -224,9 +230,9 @@ def event_parts(
     y: State,
     p: Groups,
     torque: Scalar,
-    floor_on,
-    corner_mode,
-    floor_mode,
+    floor_on: jax.Array,
+    corner_mode: jax.Array,
+    floor_mode: jax.Array,
     hysteresis: float,
 ) -> jax.Array:
     """The friction model's contact events, each positive inside the current modes and
@@ -284,7 +290,7 @@ _CANDIDATES = jnp.array(
 
 
 def select_modes(
-    y: State, p: Groups, torque: Scalar, floor_on, corner_on
+    y: State, p: Groups, torque: Scalar, floor_on: jax.Array, corner_on: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """The consistent (corner, floor) modes at state y (docs/model.md, "Events and mode
     changes"). A contact slipping faster than V_TOL slips on in that direction. For the
@@ -372,7 +378,7 @@ def corner_impact(y: State, p: Groups) -> tuple[State, jax.Array]:
     return y.at[2:5].set(u_new), loss
 
 
-def contact_energy(y: State, p: Groups, floor_on, corner_on) -> jax.Array:
+def contact_energy(y: State, p: Groups, floor_on: ArrayLike, corner_on: ArrayLike) -> jax.Array:
     """Kinetic energy (with the wheel's spin J_w omega^2/2) + gravity + the springs of the
     contacts that are on, over m g b."""
     from .energy import radial_spring_energy

@@ -21,9 +21,11 @@ read them here. At the neutral values the model is exactly the paper's.
   k_c c (1 + beta c/r) in compression: a stiffer tire near the corner stores and returns
   less energy, which raises the step thresholds slightly (it needs large beta to show).
 
-`corner_slip` (corner friction limited to mu F_N) is not in the library: the model's
-corner is a pin joint (rolling without slip), and letting it slip needs a third degree of
-freedom (the tangential position of the contact), not a change of a force law.
+- `corner_slip` (`corner_friction`, mu_corner > 0): the tire may slip on the step corner,
+  its tangential force limited to mu F_N (docs/model.md, "Contacts with friction"; the
+  floor stays frictionless, as in the paper's model). Neutral: mu = inf, no slip. It is
+  fitted in 1/mu (0 is no slip), and needs the cart's wheel spin inertia (wheel_inertia
+  > 0): `discover` leaves it out, with a note, for a massless wheel.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ class Effect:
         grid: the coarse grid a fit starts from (neutral first).
         valid: the physical range (lowest, highest), the same for the key and the group.
         open_low: the lowest value itself is excluded (an efficiency of 0 is not a drive).
+        inverse: fits work in 1/value (for a coefficient whose neutral value is inf).
     """
 
     name: str
@@ -60,6 +63,7 @@ class Effect:
     grid: tuple[float, ...]
     valid: tuple[float, float] = (0.0, math.inf)
     open_low: bool = False
+    inverse: bool = False  # fitted in 1/value (a neutral value of inf is 0 there)
 
     @property
     def valid_text(self) -> str:
@@ -115,6 +119,17 @@ EFFECTS: dict[str, Effect] = {
             (0.0, 200.0),
             (40.0, 80.0),
             (0.0, 25.0, 50.0, 100.0, 180.0),
+        ),
+        Effect(
+            "corner_slip",
+            "corner_friction",
+            "mu_corner",
+            math.inf,
+            (0.3, math.inf),
+            (0.6, 1.2),
+            (math.inf, 2.0, 1.2, 0.9, 0.7),
+            open_low=True,
+            inverse=True,
         ),
     )
 }

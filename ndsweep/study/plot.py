@@ -4,6 +4,7 @@ display, no global state); each function saves its figure and returns it."""
 from __future__ import annotations
 
 from os import PathLike as _PathLike
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -84,7 +85,10 @@ LABELS = {
 
 
 def _fixed_title(meta, used):
-    base = meta.get("base", {})
+    base = dict(meta.get("base", {}))
+    for k, v in meta.get("axes", {}).items():  # a one-value axis fixes its group too
+        if len(v) == 1:
+            base[k] = float(v[0])
     fixed = [
         f"{k}={base[k]:.4g}"
         for k in ("h_r", "b_r", "cx_b", "cy_b", "K", "K_v", "D", "I_mb2", "preload_mgb", "Jw_mb2")
@@ -126,7 +130,7 @@ def plot_curves(
     return _save(fig, path)
 
 
-def _draw_curves(ax, df: pd.DataFrame, x: str, hue: str | None, y: str) -> None:
+def _draw_curves(ax: Any, df: pd.DataFrame, x: str, hue: str | None, y: str) -> None:
     groups = [(None, df)] if hue is None else list(df.groupby(hue, sort=True))
     inputs = sorted(df["input"].unique()) if "input" in df else [None]
     for i, (hv, sub) in enumerate(groups):
