@@ -222,6 +222,7 @@ def _run_from(p, y, corner, floor_mode, horizon, torque=0.0):
         y=y,
         corner=jnp.array(corner, jnp.int32),
         floor_mode=jnp.array(floor_mode, jnp.int32),
+        event_mask=jnp.ones(3, bool),
         energy0=fm.contact_energy(y, p, True, corner != fm.CORNER_OFF),
         done=jnp.array(False),
         restart=jnp.array(True),

@@ -34,7 +34,7 @@ from ..model.equilibrium import equilibrium
 from ..model.geometry import floor_penetration
 from ..model.groups import Groups
 from ..model.inputs import applied_torque
-from ..model.physics import accelerations, corner_forces, vector_field
+from ..model.physics import accelerations, corner_forces, radial_spring, vector_field
 from ..types import Scalar, State
 from .energy_stop import EnergyStop, cannot_climb, energy_stop_setup
 from .settings import SolverSettings
@@ -51,6 +51,7 @@ class Args(NamedTuple):
     contact: jax.Array
     corner: jax.Array = jnp.array(0, jnp.int32)
     floor_mode: jax.Array = jnp.array(0, jnp.int32)
+    event_mask: jax.Array = jnp.ones(3, bool)  # the friction model's contact events in play
 
 
 def _friction(y: jax.Array) -> bool:
@@ -287,6 +288,7 @@ def _event_parts(t: ArrayLike, y: State, args: Args, hysteresis: float) -> jax.A
         contact_parts = fm.event_parts(
             y, p, torque, contact, args.corner, args.floor_mode, hysteresis
         )
+        contact_parts = jnp.where(args.event_mask, contact_parts, jnp.inf)
         return jnp.concatenate([jnp.stack(parts), contact_parts])
     return jnp.stack(parts)
 
@@ -350,7 +352,7 @@ def _chunk(
     long the lanes of a vmapped batch wait for each other (a batch resynchronises at every
     chunk, not at every lane's floor-contact switch).
     """
-    args = Args(p, torque_input, s.contact, s.corner, s.floor_mode)
+    args = Args(p, torque_input, s.contact, s.corner, s.floor_mode, s.event_mask)
     if settings.friction:
 
         def cond(t, y, args, **_):
@@ -455,6 +457,7 @@ class _State(eqx.Module):
     contact: jax.Array
     corner: jax.Array  # friction model: the corner's mode (`ndsweep.model.contact`)
     floor_mode: jax.Array  # friction model: the floor's stick/slip mode
+    event_mask: jax.Array  # friction model: its contact events that are in play
     done: jax.Array
     climbed: jax.Array
     status: jax.Array
@@ -511,9 +514,12 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
     t0 = jnp.array(0.0)
     corner = floor_mode = jnp.array(0, jnp.int32)
     lost = energy0 = jnp.array(0.0)
+    mask = jnp.ones(3, bool)
     if settings.friction:
-        y0, ok, corner, floor_mode, lost, energy0 = _friction_start(p, torque_input, y0, ok)
-    args = Args(p, torque_input, jnp.array(True), corner, floor_mode)
+        y0, ok, corner, floor_mode, mask, lost, energy0 = _friction_start(
+            p, torque_input, y0, ok, settings
+        )
+    args = Args(p, torque_input, jnp.array(True), corner, floor_mode, mask)
     solver_state = jax.tree.map(jnp.asarray, _SOLVER.init(_TERM, t0, t0 + _DT_FIRST, y0, args))
     s = _State(
         t=t0,
@@ -521,6 +527,7 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
         contact=jnp.array(True),
         corner=corner,
         floor_mode=floor_mode,
+        event_mask=mask,
         done=~ok,
         climbed=jnp.array(False),
         status=jnp.where(ok, Status.OK, Status.NO_EQUILIBRIUM).astype(jnp.int32),
@@ -550,24 +557,58 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
 
 
 def _friction_start(
-    p: Groups, torque_input: Callable, y_rest: State, ok_rest: jax.Array
-) -> tuple[State, jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
+    p: Groups,
+    torque_input: Callable,
+    y_rest: State,
+    ok_rest: jax.Array,
+    settings: SolverSettings,
+) -> tuple[State, jax.Array, jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
     """The friction model's start: at rest against the corner under the preload (v0 = 0,
     the rolling model's equilibrium, the floor carrying no tangential force), or rolling
     into the corner at v0 (`ndsweep.model.contact.approach_state`). Returns (y0, ok, corner
-    mode, floor mode, energy lost in an impact at the touch, energy at the start)."""
+    mode, floor mode, event mask, energy lost in an impact at the touch, energy at the
+    start)."""
     standing = jnp.concatenate([y_rest, jnp.zeros(fm.FRICTION_STATE - 4)])
     approach = fm.approach_state(p)
     moving = p.v0_gb > 0
     y0 = jnp.where(moving, approach, standing)
     delta = p.e - (p.r - y0[1]) * jnp.sin(y0[0])
     ok = jnp.where(moving, jnp.all(jnp.isfinite(approach)) & (delta > 0), ok_rest)
-    y0, lost = _touch(y0, p, jnp.array(True))
+    on = jnp.array(True)
     torque = applied_torque(p, torque_input, jnp.array(0.0))
-    corner, floor_mode = fm.select_modes(y0, p, torque, jnp.array(True), jnp.array(True))
-    y0 = _rolling_if_stuck(y0, corner)
-    energy0 = fm.contact_energy(y0, p, jnp.array(True), jnp.array(True)) + lost
-    return y0, ok, corner, floor_mode, lost, energy0
+    y0, corner, floor_mode, mask, lost = _settle(
+        y0, p, torque, on, on, on, settings.contact_hysteresis
+    )
+    energy0 = fm.contact_energy(y0, p, on, corner != fm.CORNER_OFF) + lost
+    return y0, ok, corner, floor_mode, mask, lost, energy0
+
+
+def _settle(
+    y: State,
+    p: Groups,
+    torque: jax.Array,
+    floor_on: jax.Array,
+    corner_on: jax.Array,
+    touches: jax.Array,
+    hysteresis: float,
+) -> tuple[State, jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The state and modes after an event (or at the start): the impact of a wheel that
+    touches the corner (`touches`) with mu_corner = inf, the corner let go at once if that
+    impact leaves no compressive force, the modes chosen (`select_modes`), omega set to
+    theta_dot where the corner sticks or starts to slip from rest, and the contact events
+    in play (those positive now: a part that starts negative could never cross zero and
+    would hide every other event). Returns (y, corner mode, floor mode, event mask, energy
+    lost in the impact)."""
+    y, lost = _touch(y, p, touches)
+    fn_kv = radial_spring(y[1], p) + p.D * y[3]
+    corner_on = corner_on & (fn_kv > 0)
+    corner, floor_mode = fm.select_modes(y, p, torque, floor_on, corner_on)
+    at_rest = jnp.abs((p.r - y[1]) * (y[2] - y[4])) <= fm.V_TOL
+    y = jnp.where(
+        (corner == fm.CORNER_STICK) | ((corner != fm.CORNER_OFF) & at_rest), y.at[4].set(y[2]), y
+    )
+    parts = fm.event_parts(y, p, torque, floor_on, corner, floor_mode, hysteresis)
+    return y, corner, floor_mode, parts > 0, lost
 
 
 def _touch(y: State, p: Groups, touches: jax.Array) -> tuple[State, jax.Array]:
@@ -578,11 +619,6 @@ def _touch(y: State, p: Groups, touches: jax.Array) -> tuple[State, jax.Array]:
     hit = touches & ~jnp.isfinite(p.mu_corner) & (jnp.abs(v_c) > fm.V_TOL)
     y_hit, loss = fm.corner_impact(y, p)
     return jnp.where(hit, y_hit, y), jnp.where(hit, loss, 0.0)
-
-
-def _rolling_if_stuck(y: State, corner: jax.Array) -> State:
-    """y with omega = theta_dot exactly where the corner sticks."""
-    return jnp.where(corner == fm.CORNER_STICK, y.at[4].set(y[2]), y)
 
 
 def _status(seg: _Segment, regime_steps: jax.Array, settings: SolverSettings) -> jax.Array:
@@ -623,7 +659,7 @@ def advance(
     horizon_reached = ~chunk_full & (seg.which < 0)
     track = _track(seg.solver_state)
     contact = jnp.where(switch, ~s.contact, s.contact)
-    y, corner, floor_mode = seg.y, s.corner, s.floor_mode
+    y, corner, floor_mode, event_mask = seg.y, s.corner, s.floor_mode, s.event_mask
     slip_time, n_slip, n_sep, lost = s.slip_time, s.n_slip_switches, s.n_separations, s.lost
     restart = switch
     if settings.friction:
@@ -633,13 +669,18 @@ def advance(
         corner_on = jnp.where(toggle_corner, ~corner_was_on, corner_was_on)
         separated = toggle_corner & corner_was_on
         released = radial_spring_energy(jnp.maximum(y[1], 0.0), p)
-        y, impact = _touch(y, p, toggle_corner & ~corner_was_on)
         restart = switch | changed
         torque = applied_torque(p, torque_input, seg.t)
-        new_corner, new_floor = fm.select_modes(y, p, torque, contact, corner_on)
+        y_new, new_corner, new_floor, new_mask, impact = _settle(
+            y, p, torque, contact, corner_on, toggle_corner & ~corner_was_on,
+            settings.contact_hysteresis,
+        )  # fmt: skip
         corner = jnp.where(restart, new_corner, s.corner).astype(jnp.int32)
         floor_mode = jnp.where(restart, new_floor, s.floor_mode).astype(jnp.int32)
-        y = jnp.where(restart, _rolling_if_stuck(y, corner), y)
+        event_mask = jnp.where(restart, new_mask, s.event_mask)
+        y = jnp.where(restart, y_new, y)
+        impact = jnp.where(restart, impact, 0.0)
+        corner_on = corner != fm.CORNER_OFF
         # time in this chunk's modes; stick <-> slip changes of a contact that stays on
         dt = seg.t - s.t
         slip_c = corner_was_on & (s.corner != fm.CORNER_STICK)
@@ -668,6 +709,7 @@ def advance(
         contact=contact,
         corner=corner,
         floor_mode=floor_mode,
+        event_mask=event_mask,
         slip_time=slip_time,
         n_slip_switches=n_slip,
         n_separations=n_sep,
