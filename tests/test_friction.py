@@ -23,6 +23,7 @@ from ndsweep.engine.status import STATUS_NAMES
 from ndsweep.engine.thresholds import min_climb_torque_jit, ramp_threshold_jit
 from ndsweep.engine.trajectory import trajectory
 from ndsweep.model import contact as fm
+from ndsweep.model.equilibrium import equilibrium
 from ndsweep.model.inputs import step_input
 from ndsweep.model.static import rigid_min_friction, static_torque
 
@@ -329,3 +330,98 @@ def test_bad_friction_input_is_one_line(extra):
     assert "Traceback" not in r.stderr
     # argparse's refusals print the usage first; the error itself is one line
     assert r.stderr.strip().splitlines()[-1].startswith("ndsweep")
+
+
+def _lagrange_accelerations(y, p, torque, floor_on, corner_on, F_T, F_x):
+    """(theta'', c'', omega') from Lagrange's equations by automatic differentiation, for
+    given tangential contact forces: L = KE - U on q = (theta, c, phi), the friction forces'
+    generalized forces from the velocities of the tread points they act on (autodiff of
+    v = F_dot + omega x (P - F)), the dampers and the motor by virtual work. Nothing here
+    comes from ndsweep.model.contact."""
+    from ndsweep.model.energy import radial_spring_energy
+    from ndsweep.model.geometry import centre_of_mass, platform_angle, wheel_centre
+
+    def kinetic(q, qd):
+        vb = jax.jvp(lambda qq: centre_of_mass(qq[:2], p), (q,), (qd,))[1]
+        ad = jax.jvp(lambda qq: platform_angle(qq[:2], p), (q,), (qd,))[1]
+        return 0.5 * vb @ vb + 0.5 * p.I_mb2 * ad**2 + 0.5 * p.Jw_mb2 * qd[2] ** 2
+
+    def potential(q):
+        delta = p.e - wheel_centre(q[:2], p)[1]
+        return (
+            centre_of_mass(q[:2], p)[1]
+            + jnp.where(corner_on, radial_spring_energy(q[1], p), 0.0)
+            + jnp.where(floor_on, 0.5 * p.K_v * delta**2, 0.0)
+        )
+
+    def tread_velocity(q, qd, point):  # material velocity of the tire at `point`
+        f = wheel_centre(q[:2], p)
+        fd = jax.jvp(lambda qq: wheel_centre(qq[:2], p), (q,), (qd,))[1]
+        rel = point(f) - f
+        return fd + qd[2] * jnp.stack([-rel[1], rel[0]])
+
+    def corner_point(f):
+        return jnp.zeros(2)
+
+    def floor_point(f):
+        return jnp.stack([f[0], -p.h])
+
+    q = jnp.stack([y[0], y[1], 0.0])
+    qd = jnp.stack([y[2], y[3], y[4]])
+    tangent = jnp.stack([-jnp.sin(q[0]), jnp.cos(q[0])])
+    # generalized force of a force `force` on a tread point: (d v_point / d qdot)^T force
+    jc = jax.jacfwd(lambda v: tread_velocity(q, v, corner_point))(qd)
+    jf = jax.jacfwd(lambda v: tread_velocity(q, v, floor_point))(qd)
+    q_fric = jc.T @ (-F_T * tangent) + jf.T @ jnp.stack([F_x, 0.0])
+    ja = jax.grad(lambda qq: platform_angle(qq[:2], p))(q)
+    q_motor = torque * (ja - jnp.array([0.0, 0.0, 1.0]))
+    # dampers: radial on c; floor on delta = e - y_F (delta_dot = -y_F_dot)
+    yf_dot = jax.jvp(lambda qq: wheel_centre(qq[:2], p)[1], (q,), (qd,))[1]
+    grad_yf = jax.grad(lambda qq: wheel_centre(qq[:2], p)[1])(q)
+    q_damp = jnp.where(corner_on, -p.D * qd[1], 0.0) * jnp.array([0.0, 1.0, 0.0])
+    q_damp = q_damp + jnp.where(floor_on, -p.D * yf_dot, 0.0) * grad_yf
+    # d/dt dL/dqdot - dL/dq = Q:  M qdd = Q + dL/dq - (d2L/dqdot dq) qdot
+    mass = jax.hessian(kinetic, argnums=1)(q, qd)
+    mixed = jax.jacfwd(jax.grad(kinetic, argnums=1), argnums=0)(q, qd)
+    dl_dq = jax.grad(kinetic, argnums=0)(q, qd) - jax.grad(potential)(q)
+    rhs = q_fric + q_motor + q_damp + dl_dq - mixed @ qd
+    return jnp.linalg.solve(mass, rhs)
+
+
+@pytest.mark.parametrize(
+    "corner, floor, on",
+    [
+        (fm.CORNER_SLIP_POS, fm.FLOOR_SLIP_NEG, True),
+        (fm.CORNER_SLIP_NEG, fm.FLOOR_STICK, True),
+        (fm.CORNER_STICK, fm.FLOOR_SLIP_POS, True),
+        (fm.CORNER_STICK, fm.FLOOR_STICK, True),
+        (fm.CORNER_OFF, fm.FLOOR_SLIP_POS, True),
+        (fm.CORNER_OFF, fm.FLOOR_STICK, True),
+        (fm.CORNER_SLIP_POS, fm.FLOOR_SLIP_POS, False),
+    ],
+)
+def test_closed_form_equals_autodiff_lagrangian(wheel_cart, corner, floor, on):
+    """In every mode, the closed-form accelerations equal Lagrange's equations by autodiff
+    with the same contact forces, to 1e-10; where a contact sticks, its constraint force
+    keeps its slip speed constant (the slip acceleration is 0)."""
+    p = _groups(wheel_cart, H_HIGH, mu_corner=0.7, mu_floor=0.6)
+    q0, _ = equilibrium(p, p.preload_mgb)
+    c = q0[1] if corner != fm.CORNER_OFF else -0.002
+    thd, cd = -0.3, 0.01
+    om = thd if corner == fm.CORNER_STICK else -2.0
+    y = jnp.concatenate([jnp.stack([q0[0], c, thd, cd, om]), jnp.zeros(6)])
+    floor_on = jnp.array(on)
+    torque = 0.05
+    dyn = fm.contact_dynamics(y, p, torque, floor_on, jnp.array(corner), jnp.array(floor))
+    lagrange = _lagrange_accelerations(
+        y, p, dyn.drive, floor_on, corner != fm.CORNER_OFF, dyn.F_T, dyn.F_x
+    )
+    np.testing.assert_allclose(np.asarray(dyn.acc), np.asarray(lagrange), rtol=1e-10, atol=1e-10)
+    if corner == fm.CORNER_STICK:
+        assert abs(float(dyn.acc[0] - dyn.acc[2])) < 1e-12  # omega' = theta''
+    if floor == fm.FLOOR_STICK and on:
+        _, vf_dot = fm._slip_rates(y, p, dyn)
+        assert abs(float(vf_dot)) < 1e-10
+    if corner in (fm.CORNER_SLIP_POS, fm.CORNER_SLIP_NEG):
+        sign = 1.0 if corner == fm.CORNER_SLIP_POS else -1.0
+        assert float(dyn.F_T) == pytest.approx(sign * 0.7 * float(dyn.F_N), rel=1e-12)
