@@ -27,6 +27,8 @@ studies: $(STAMP)
 			--plot results/$$s.png --no-progress || exit 1; done
 	$(VENV)/bin/ndsweep discover studies/data/table2.csv --cart studies/paper_cart.toml \
 		--out results/discover_table2
+	$(VENV)/bin/ndsweep discover studies/data/table2.csv --cart studies/paper_cart.toml \
+		--set wheel_inertia=8e-4 --out results/discover_table2_slip
 
 # Speed and memory against a scipy baseline in the same run; writes results/benchmarks.json.
 bench: $(STAMP)

@@ -103,6 +103,8 @@ def test_discover_names_the_hidden_effect(tmp_path, cart, hidden):
     """Blind: a campaign with one effect at a random realistic magnitude (or none); the
     workflow must name it, and shrink the gap to the noise."""
     seed = 100 + CASES.index(hidden)
+    if hidden == "corner_slip":  # slip needs the wheel's spin inertia (the paper wheel's)
+        cart = cart.replace(wheel_inertia=8e-4)
     df, truth = synthetic_campaign(cart, None if hidden == "none" else hidden, seed=seed)
     f = tmp_path / "campaign.csv"
     df.to_csv(f, index=False)  # the truth stays here; discover sees only the file

@@ -33,13 +33,14 @@ class Param:
     def value(self, u: float) -> float:
         """The cart key's value at fit coordinate u."""
         if self.inverse:
-            return math.inf if u <= 0 else 1.0 / float(u)
+            # (a fit keeps u a hair inside its bounds: below 1e-6, mu > 1e6 is no slip)
+            return math.inf if u < 1e-6 else 1.0 / float(u)
         return self.start * math.exp(u) if self.log else float(u)
 
     def sigma(self, u: float, su: float) -> float:
         """The value's 1-sigma uncertainty, from u's uncertainty su."""
         if self.inverse:
-            return math.inf if u <= 0 else float(su / (u * u))
+            return math.inf if u < 1e-6 else float(su / (u * u))
         return float(self.value(u) * su if self.log else su)
 
     @property

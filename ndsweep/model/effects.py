@@ -126,7 +126,7 @@ EFFECTS: dict[str, Effect] = {
             "mu_corner",
             math.inf,
             (0.3, math.inf),
-            (0.6, 1.2),
+            (0.9, 1.5),
             (math.inf, 2.0, 1.2, 0.9, 0.7),
             open_low=True,
             inverse=True,
