@@ -29,7 +29,7 @@ from ndsweep.model.static import rigid_min_friction, static_torque
 
 from . import reference as ref
 from . import reference_slip as rs
-from .helpers import H_HIGH, H_LOW, PAPER_CART
+from .helpers import H_HIGH, H_LOW, PAPER_CART, one_line_error
 
 JW = 8e-4  # kg m^2, the paper cart's wheel (studies/wheel_inertia.py)
 FRICTION = SolverSettings(contact="friction", energy_stop=False)
@@ -425,3 +425,25 @@ def test_closed_form_equals_autodiff_lagrangian(wheel_cart, corner, floor, on):
     if corner in (fm.CORNER_SLIP_POS, fm.CORNER_SLIP_NEG):
         sign = 1.0 if corner == fm.CORNER_SLIP_POS else -1.0
         assert float(dyn.F_T) == pytest.approx(sign * 0.7 * float(dyn.F_N), rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    "axis",
+    ["mu = [0.0]", "mu_corner = [-1.0]", "mu_floor = [-0.1]", "approach_speed = [-0.2]",
+     "wheel_inertia = [-1e-4]", "v0_gb = [-0.01]"],
+)  # fmt: skip
+def test_bad_friction_axes_are_one_line(tmp_path, capsys, axis):
+    from ndsweep.cli import main
+
+    study = tmp_path / "s.toml"
+    study.write_text(
+        f'kind = "min_torque"\n[base]\ncart = "{PAPER_CART}"\nstep_height = 0.016\n[grid]\n{axis}\n'
+    )
+    assert main(["run", str(study), "--out", str(tmp_path / "o.parquet")]) == 2
+    err = capsys.readouterr().err
+    assert one_line_error(err), err
+    name = axis.split()[0]
+    group = {"mu": "mu_corner", "approach_speed": "v0_gb", "wheel_inertia": "Jw_mb2"}.get(
+        name, name
+    )
+    assert str(study) in err and group in err, err
