@@ -368,9 +368,11 @@ def _design(args):
     from .model.cart import load_cart, to_groups
 
     overrides = parse_set_options(args.set)
+    # --mu inf is the no-slip model: a corner that cannot slip and a frictionless floor
+    mu_floor = None if args.mu is None else (args.mu if math.isfinite(args.mu) else 0.0)
     for key, value in (
         ("corner_friction", args.mu),
-        ("floor_friction", args.mu),
+        ("floor_friction", mu_floor),
         ("corner_friction", args.mu_corner),
         ("floor_friction", args.mu_floor),
         ("approach_speed", args.approach_speed),

@@ -147,10 +147,28 @@ def test_cases_exercise_every_switch(runs):
 
 def test_energy_balance_closes(runs):
     """E(t) - E(0) = drive + damper + slip work - separation and impact losses, to 1e-6
-    m g b, and slip only dissipates."""
+    m g b, and slip only dissipates; no contact event was ever out of play."""
     for name, r in runs.items():
         assert abs(float(r.energy_residual)) < 1e-6, name
         assert float(r.slip_work) >= 0, name
+        assert int(r.n_masked_events) == 0, name
+
+
+def test_energy_balance_when_the_corner_touches_again_compressed(wheel_cart):
+    """A tire that leaves the corner still compressed (its spring-damper force falling to
+    0 with c > 0) and touches it again at c > 0 gets its spring energy back: the balance
+    closes to round-off."""
+    p = _groups(wheel_cart, H_HIGH, mu_corner=0.8, mu_floor=0.8)
+    q0, _ = equilibrium(p, p.preload_mgb)
+    c = 3e-5 / wheel_cart.wheelbase
+    cd = -1.0001 * float(p.K) * c / float(p.D)  # just past separation: F_N < 0
+    y = np.zeros(fm.FRICTION_STATE)
+    y[0], y[1], y[3] = float(q0[0]), c, cd
+    # a torque that presses it back at once (without the spring energy booked at the touch,
+    # the residual is 1.4e-9 here)
+    run = _run_from(p, y, False, 0.2, torque=0.04)
+    assert abs(float(run.energy_residual)) < 1e-10
+    assert int(run.n_masked_events) == 0
 
 
 def test_friction_law_at_every_step(wheel_cart):
@@ -213,18 +231,26 @@ def test_quasi_static_rigid_limit(wheel_cart):
     assert STATUS_NAMES[int(below.status)] == "slips"
 
 
-def _run_from(p, y, corner, floor_mode, horizon, torque=0.0):
-    """Run the friction model from a given state and modes (the engine's own loop)."""
+def _run_from(p, y, corner_on, horizon, torque=0.0):
+    """Run the friction model from a given state, in floor contact, the modes chosen by the
+    engine (the engine's own loop)."""
+    from ndsweep.engine.integrate import _settle
+
     ti = step_input(torque)
     s = initial_state(p, ti, FRICTION)
-    y = jnp.asarray(y)
+    on = jnp.array(True)
+    y, corner, floor_mode, mask, lost = _settle(
+        jnp.asarray(y), p, jnp.asarray(torque), on, jnp.array(corner_on), jnp.array(False),
+        FRICTION.contact_hysteresis,
+    )  # fmt: skip
     s = dataclasses.replace(
         s,
         y=y,
-        corner=jnp.array(corner, jnp.int32),
-        floor_mode=jnp.array(floor_mode, jnp.int32),
-        event_mask=jnp.ones(3, bool),
-        energy0=fm.contact_energy(y, p, True, corner != fm.CORNER_OFF),
+        corner=corner,
+        floor_mode=floor_mode,
+        event_mask=mask,
+        lost=lost,
+        energy0=fm.contact_energy(y, p, True, corner != fm.CORNER_OFF) + lost,
         done=jnp.array(False),
         restart=jnp.array(True),
     )
@@ -256,7 +282,7 @@ def test_wheel_spun_on_the_floor_closed_form(wheel_cart):
     light = wheel_cart.replace(floor_friction=0.5, wheel_inertia=8e-6)
     u = light.units
     p, y = _spun_wheel(light, 20.0)
-    run = _run_from(p, y, fm.CORNER_OFF, fm.FLOOR_SLIP_POS, 1.0)
+    run = _run_from(p, y, False, 1.0)
     t_slip = float(run.slip_time_floor) * u.time
     d = (float(fm.floor_rest(p)) + float(p.h)) * light.wheelbase
     n_floor = light.k_vertical * (float(p.e) - float(fm.floor_rest(p))) * light.wheelbase
@@ -266,7 +292,7 @@ def test_wheel_spun_on_the_floor_closed_form(wheel_cart):
 
     cart = wheel_cart.replace(floor_friction=0.5)
     p, y = _spun_wheel(cart, 20.0)
-    run = _run_from(p, y, fm.CORNER_OFF, fm.FLOOR_SLIP_POS, 1.0)
+    run = _run_from(p, y, False, 1.0)
     P = _slip_cart(cart, math.inf, 0.5)
     y_si = np.array([y[0], y[1] * cart.wheelbase, 0.0, 0.0, 20.0])
     out = rs.simulate(P, H_HIGH, lambda t: 0.0, y_si, 0.02, rtol=1e-11, atol=1e-13)
@@ -314,22 +340,25 @@ def _cli(*args):
 
 
 @pytest.mark.parametrize(
-    "extra",
+    "extra, named",
     [
-        ("--mu", "0"),
-        ("--mu-corner", "-0.5"),
-        ("--approach-speed", "-1"),
-        ("--set", "wheel_inertia=-1"),
-        ("--set", "corner_friction=0"),
-        ("--mu", "0.8"),  # the paper cart's wheel is massless: friction needs J_w > 0
+        (("--mu", "0"), "--mu"),
+        (("--mu-corner", "-0.5"), "--mu-corner"),
+        (("--mu-floor", "-0.5"), "--mu-floor"),
+        (("--approach-speed", "-1"), "--approach-speed"),
+        (("--set", "wheel_inertia=-1"), "wheel_inertia"),
+        (("--set", "corner_friction=0"), "corner_friction"),
+        (("--set", "floor_friction=inf"), "floor_friction"),
+        (("--mu", "0.8"), "wheel_inertia"),  # the paper cart's wheel is massless
     ],
 )
-def test_bad_friction_input_is_one_line(extra):
+def test_bad_friction_input_is_one_line(extra, named):
     r = _cli("torque", "--cart", str(PAPER_CART), "--step-height", "0.016", *extra)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     # argparse's refusals print the usage first; the error itself is one line
-    assert r.stderr.strip().splitlines()[-1].startswith("ndsweep")
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("ndsweep") and named in last, last
 
 
 def _lagrange_accelerations(y, p, torque, floor_on, corner_on, F_T, F_x):
@@ -388,6 +417,21 @@ def _lagrange_accelerations(y, p, torque, floor_on, corner_on, F_T, F_x):
     return jnp.linalg.solve(mass, rhs)
 
 
+def _tread_acceleration(y, p, acc):
+    """The rate of the floor tread point's x velocity, d/dt (F_dot + omega x (P - F))_x,
+    by autodiff along (q_dot, q_ddot), with P the contact point below F."""
+    from ndsweep.model.geometry import wheel_centre
+
+    def velocity(q, qd):
+        f = wheel_centre(q[:2], p)
+        fd = jax.jvp(lambda qq: wheel_centre(qq[:2], p), (q,), (qd,))[1]
+        return fd[0] + qd[2] * (f[1] + p.h)
+
+    q = jnp.stack([y[0], y[1], 0.0])
+    qd = jnp.stack([y[2], y[3], y[4]])
+    return jax.jvp(velocity, (q, qd), (qd, jnp.asarray(acc)))[1]
+
+
 @pytest.mark.parametrize(
     "corner, floor, on",
     [
@@ -419,9 +463,8 @@ def test_closed_form_equals_autodiff_lagrangian(wheel_cart, corner, floor, on):
     np.testing.assert_allclose(np.asarray(dyn.acc), np.asarray(lagrange), rtol=1e-10, atol=1e-10)
     if corner == fm.CORNER_STICK:
         assert abs(float(dyn.acc[0] - dyn.acc[2])) < 1e-12  # omega' = theta''
-    if floor == fm.FLOOR_STICK and on:
-        _, vf_dot = fm._slip_rates(y, p, dyn)
-        assert abs(float(vf_dot)) < 1e-10
+    if floor == fm.FLOOR_STICK and on:  # d/dt of the floor tread's velocity, by autodiff
+        assert abs(float(_tread_acceleration(y, p, dyn.acc))) < 1e-10
     if corner in (fm.CORNER_SLIP_POS, fm.CORNER_SLIP_NEG):
         sign = 1.0 if corner == fm.CORNER_SLIP_POS else -1.0
         assert float(dyn.F_T) == pytest.approx(sign * 0.7 * float(dyn.F_N), rel=1e-12)

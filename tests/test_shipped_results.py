@@ -14,7 +14,16 @@ from ndsweep.study.sweep import compute_chunk
 
 from .helpers import ROOT
 
-SHIPPED = ("table2", "fig7", "design_map", "climb_map", "fig2")
+SHIPPED = (
+    "table2",
+    "fig7",
+    "design_map",
+    "climb_map",
+    "fig2",
+    "friction_map",
+    "fig7_friction",
+    "approach",
+)
 
 
 @pytest.mark.parametrize("name", SHIPPED)

@@ -9,6 +9,7 @@ import pandas as pd
 
 from ..engine.batch import ramp_thresholds, stack, step_thresholds
 from ..engine.settings import SolverSettings, ThresholdSettings
+from ..errors import UserError
 from ..model.cart import to_groups
 
 BLOCK = 16  # designs per compiled call: one shape, so one compile per input type
@@ -46,6 +47,12 @@ def predict(
             continue
         p = stack([to_groups(carts[i], heights[i]) for i in idx])
         settings_k = settings.for_groups(p)  # the friction model where a row needs it
+        if settings_k.friction and np.any(np.asarray(p.Jw_mb2) <= 0):
+            raise UserError(
+                "rows with corner_friction, floor_friction or approach_speed need the "
+                "cart's wheel_inertia > 0 (a massless wheel would spin up at once when it "
+                "slips; the paper cart's wheel has about 8e-4 kg m^2)"
+            )
         if kind == "step":
             th = step_thresholds(p, settings_k, thresholds, block=BLOCK)
         else:

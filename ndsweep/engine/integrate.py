@@ -34,7 +34,13 @@ from ..model.equilibrium import equilibrium
 from ..model.geometry import floor_penetration
 from ..model.groups import Groups
 from ..model.inputs import applied_torque
-from ..model.physics import accelerations, corner_forces, radial_spring, vector_field
+from ..model.physics import (
+    accelerations,
+    corner_forces,
+    kinematics,
+    radial_spring,
+    vector_field,
+)
 from ..types import Scalar, State
 from .energy_stop import EnergyStop, cannot_climb, energy_stop_setup
 from .settings import SolverSettings
@@ -80,7 +86,9 @@ class RunResult(eqx.Module):
     Friction model only (zero, or NaN, in the rolling model): the time spent slipping at the
     corner and at the floor, the slip distances (over b), the peak slip speed (over
     sqrt(g b)), the number of stick/slip switches and of corner separations, the energy
-    the slip dissipated (over m g b), and `energy_residual`, the energy balance's error
+    the slip dissipated (over m g b), `n_masked_events` (restarts at which a contact event
+    started on the wrong side of zero and was left out of play until the next restart: a
+    health check, 0 in every tested case), and `energy_residual`, the energy balance's error
     (energy now - at the start - drive work - damper work - slip work + the energy lost at
     separations and impacts).
     """
@@ -105,6 +113,7 @@ class RunResult(eqx.Module):
     max_slip_speed: jax.Array
     n_slip_switches: jax.Array
     n_separations: jax.Array
+    n_masked_events: jax.Array
     slip_work: jax.Array
     energy_residual: jax.Array
 
@@ -118,6 +127,7 @@ FRICTION_FIELDS = (
     "max_slip_speed",
     "n_slip_switches",
     "n_separations",
+    "n_masked_events",
     "slip_work",
     "energy_residual",
 )
@@ -472,6 +482,8 @@ class _State(eqx.Module):
     slip_time: jax.Array  # (corner, floor)
     n_slip_switches: jax.Array
     n_separations: jax.Array
+    n_contact_events: jax.Array  # friction model: every corner or friction event
+    n_masked_events: jax.Array  # friction model: restarts with a contact event out of play
     lost: jax.Array  # energy lost at separations (spring energy released) and impacts
     energy0: jax.Array  # the energy at the start
     stop_test: EnergyStop
@@ -530,7 +542,7 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
         event_mask=mask,
         done=~ok,
         climbed=jnp.array(False),
-        status=jnp.where(ok, Status.OK, Status.NO_EQUILIBRIUM).astype(jnp.int32),
+        status=_start_status(ok, p, settings),
         n_switches=jnp.array(0, jnp.int32),
         t_liftoff=nan,
         t_top=nan,
@@ -542,6 +554,8 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
         slip_time=jnp.zeros(2),
         n_slip_switches=jnp.array(0, jnp.int32),
         n_separations=jnp.array(0, jnp.int32),
+        n_contact_events=jnp.array(0, jnp.int32),
+        n_masked_events=(~jnp.all(mask)).astype(jnp.int32),
         lost=lost,
         energy0=energy0,
         stop_test=energy_stop_setup(
@@ -554,6 +568,14 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
         controller_state=_fresh_controller_state(p, settings, t0, y0, args),
     )
     return _with_energy_stop(s, p, settings)
+
+
+def _start_status(ok: jax.Array, p: Groups, settings: SolverSettings) -> jax.Array:
+    """OK, NO_EQUILIBRIUM, or (friction model) MASSLESS_WHEEL for J_w <= 0."""
+    status = jnp.where(ok, Status.OK, Status.NO_EQUILIBRIUM)
+    if settings.friction:
+        status = jnp.where(p.Jw_mb2 > 0, status, Status.MASSLESS_WHEEL)
+    return status.astype(jnp.int32)
 
 
 def _friction_start(
@@ -574,6 +596,7 @@ def _friction_start(
     y0 = jnp.where(moving, approach, standing)
     delta = p.e - (p.r - y0[1]) * jnp.sin(y0[0])
     ok = jnp.where(moving, jnp.all(jnp.isfinite(approach)) & (delta > 0), ok_rest)
+    ok = ok & (p.Jw_mb2 > 0)
     on = jnp.array(True)
     torque = applied_torque(p, torque_input, jnp.array(0.0))
     y0, corner, floor_mode, mask, lost = _settle(
@@ -603,10 +626,15 @@ def _settle(
     fn_kv = radial_spring(y[1], p) + p.D * y[3]
     corner_on = corner_on & (fn_kv > 0)
     corner, floor_mode = fm.select_modes(y, p, torque, floor_on, corner_on)
-    at_rest = jnp.abs((p.r - y[1]) * (y[2] - y[4])) <= fm.V_TOL
-    y = jnp.where(
-        (corner == fm.CORNER_STICK) | ((corner != fm.CORNER_OFF) & at_rest), y.at[4].set(y[2]), y
-    )
+    # Contacts at rest (sticking, or starting to slip from rest) get a slip speed of exactly
+    # 0, so that their events start at +h_c and their drift does not build up.
+    k = kinematics(y, p)
+    v_c = (p.r - y[1]) * (y[2] - y[4])
+    v_f = k.jf00 * y[2] + k.jf01 * y[3] + y[4] * (k.rho * k.s + p.h)
+    corner_rest = (corner != fm.CORNER_OFF) & (jnp.abs(v_c) <= fm.V_TOL)
+    floor_rest = floor_on & (p.mu_floor > 0) & (jnp.abs(v_f) <= fm.V_TOL)
+    y = fm.project_to_rest(y, p, corner_rest, floor_rest)
+    y = jnp.where(corner == fm.CORNER_STICK, y.at[4].set(y[2]), y)
     parts = fm.event_parts(y, p, torque, floor_on, corner, floor_mode, hysteresis)
     return y, corner, floor_mode, parts > 0, lost
 
@@ -661,6 +689,7 @@ def advance(
     contact = jnp.where(switch, ~s.contact, s.contact)
     y, corner, floor_mode, event_mask = seg.y, s.corner, s.floor_mode, s.event_mask
     slip_time, n_slip, n_sep, lost = s.slip_time, s.n_slip_switches, s.n_separations, s.lost
+    n_events, n_masked = s.n_contact_events, s.n_masked_events
     restart = switch
     if settings.friction:
         changed = ~top & ~failed & (seg.which >= 2)  # a corner or friction event
@@ -699,8 +728,15 @@ def advance(
             n_slip + (flip_c & restart).astype(jnp.int32) + (flip_f & restart).astype(jnp.int32)
         )
         n_sep = n_sep + separated.astype(jnp.int32)
-        lost = lost + jnp.where(separated, released, 0.0) + impact
-        too_many = too_many | (n_slip > settings.max_switches)
+        # touching again with c > 0 brings the tire's spring energy back (it left at the
+        # separation): the balance books it as a negative loss
+        touched = toggle_corner & ~corner_was_on & corner_on
+        regained = radial_spring_energy(jnp.maximum(y[1], 0.0), p)
+        lost = lost + jnp.where(separated, released, 0.0) - jnp.where(touched, regained, 0.0)
+        lost = lost + impact
+        n_events = n_events + changed.astype(jnp.int32)
+        n_masked = n_masked + (restart & ~jnp.all(event_mask)).astype(jnp.int32)
+        too_many = too_many | (n_events > settings.max_switches)
         status = jnp.where(too_many & ~failed, Status.TOO_MANY_SWITCHES, status).astype(jnp.int32)
     new = dataclasses.replace(
         s,
@@ -713,6 +749,8 @@ def advance(
         slip_time=slip_time,
         n_slip_switches=n_slip,
         n_separations=n_sep,
+        n_contact_events=n_events,
+        n_masked_events=n_masked,
         lost=lost,
         done=top | failed | too_many | horizon_reached,
         climbed=top,
@@ -759,6 +797,7 @@ def final_result(s: _State, p: Groups | None = None) -> RunResult:
             max_slip_speed=s.extremes.max_slip_speed,
             n_slip_switches=s.n_slip_switches,
             n_separations=s.n_separations,
+            n_masked_events=s.n_masked_events,
             slip_work=-(y[7] + y[8]),
             energy_residual=energy + s.lost - s.energy0 - works,
         )

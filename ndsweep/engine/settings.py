@@ -62,7 +62,7 @@ class SolverSettings:
     contact: str = "rolling"
 
     def __post_init__(self):
-        if self.contact not in ("rolling", "friction"):
+        if not isinstance(self.contact, str) or self.contact not in ("rolling", "friction"):
             raise ValueError(f"contact must be 'rolling' or 'friction', got {self.contact!r}")
 
     @property

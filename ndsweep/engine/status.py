@@ -18,6 +18,7 @@ class Status(enum.IntEnum):
     SOLVER_FAILURE = 6
     NO_CLIMB_IN_BRACKET = 7
     SLIPS = 8
+    MASSLESS_WHEEL = 9
 
     @property
     def message(self) -> str:
@@ -36,6 +37,8 @@ STATUS_MESSAGES: dict[Status, str] = {
     Status.NO_EQUILIBRIUM: "no rest state in floor contact under the preload",
     Status.SOLVER_FAILURE: "another solver or root-finder failure",
     Status.NO_CLIMB_IN_BRACKET: "threshold search: even the bracket's top torque did not climb",
-    Status.SLIPS: "threshold search: no torque in the bracket climbed, and the tire slipped "
-    "on the corner (traction ran out)",
+    Status.SLIPS: "threshold search: the bracket's top torque did not climb, and the tire "
+    "slipped (at the corner or the floor: traction ran out)",
+    Status.MASSLESS_WHEEL: "friction model: the wheel has no spin inertia (wheel_inertia = 0), "
+    "so a slipping wheel would spin up at once",
 }

@@ -378,6 +378,37 @@ def corner_impact(y: State, p: Groups) -> tuple[State, jax.Array]:
     return y.at[2:5].set(u_new), loss
 
 
+def project_to_rest(y: State, p: Groups, corner_rest: jax.Array, floor_rest: jax.Array) -> State:
+    """y with the velocities moved, by the least kinetic energy, so that the slip speeds of
+    the contacts at rest (`corner_rest`, `floor_rest`) are exactly 0: u + M^-1 W^T lam with
+    W u_new = 0 for those contacts (a 2x2 system; the others' rows are left out). The
+    velocities change only by the round-off or drift of slip speeds below V_TOL."""
+    k = kinematics(y, p)
+    m00 = k.jb00 * k.jb00 + k.jb10 * k.jb10 + p.I_mb2 * k.ja0 * k.ja0
+    m01 = k.jb00 * k.jb01 + k.jb10 * k.jb11 + p.I_mb2 * k.ja0 * k.ja1
+    m11 = k.jb01 * k.jb01 + k.jb11 * k.jb11 + p.I_mb2 * k.ja1 * k.ja1
+    minv_q = _inv2(m00, m01, m11)
+    jw = jnp.where(p.Jw_mb2 > 0, p.Jw_mb2, 1.0)
+
+    def minv(w):
+        q = minv_q((w[0], w[1]))
+        return jnp.stack([q[0], q[1], w[2] / jw])
+
+    w_c = jnp.stack([k.rho, 0.0 * k.rho, -k.rho])  # v_c = w_c . u
+    w_f = jnp.stack([k.jf00, k.jf01, k.rho * k.s + p.h])  # v_f = w_f . u
+    u = y[jnp.array([2, 3, 4])]
+    b_c, b_f = minv(w_c), minv(w_f)
+    g00 = jnp.where(corner_rest, w_c @ b_c, 1.0)
+    g01 = jnp.where(corner_rest & floor_rest, w_c @ b_f, 0.0)
+    g11 = jnp.where(floor_rest, w_f @ b_f, 1.0)
+    r0 = jnp.where(corner_rest, -(w_c @ u), 0.0)
+    r1 = jnp.where(floor_rest, -(w_f @ u), 0.0)
+    det = g00 * g11 - g01 * g01
+    lam_c = (r0 * g11 - g01 * r1) / det
+    lam_f = (g00 * r1 - g01 * r0) / det
+    return y.at[2:5].set(u + lam_c * b_c + lam_f * b_f)
+
+
 def contact_energy(y: State, p: Groups, floor_on: ArrayLike, corner_on: ArrayLike) -> jax.Array:
     """Kinetic energy (with the wheel's spin J_w omega^2/2) + gravity + the springs of the
     contacts that are on, over m g b."""

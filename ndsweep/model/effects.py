@@ -45,7 +45,7 @@ class Effect:
         key: its cart key (SI units; the unit is in `ndsweep.model.cart.CART_KEYS`).
         group: its non-dimensional group (a field of `Groups`).
         neutral: the value at which the model is the paper's (the same in SI and
-            non-dimensionally: 0 or a dimensionless 1).
+            non-dimensionally: 0, a dimensionless 1, or inf for a friction coefficient).
         bounds: the range a fit may explore, in SI units.
         typical: a realistic range, from which synthetic campaigns draw.
         grid: the coarse grid a fit starts from (neutral first).

@@ -73,9 +73,12 @@ def lagged(torque_input: TorqueInput, tau: Scalar, initial: Scalar, t: Scalar) -
 
 def applied_torque(p: Groups, torque_input: Callable, t: Scalar) -> ScalarArray:
     """The torque the drive applies to the wheel: efficiency times the commanded torque,
-    through the motor lag (which starts from the commanded preload)."""
+    through the motor lag (which starts from the commanded preload, or from 0 for a cart
+    rolling into the step, v0 > 0)."""
     if isinstance(torque_input, TorqueInput):
-        command = lagged(torque_input, p.lag, p.preload_mgb, t)
+        # the lag starts from the preload; a cart rolling into the step held no torque
+        start = jnp.where(p.v0_gb > 0, 0.0, p.preload_mgb)
+        command = lagged(torque_input, p.lag, start, t)
     else:  # any other profile: no lag
         command = torque_input(t)
     return p.efficiency * command

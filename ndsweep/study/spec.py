@@ -371,7 +371,7 @@ def _parse_solver(
     clamp = bool(solver_t.pop("clamp_floor", False))
     try:
         settings = SolverSettings(**solver_t)
-    except TypeError as err:
+    except (TypeError, ValueError) as err:
         raise UserError(f"{source}: [solver] {err}") from None
     return settings, thresholds, clamp
 
@@ -384,6 +384,10 @@ def _parse_run(run_t: dict, source: str) -> int:
 
 
 def _parse_plot(plot_t: dict, axes: dict, source: str) -> dict[str, str]:
+    plot_t = {  # a tied axis is stored under its lead group (mu -> mu_corner)
+        k: (TIED_AXES[v][0] if isinstance(v, str) and v in TIED_AXES else v)
+        for k, v in plot_t.items()
+    }
     for key in ("x", "y", "hue", "facet"):
         if key in plot_t and plot_t[key] not in axes:
             raise UserError(f"{source}: [plot] {key} = '{plot_t[key]}' is not a grid axis")
