@@ -213,7 +213,11 @@ def friction_cost(n):
     horizon = u.to_nd(3.0, "time")
     levels = u.to_nd(np.random.default_rng(1).uniform(3.0, 6.0, n), "torque")
     rolling = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL, energy_stop=False)
-    friction = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL, energy_stop=False, contact="friction")
+    # what a study of these designs runs: no drive friction in them (`for_groups`)
+    friction = ndsweep.SolverSettings(
+        rtol=RTOL, atol=ATOL, energy_stop=False, contact="friction", drive_friction=False
+    )
+    assert rolling.for_groups(p.replace(mu_corner=0.8)) == friction
     cases = {
         "rolling": (p, rolling),
         "friction, mu = inf": (p, friction),

@@ -490,3 +490,19 @@ def test_bad_friction_axes_are_one_line(tmp_path, capsys, axis):
         name, name
     )
     assert str(study) in err and group in err, err
+
+
+def test_no_slip_limit_with_drive_friction(wheel_cart):
+    """The drive's Coulomb friction through the friction model (kept on by `for_groups`
+    where a design has it) equals the rolling model's, at mu = inf."""
+    p = ndsweep.to_groups(wheel_cart.replace(friction_torque=0.3), H_HIGH)
+    assert ROLLING.for_groups(p.replace(mu_corner=5.0)).drive_friction
+    assert not ROLLING.for_groups(p.replace(friction_mgb=0.0, mu_corner=5.0)).drive_friction
+    settings = dataclasses.replace(FRICTION, drive_friction=True)
+    u = wheel_cart.units
+    for torque in (4.6, 5.2):
+        ti = step_input(u.to_nd(torque, "torque"))
+        a = simulate_jit(p, ti, HORIZON, ROLLING)
+        b = simulate_jit(p, ti, HORIZON, settings)
+        assert bool(a.climbed) and bool(b.climbed)
+        assert float(b.t_top) == pytest.approx(float(a.t_top), rel=1e-6)

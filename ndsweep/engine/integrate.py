@@ -58,6 +58,7 @@ class Args(NamedTuple):
     corner: jax.Array = jnp.array(0, jnp.int32)
     floor_mode: jax.Array = jnp.array(0, jnp.int32)
     event_mask: jax.Array = jnp.ones(3, bool)  # the friction model's contact events in play
+    drive_friction: bool = True  # static: the friction model evaluates the drive's friction
 
 
 def _friction(y: jax.Array) -> bool:
@@ -71,7 +72,9 @@ def _field(t: ArrayLike, y: State, args: Args) -> State:
         return vector_field(t, y, args)
     p = args.groups
     torque = applied_torque(p, args.torque_input, jnp.asarray(t))
-    return fm.friction_rates(y, p, torque, args.contact, args.corner, args.floor_mode)[0]
+    return fm.friction_rates(
+        y, p, torque, args.contact, args.corner, args.floor_mode, args.drive_friction
+    )[0]
 
 
 class RunResult(eqx.Module):
@@ -184,7 +187,9 @@ def _diagnostics(t: Scalar, y: State, args: Args) -> Extremes:
     p, torque_input = args.groups, args.torque_input
     torque = applied_torque(p, torque_input, t)
     if _friction(y):
-        dyn = fm.contact_dynamics(y, p, torque, args.contact, args.corner, args.floor_mode)
+        dyn = fm.contact_dynamics(
+            y, p, torque, args.contact, args.corner, args.floor_mode, args.drive_friction
+        )
         on = args.corner != fm.CORNER_OFF
         slip_c = on & (args.corner != fm.CORNER_STICK)
         slip_f = args.contact & (p.mu_floor > 0) & (args.floor_mode != fm.FLOOR_STICK)
@@ -296,7 +301,7 @@ def _event_parts(t: ArrayLike, y: State, args: Args, hysteresis: float) -> jax.A
     if _friction(y):
         torque = applied_torque(p, args.torque_input, jnp.asarray(t))
         contact_parts = fm.event_parts(
-            y, p, torque, contact, args.corner, args.floor_mode, hysteresis
+            y, p, torque, contact, args.corner, args.floor_mode, hysteresis, args.drive_friction
         )
         contact_parts = jnp.where(args.event_mask, contact_parts, jnp.inf)
         return jnp.concatenate([jnp.stack(parts), contact_parts])
@@ -362,7 +367,9 @@ def _chunk(
     long the lanes of a vmapped batch wait for each other (a batch resynchronises at every
     chunk, not at every lane's floor-contact switch).
     """
-    args = Args(p, torque_input, s.contact, s.corner, s.floor_mode, s.event_mask)
+    args = Args(
+        p, torque_input, s.contact, s.corner, s.floor_mode, s.event_mask, settings.drive_friction
+    )
     if settings.friction:
 
         def cond(t, y, args, **_):
@@ -531,7 +538,7 @@ def initial_state(p: Groups, torque_input: Callable, settings: SolverSettings) -
         y0, ok, corner, floor_mode, mask, lost, energy0 = _friction_start(
             p, torque_input, y0, ok, settings
         )
-    args = Args(p, torque_input, jnp.array(True), corner, floor_mode, mask)
+    args = Args(p, torque_input, jnp.array(True), corner, floor_mode, mask, settings.drive_friction)
     solver_state = jax.tree.map(jnp.asarray, _SOLVER.init(_TERM, t0, t0 + _DT_FIRST, y0, args))
     s = _State(
         t=t0,
@@ -600,7 +607,7 @@ def _friction_start(
     on = jnp.array(True)
     torque = applied_torque(p, torque_input, jnp.array(0.0))
     y0, corner, floor_mode, mask, lost = _settle(
-        y0, p, torque, on, on, on, settings.contact_hysteresis
+        y0, p, torque, on, on, on, settings.contact_hysteresis, settings.drive_friction
     )
     energy0 = fm.contact_energy(y0, p, on, corner != fm.CORNER_OFF) + lost
     return y0, ok, corner, floor_mode, mask, lost, energy0
@@ -614,6 +621,7 @@ def _settle(
     corner_on: jax.Array,
     touches: jax.Array,
     hysteresis: float,
+    drive_friction: bool = True,
 ) -> tuple[State, jax.Array, jax.Array, jax.Array, jax.Array]:
     """The state and modes after an event (or at the start): the impact of a wheel that
     touches the corner (`touches`) with mu_corner = inf, the corner let go at once if that
@@ -625,7 +633,7 @@ def _settle(
     y, lost = _touch(y, p, touches)
     fn_kv = radial_spring(y[1], p) + p.D * y[3]
     corner_on = corner_on & (fn_kv > 0)
-    corner, floor_mode = fm.select_modes(y, p, torque, floor_on, corner_on)
+    corner, floor_mode = fm.select_modes(y, p, torque, floor_on, corner_on, drive_friction)
     # Contacts at rest (sticking, or starting to slip from rest) get a slip speed of exactly
     # 0, so that their events start at +h_c and their drift does not build up.
     k = kinematics(y, p)
@@ -635,7 +643,7 @@ def _settle(
     floor_rest = floor_on & (p.mu_floor > 0) & (jnp.abs(v_f) <= fm.V_TOL)
     y = fm.project_to_rest(y, p, corner_rest, floor_rest)
     y = jnp.where(corner == fm.CORNER_STICK, y.at[4].set(y[2]), y)
-    parts = fm.event_parts(y, p, torque, floor_on, corner, floor_mode, hysteresis)
+    parts = fm.event_parts(y, p, torque, floor_on, corner, floor_mode, hysteresis, drive_friction)
     return y, corner, floor_mode, parts > 0, lost
 
 
@@ -702,7 +710,7 @@ def advance(
         torque = applied_torque(p, torque_input, seg.t)
         y_new, new_corner, new_floor, new_mask, impact = _settle(
             y, p, torque, contact, corner_on, toggle_corner & ~corner_was_on,
-            settings.contact_hysteresis,
+            settings.contact_hysteresis, settings.drive_friction,
         )  # fmt: skip
         corner = jnp.where(restart, new_corner, s.corner).astype(jnp.int32)
         floor_mode = jnp.where(restart, new_floor, s.floor_mode).astype(jnp.int32)

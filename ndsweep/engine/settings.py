@@ -47,6 +47,9 @@ class SolverSettings:
             it (`ndsweep.model.groups.needs_friction_model`). The energy stop is not
             rigorous there (the drive can pump energy into a slipping wheel), so the
             friction model never uses it.
+        drive_friction: the friction model evaluates the drive's Coulomb friction (its
+            hold torque costs about a fifth of a run); `for_groups` turns it off where no
+            design has any. (The rolling model always evaluates it.)
     """
 
     rtol: float = 1e-7
@@ -60,6 +63,7 @@ class SolverSettings:
     energy_stop: bool = True
     energy_margin: float = 1e-6
     contact: str = "rolling"
+    drive_friction: bool = True
 
     def __post_init__(self):
         if not isinstance(self.contact, str) or self.contact not in ("rolling", "friction"):
@@ -73,11 +77,19 @@ class SolverSettings:
     def for_groups(self, groups: object) -> SolverSettings:
         """These settings, with the contact model the designs `groups` need (the friction
         model, without the energy stop, if any design has friction or an approach speed)."""
+        import numpy as np
+
         from ..model.groups import needs_friction_model
 
         if self.friction or not needs_friction_model(groups):
             return self
-        return dataclasses.replace(self, contact="friction", energy_stop=False)
+        value = groups.get("friction_mgb") if isinstance(groups, dict) else None
+        if value is None:
+            value = getattr(groups, "friction_mgb", 1.0)
+        with_friction = bool(np.any(np.asarray(value, dtype=float) != 0))
+        return dataclasses.replace(
+            self, contact="friction", energy_stop=False, drive_friction=with_friction
+        )
 
 
 @dataclasses.dataclass(frozen=True)

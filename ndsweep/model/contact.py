@@ -92,9 +92,12 @@ def contact_dynamics(
     floor_on: jax.Array,
     corner_mode: jax.Array,
     floor_mode: jax.Array,
+    drive_friction: bool = True,
 ) -> ContactDynamics:
     """Accelerations and forces of the friction model in the given modes (closed form;
-    docs/model.md, "Contacts with friction"). `torque` is the applied torque."""
+    docs/model.md, "Contacts with friction"). `torque` is the applied torque.
+    `drive_friction` (static) False leaves out the drive's Coulomb friction, for designs
+    that have none (it spares the hold torque's cost)."""
     k: Kinematics = kinematics(y, p)
     c, thd, cd, om = y[1], y[2], y[3], y[4]
     rho, s = k.rho, k.s
@@ -126,7 +129,7 @@ def contact_dynamics(
     # A: the corner sticks, omega = theta_dot is eliminated (the rolling model + J_w).
     minv_a = _inv2(m00 + jw, m01, m11)
     wa = (k.jf00 + d, k.jf01)  # d v_f / d(theta_dot, c_dot) with omega = theta_dot
-    drive_a = _drive(
+    drive_a = torque if not drive_friction else _drive(
         torque, p, k.ad - thd, (k.ja0 - 1.0, k.ja1), minv_a,
         (f0 + fx_slip * wa[0], f1 + fx_slip * wa[1]), k.ba,
     )  # fmt: skip
@@ -151,7 +154,7 @@ def contact_dynamics(
 
     wb = (k.jf00, k.jf01, d)
     fb0 = (f0 - rho * ft_b, f1, rho * ft_b)
-    drive_b = _drive(
+    drive_b = torque if not drive_friction else _drive(
         torque, p, k.ad - om, (k.ja0, k.ja1, -1.0), minv_b,
         (fb0[0] + fx_slip * wb[0], fb0[1] + fx_slip * wb[1], fb0[2] + fx_slip * wb[2]), k.ba,
     )  # fmt: skip
@@ -204,9 +207,10 @@ def friction_rates(
     floor_on: jax.Array,
     corner_mode: jax.Array,
     floor_mode: jax.Array,
+    drive_friction: bool = True,
 ) -> tuple[State, ContactDynamics]:
     """dy/dt of the friction model's state, and the dynamics it came from."""
-    dyn = contact_dynamics(y, p, torque, floor_on, corner_mode, floor_mode)
+    dyn = contact_dynamics(y, p, torque, floor_on, corner_mode, floor_mode, drive_friction)
     slip_c = (corner_mode == CORNER_SLIP_POS) | (corner_mode == CORNER_SLIP_NEG)
     slip_f = floor_on & (p.mu_floor > 0) & (floor_mode != FLOOR_STICK)
     rates = jnp.concatenate(
@@ -234,11 +238,12 @@ def event_parts(
     corner_mode: jax.Array,
     floor_mode: jax.Array,
     hysteresis: float,
+    drive_friction: bool = True,
 ) -> jax.Array:
     """The friction model's contact events, each positive inside the current modes and
     falling through 0 when they must change: (corner on/off, corner stick/slip, floor
     stick/slip). The floor contact and top events are the rolling model's."""
-    dyn = contact_dynamics(y, p, torque, floor_on, corner_mode, floor_mode)
+    dyn = contact_dynamics(y, p, torque, floor_on, corner_mode, floor_mode, drive_friction)
     corner_on = corner_mode != CORNER_OFF
     stick_c = corner_mode == CORNER_STICK
     inf = jnp.inf
@@ -290,7 +295,12 @@ _CANDIDATES = jnp.array(
 
 
 def select_modes(
-    y: State, p: Groups, torque: Scalar, floor_on: jax.Array, corner_on: jax.Array
+    y: State,
+    p: Groups,
+    torque: Scalar,
+    floor_on: jax.Array,
+    corner_on: jax.Array,
+    drive_friction: bool = True,
 ) -> tuple[jax.Array, jax.Array]:
     """The consistent (corner, floor) modes at state y (docs/model.md, "Events and mode
     changes"). A contact slipping faster than V_TOL slips on in that direction. For the
@@ -318,7 +328,7 @@ def select_modes(
 
     def consistent(modes):
         corner, floor = fixed(modes)
-        dyn = contact_dynamics(y, p, torque, floor_on, corner, floor)
+        dyn = contact_dynamics(y, p, torque, floor_on, corner, floor, drive_friction)
         vc_dot, vf_dot = _slip_rates(y, p, dyn)
         ok_c = jnp.where(
             corner == CORNER_STICK,
@@ -338,7 +348,7 @@ def select_modes(
 
     def settle(_, modes):  # the fallback: make each violated stick slip, twice
         corner, floor = modes
-        dyn = contact_dynamics(y, p, torque, floor_on, corner, floor)
+        dyn = contact_dynamics(y, p, torque, floor_on, corner, floor, drive_friction)
         over_c = (corner == CORNER_STICK) & (jnp.abs(dyn.F_T) > p.mu_corner * dyn.F_N)
         corner = jnp.where(over_c, jnp.where(dyn.F_T > 0, CORNER_SLIP_POS, CORNER_SLIP_NEG), corner)
         over_f = (floor == FLOOR_STICK) & (jnp.abs(dyn.F_x) > p.mu_floor * jnp.maximum(dyn.n, 0.0))
