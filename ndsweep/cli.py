@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any, NoReturn
@@ -161,12 +162,13 @@ def _add_run_and_plot(sub: Any) -> None:
     )
     p.add_argument("study", help="study file (TOML)")
     p.add_argument("--out", help="result file (default: results/<study name>.parquet)")
-    p.add_argument(
+    again = p.add_mutually_exclusive_group()
+    again.add_argument(
         "--resume",
         action="store_true",
         help="continue an interrupted run, redoing only unfinished chunks",
     )
-    p.add_argument(
+    again.add_argument(
         "--restart",
         action="store_true",
         help="discard the saved chunks of an interrupted run and start again",
@@ -235,9 +237,18 @@ def _add_fit_commands(sub: Any) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The `ndsweep` argument parser."""
+    from . import __version__
+
     parser = _Parser(
         prog="ndsweep",
         description="Step-climbing dynamics of a cart with deformable wheels (JAX/diffrax).",
+    )
+    parser.add_argument("--version", action="version", version=f"ndsweep {__version__}")
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="show the traceback of an operating-system error (a missing folder, a full "
+        "disk, ...) instead of its one-line message",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
@@ -453,11 +464,7 @@ def cmd_torque(args: argparse.Namespace) -> int:
     if args.input == "ramp":
         out["ramp_rate_Nm_s"] = args.ramp_rate
     if args.json:
-        clean = {
-            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-            for k, v in out.items()
-        }
-        print(json.dumps(clean))
+        print(strict_json(out))
     else:
         _print_torque(args, cart, p, out)
     return 0
@@ -559,10 +566,38 @@ _COMMANDS = {
 }
 
 
+def strict_json(obj: Any) -> str:
+    """`obj` as strict JSON: every NaN or infinite number becomes null (a JSON reader
+    refuses NaN and Infinity; the README says which keys can be null)."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+
+    return json.dumps(clean(obj), allow_nan=False)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv[:1]
     try:
         args = build_parser().parse_args(argv)  # (importing the engine layer configured JAX)
         return _COMMANDS[args.command](args)
+    except BrokenPipeError:  # the reader went away (e.g. `| head`): end quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
+    except OSError as err:  # a missing folder, no permission, a full disk, ...
+        if debug:
+            raise
+        where = f": {err.filename}" if err.filename else ""
+        print(f"ndsweep: error: {err.strerror or err}{where}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(
             "ndsweep: interrupted (finished chunks are kept; rerun with --resume)", file=sys.stderr

@@ -8,7 +8,7 @@ import pytest
 import ndsweep
 from ndsweep.cli import main
 
-from .helpers import GOOD, PAPER_CART, assert_png, one_line_error, toml
+from .helpers import GOOD, PAPER_CART, ROOT, assert_png, one_line_error, toml
 
 
 def run(capsys, *argv):
@@ -144,3 +144,51 @@ def test_bad_cart_file_one_line_exit_2(capsys, tmp_path, key, value):
     f.write_text(toml({**GOOD, key: value}))
     code, _, err = run(capsys, "torque", "--cart", f, "--step-height", 0.01)
     assert code == 2 and one_line_error(err) and f"'{key}'" in err, err
+
+
+def test_version(capsys):
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"ndsweep {version('ndsweep')}"
+
+
+def test_resume_and_restart_are_exclusive(capsys):
+    code, _, err = run(capsys, "run", ROOT / "studies" / "fig7.toml", "--resume", "--restart")
+    assert code == 2 and one_line_error(err) and "--resume" in err and "--restart" in err
+
+
+def test_json_is_strict(capsys):
+    """No NaN or Infinity in --json: the default corner friction (inf) is null."""
+
+    def refuse(constant):
+        raise ValueError(f"non-standard JSON constant {constant}")
+
+    code, out, _ = run(capsys, "torque", "--cart", PAPER_CART, "--step-height", 0.016, "--json")
+    assert code == 0
+    d = json.loads(out, parse_constant=refuse)
+    assert d["groups"]["mu_corner"] is None and d["min_torque_Nm"] > 0
+
+
+def test_operating_system_errors_are_one_line(tmp_path, capsys):
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    code, _, err = run(capsys, "torque", "--cart", folder, "--step-height", 0.016)
+    assert code == 2 and one_line_error(err) and str(folder) in err
+    with pytest.raises(IsADirectoryError):  # --debug shows the traceback instead
+        main(["--debug", "torque", "--cart", str(folder), "--step-height", "0.016"])
+
+
+def test_closed_pipe_ends_quietly():
+    """`ndsweep ... | true`: the reader is gone before the output comes; no traceback."""
+    import subprocess
+    import sys
+
+    cmd = (
+        f"set -o pipefail; {sys.executable} -m ndsweep.cli torque --cart {PAPER_CART} "
+        "--step-height 0.016 --json | true"
+    )
+    r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "Traceback" not in r.stderr and r.stderr == "", r.stderr
