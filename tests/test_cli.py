@@ -192,3 +192,21 @@ def test_closed_pipe_ends_quietly():
     )
     r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "Traceback" not in r.stderr and r.stderr == "", r.stderr
+
+
+def test_written_files_honour_the_umask(tmp_path):
+    """Results are written atomically through a temporary file; they still get the
+    permissions of a plainly created file (0666 less the umask), not mkstemp's 0600."""
+    import os
+
+    from ndsweep.atomic import atomic_write_text
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_text(tmp_path / "a.txt", "x")
+        plain = tmp_path / "b.txt"
+        plain.write_text("x")
+        assert (tmp_path / "a.txt").stat().st_mode & 0o777 == plain.stat().st_mode & 0o777
+        assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(old)
