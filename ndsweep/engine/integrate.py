@@ -636,9 +636,7 @@ def _settle(
     corner, floor_mode = fm.select_modes(y, p, torque, floor_on, corner_on, drive_friction)
     # Contacts at rest (sticking, or starting to slip from rest) get a slip speed of exactly
     # 0, so that their events start at +h_c and their drift does not build up.
-    k = kinematics(y, p)
-    v_c = (p.r - y[1]) * (y[2] - y[4])
-    v_f = k.jf00 * y[2] + k.jf01 * y[3] + y[4] * (k.rho * k.s + p.h)
+    v_c, v_f = fm.slip_speeds(y, p, kinematics(y, p))
     corner_rest = (corner != fm.CORNER_OFF) & (jnp.abs(v_c) <= fm.V_TOL)
     floor_rest = floor_on & (p.mu_floor > 0) & (jnp.abs(v_f) <= fm.V_TOL)
     y = fm.project_to_rest(y, p, corner_rest, floor_rest)

@@ -65,6 +65,34 @@ def _segment_with_steps(state, p, torque_input, horizon, settings):
     return advance(state, p, torque_input, horizon, settings, save_steps=True)
 
 
+def _columns(t, y, contact, p, torque, corner, floor, energies):
+    """The `TRAJECTORY_COLUMNS` of one state, given its corner forces (F_N, F_T, mu_c),
+    vertical floor force and energies (kinetic, spring, gravity)."""
+    q, theta = y[:2], y[0]
+    fn, ft, mu = corner
+    b = centre_of_mass(q, p)
+    return dict(
+        t=t,
+        theta=theta,
+        c=y[1],
+        delta=floor_penetration(q, p),
+        contact=contact.astype(jnp.float64),
+        alpha=platform_angle(q, p),
+        torque=torque,
+        F_N=fn,
+        F_T=ft,
+        mu_c=mu,
+        Fy_radial=fn * jnp.sin(theta),
+        Fy_tangential=-ft * jnp.cos(theta),
+        Fy_floor=floor,
+        E_kinetic=energies[0],
+        E_spring=energies[1],
+        E_gravity=energies[2],
+        x_B=b[0],
+        y_B=b[1],
+    )
+
+
 @jax.jit
 def _derived(t, y, contact, p, torque_input):
     def one(t, y, contact):
@@ -72,27 +100,9 @@ def _derived(t, y, contact, p, torque_input):
         torque = applied_torque(p, torque_input, t)
         theta_ddot = accelerations(t, y, p, torque, contact)[0]
         fn, ft, mu = corner_forces(y, torque, p, theta_ddot)
-        theta = y[0]
-        b = centre_of_mass(q, p)
-        return dict(
-            t=t,
-            theta=theta,
-            c=y[1],
-            delta=floor_penetration(q, p),
-            contact=contact.astype(jnp.float64),
-            alpha=platform_angle(q, p),
-            torque=torque,
-            F_N=fn,
-            F_T=ft,
-            mu_c=mu,
-            Fy_radial=fn * jnp.sin(theta),
-            Fy_tangential=-ft * jnp.cos(theta),
-            Fy_floor=floor_force(q, qd, p, contact),
-            E_kinetic=kinetic_energy(y, p),
-            E_spring=spring_energy(y, p, contact),
-            E_gravity=gravity_energy(y, p),
-            x_B=b[0],
-            y_B=b[1],
+        energies = (kinetic_energy(y, p), spring_energy(y, p, contact), gravity_energy(y, p))
+        return _columns(
+            t, y, contact, p, torque, (fn, ft, mu), floor_force(q, qd, p, contact), energies
         )
 
     return jax.vmap(one)(t, y, contact)
@@ -103,34 +113,16 @@ def _derived_friction(t, y, contact, corner, floor_mode, p, torque_input):
     from ..model.contact import CORNER_OFF, contact_dynamics, contact_energy
 
     def one(t, y, contact, corner, floor_mode):
-        q = y[:2]
         torque = applied_torque(p, torque_input, t)
         dyn = contact_dynamics(y, p, torque, contact, corner, floor_mode)
-        theta = y[0]
-        b = centre_of_mass(q, p)
         on = corner != CORNER_OFF
         e_total = contact_energy(y, p, contact, on)
         e_gravity = gravity_energy(y, p)
         e_kinetic = contact_energy(y, p, False, False) - e_gravity
+        mu = jnp.where(dyn.F_N > 0, dyn.F_T / jnp.where(dyn.F_N > 0, dyn.F_N, 1.0), 0.0)
+        energies = (e_kinetic, e_total - e_kinetic - e_gravity, e_gravity)
         return dict(
-            t=t,
-            theta=theta,
-            c=y[1],
-            delta=floor_penetration(q, p),
-            contact=contact.astype(jnp.float64),
-            alpha=platform_angle(q, p),
-            torque=torque,
-            F_N=dyn.F_N,
-            F_T=dyn.F_T,
-            mu_c=jnp.where(dyn.F_N > 0, dyn.F_T / jnp.where(dyn.F_N > 0, dyn.F_N, 1.0), 0.0),
-            Fy_radial=dyn.F_N * jnp.sin(theta),
-            Fy_tangential=-dyn.F_T * jnp.cos(theta),
-            Fy_floor=dyn.n,
-            E_kinetic=e_kinetic,
-            E_spring=e_total - e_kinetic - e_gravity,
-            E_gravity=e_gravity,
-            x_B=b[0],
-            y_B=b[1],
+            **_columns(t, y, contact, p, torque, (dyn.F_N, dyn.F_T, mu), dyn.n, energies),
             omega=y[4],
             corner_mode=corner.astype(jnp.float64),
             floor_mode=floor_mode.astype(jnp.float64),

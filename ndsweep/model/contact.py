@@ -29,7 +29,7 @@ from jax.typing import ArrayLike
 
 from ..types import Scalar, State
 from .groups import Groups
-from .physics import Kinematics, kinematics, radial_spring
+from .physics import Kinematics, drive_with_friction, kinematics, radial_spring
 
 #: Corner modes.
 CORNER_STICK, CORNER_SLIP_POS, CORNER_SLIP_NEG, CORNER_OFF = 0, 1, 2, 3
@@ -61,19 +61,22 @@ def _sign(mode: jax.Array) -> jax.Array:
     return jnp.where(mode == CORNER_SLIP_NEG, -1.0, 1.0)
 
 
-def _drive(applied, p, omega, jr, minv, f, bias):
-    """The applied torque plus the drive's Coulomb friction (Karnopp), as
-    `physics.drive_with_friction`, for generalized vectors of any length."""
-    from .physics import STICK_RATE
-
-    mf, mj = minv(f), minv(jr)
-    hold = -(sum(a * b for a, b in zip(jr, mf, strict=True)) + bias) / sum(
-        a * b for a, b in zip(jr, mj, strict=True)
+def _mass_q(k: Kinematics, p: Groups) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(m00, m01, m11): the mass matrix M_q = J_B^T J_B + I J_a J_a^T on (theta, c),
+    without the wheel's spin."""
+    return (
+        k.jb00 * k.jb00 + k.jb10 * k.jb10 + p.I_mb2 * k.ja0 * k.ja0,
+        k.jb00 * k.jb01 + k.jb10 * k.jb11 + p.I_mb2 * k.ja0 * k.ja1,
+        k.jb01 * k.jb01 + k.jb11 * k.jb11 + p.I_mb2 * k.ja1 * k.ja1,
     )
-    stick = jnp.clip(hold - applied, -p.friction_mgb, p.friction_mgb)
-    slip = -p.friction_mgb * jnp.sign(omega)
-    friction = jnp.where(jnp.abs(omega) > STICK_RATE, slip, stick)
-    return applied + jnp.where(p.friction_mgb > 0, friction, 0.0)
+
+
+def slip_speeds(y: State, p: Groups, k: Kinematics) -> tuple[jax.Array, jax.Array]:
+    """(v_c, v_f): the tread's slip speed on the corner, (r - c)(theta_dot - omega), and on
+    the floor, x_F_dot + omega d (d = y_F + h, the wheel centre's height over the floor)."""
+    v_c = k.rho * (y[2] - y[4])
+    v_f = k.jf00 * y[2] + k.jf01 * y[3] + y[4] * (k.rho * k.s + p.h)
+    return v_c, v_f
 
 
 def _inv2(m00, m01, m11):
@@ -121,15 +124,13 @@ def contact_dynamics(
     q1 = -k.jb11 - fn + n * k.jf11
     f0 = q0 - (k.jb00 * k.bb0 + k.jb10 * k.bb1) - p.I_mb2 * k.ja0 * k.ba
     f1 = q1 - (k.jb01 * k.bb0 + k.jb11 * k.bb1) - p.I_mb2 * k.ja1 * k.ba
-    m00 = k.jb00 * k.jb00 + k.jb10 * k.jb10 + p.I_mb2 * k.ja0 * k.ja0
-    m01 = k.jb00 * k.jb01 + k.jb10 * k.jb11 + p.I_mb2 * k.ja0 * k.ja1
-    m11 = k.jb01 * k.jb01 + k.jb11 * k.jb11 + p.I_mb2 * k.ja1 * k.ja1
+    m00, m01, m11 = _mass_q(k, p)
     jw = p.Jw_mb2
 
     # A: the corner sticks, omega = theta_dot is eliminated (the rolling model + J_w).
     minv_a = _inv2(m00 + jw, m01, m11)
     wa = (k.jf00 + d, k.jf01)  # d v_f / d(theta_dot, c_dot) with omega = theta_dot
-    drive_a = torque if not drive_friction else _drive(
+    drive_a = torque if not drive_friction else drive_with_friction(
         torque, p, k.ad - thd, (k.ja0 - 1.0, k.ja1), minv_a,
         (f0 + fx_slip * wa[0], f1 + fx_slip * wa[1]), k.ba,
     )  # fmt: skip
@@ -154,7 +155,7 @@ def contact_dynamics(
 
     wb = (k.jf00, k.jf01, d)
     fb0 = (f0 - rho * ft_b, f1, rho * ft_b)
-    drive_b = torque if not drive_friction else _drive(
+    drive_b = torque if not drive_friction else drive_with_friction(
         torque, p, k.ad - om, (k.ja0, k.ja1, -1.0), minv_b,
         (fb0[0] + fx_slip * wb[0], fb0[1] + fx_slip * wb[1], fb0[2] + fx_slip * wb[2]), k.ba,
     )  # fmt: skip
@@ -174,9 +175,7 @@ def contact_dynamics(
     ft = jnp.where(stick_c, ft_a, ft_b)
     fx = jnp.where(stick_c, fx_a, fx_b)
     drive = jnp.where(stick_c, drive_a, drive_b)
-    v_c = rho * (thd - om)
-    xf_dot = k.jf00 * thd + k.jf01 * cd
-    v_f = xf_dot + om * d
+    v_c, v_f = slip_speeds(y, p, k)
     # Powers: drive on the relative rotation; the dampers' share of the normal forces (the
     # springs are in the potential); the friction forces on the slip speeds (<= 0).
     p_drive = drive * (k.ad - om)
@@ -309,9 +308,7 @@ def select_modes(
     cone, each contact that starts to slip accelerating in its slip direction (the two
     contacts are chosen together: one's slip changes the other's force). If none is
     consistent (a degenerate point), the contacts are settled one after the other."""
-    v_c = (p.r - y[1]) * (y[2] - y[4])
-    k = kinematics(y, p)
-    v_f = k.jf00 * y[2] + k.jf01 * y[3] + y[4] * (k.rho * k.s + p.h)
+    v_c, v_f = slip_speeds(y, p, kinematics(y, p))
     moving_c = jnp.abs(v_c) > V_TOL
     moving_f = jnp.abs(v_f) > V_TOL
     slip_c = jnp.where(v_c > 0, CORNER_SLIP_POS, CORNER_SLIP_NEG)
@@ -369,9 +366,7 @@ def corner_impact(y: State, p: Groups) -> tuple[State, jax.Array]:
     that stops the slip (docs/model.md, "Contacts with friction"). Returns the new state
     and the kinetic energy it took."""
     k = kinematics(y, p)
-    m00 = k.jb00 * k.jb00 + k.jb10 * k.jb10 + p.I_mb2 * k.ja0 * k.ja0
-    m01 = k.jb00 * k.jb01 + k.jb10 * k.jb11 + p.I_mb2 * k.ja0 * k.ja1
-    m11 = k.jb01 * k.jb01 + k.jb11 * k.jb11 + p.I_mb2 * k.ja1 * k.ja1
+    m00, m01, m11 = _mass_q(k, p)
     minv_q = _inv2(m00, m01, m11)
     rho = k.rho
     w = (rho, 0.0 * rho, -rho)
@@ -394,9 +389,7 @@ def project_to_rest(y: State, p: Groups, corner_rest: jax.Array, floor_rest: jax
     W u_new = 0 for those contacts (a 2x2 system; the others' rows are left out). The
     velocities change only by the round-off or drift of slip speeds below V_TOL."""
     k = kinematics(y, p)
-    m00 = k.jb00 * k.jb00 + k.jb10 * k.jb10 + p.I_mb2 * k.ja0 * k.ja0
-    m01 = k.jb00 * k.jb01 + k.jb10 * k.jb11 + p.I_mb2 * k.ja0 * k.ja1
-    m11 = k.jb01 * k.jb01 + k.jb11 * k.jb11 + p.I_mb2 * k.ja1 * k.ja1
+    m00, m01, m11 = _mass_q(k, p)
     minv_q = _inv2(m00, m01, m11)
     jw = jnp.where(p.Jw_mb2 > 0, p.Jw_mb2, 1.0)
 

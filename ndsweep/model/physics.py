@@ -14,6 +14,8 @@ matrix is solved in closed form. Tests check this against a hand-derived numpy v
 
 from __future__ import annotations
 
+import functools
+import operator
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -66,6 +68,11 @@ def radial_spring(c: Scalar, p: Groups) -> ScalarArray:
 STICK_RATE = 1e-6
 
 
+def _dot(a: tuple | Array, b: tuple | Array) -> ScalarArray:
+    """a . b for two short tuples, written out left to right (a0 b0 + a1 b1 + ...)."""
+    return functools.reduce(operator.add, (x * y for x, y in zip(a, b, strict=True)))
+
+
 def drive_with_friction(
     applied: Scalar,
     p: Groups,
@@ -82,10 +89,12 @@ def drive_with_friction(
     constant, T* - applied, as long as that is within +-T_c (Karnopp's model). T* follows
     from the mass matrix: jr . M^-1 (f + T* jr) + bias = 0, with jr = d(omega)/d(q_dot),
     f the other generalized forces and bias the velocity-squared part of omega's rate.
+    The generalized vectors may have any length (2 in the rolling model, 3 in the friction
+    model, `ndsweep.model.contact`).
     """
     minv_f = minv(f)
     minv_j = minv(jr)
-    hold = -(jr[0] * minv_f[0] + jr[1] * minv_f[1] + bias) / (jr[0] * minv_j[0] + jr[1] * minv_j[1])
+    hold = -(_dot(jr, minv_f) + bias) / _dot(jr, minv_j)
     stick = jnp.clip(hold - applied, -p.friction_mgb, p.friction_mgb)
     slip = -p.friction_mgb * jnp.sign(omega)
     friction = jnp.where(jnp.abs(omega) > STICK_RATE, slip, stick)
