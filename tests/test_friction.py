@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -333,12 +331,6 @@ def test_slips_status_in_a_search(wheel_cart):
     )
 
 
-def _cli(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "ndsweep.cli", *args], capture_output=True, text=True, timeout=120
-    )
-
-
 @pytest.mark.parametrize(
     "extra, named",
     [
@@ -352,13 +344,12 @@ def _cli(*args):
         (("--mu", "0.8"), "wheel_inertia"),  # the paper cart's wheel is massless
     ],
 )
-def test_bad_friction_input_is_one_line(extra, named):
-    r = _cli("torque", "--cart", str(PAPER_CART), "--step-height", "0.016", *extra)
-    assert r.returncode == 2
-    assert "Traceback" not in r.stderr
-    # argparse's refusals print the usage first; the error itself is one line
-    last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("ndsweep") and named in last, last
+def test_bad_friction_input_is_one_line(capsys, extra, named):
+    from ndsweep.cli import main
+
+    code = main(["torque", "--cart", str(PAPER_CART), "--step-height", "0.016", *extra])
+    err = capsys.readouterr().err
+    assert code == 2 and one_line_error(err) and named in err, err
 
 
 def _lagrange_accelerations(y, p, torque, floor_on, corner_on, F_T, F_x):
