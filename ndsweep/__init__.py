@@ -17,6 +17,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from .config import configure as configure
+from .errors import NdsweepWarning as NdsweepWarning
 from .errors import UserError as UserError
 
 __version__ = "0.1.0"
@@ -78,7 +79,7 @@ _EXPORTS = {
     "DiscoveryReport": "calibration.discover",
     "Fit": "calibration.fitting",
 }
-__all__ = ["configure", "UserError", *_EXPORTS]
+__all__ = ["configure", "UserError", "NdsweepWarning", *_EXPORTS]
 
 
 def __getattr__(name: str) -> Any:

@@ -12,6 +12,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -143,6 +144,9 @@ def _add_simulate(sub: Any) -> None:
     _add_design_args(p)
     p.add_argument("--torque", type=_number, help="step level T_f [N m] (step input)")
     p.add_argument("--out", required=True, help="output Parquet file")
+    p.add_argument(
+        "--force", action="store_true", help="overwrite an --out that is not an ndsweep run"
+    )
     p.add_argument("--plot", help="output PNG picture")
     p.add_argument(
         "--t-offset",
@@ -175,6 +179,16 @@ def _add_run_and_plot(sub: Any) -> None:
     )
     p.add_argument("--plot", help="also draw the result's picture to this PNG")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite an existing --out that is not a previous result of this study",
+    )
+    p.add_argument(
+        "--yes",
+        action="store_true",
+        help="run a grid larger than the study's [run] max_points (default 1e7 points)",
+    )
 
     p = sub.add_parser(
         "plot",
@@ -343,19 +357,40 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .study.sweep import run_study
 
     study = load_study(args.study)
-    out = Path(args.out) if args.out else Path("results") / (Path(args.study).stem + ".parquet")
-    df = run_study(
-        study, out, resume=args.resume, restart=args.restart, progress=not args.no_progress
+    if args.out:
+        out = Path(args.out)
+    else:  # the default folder is made; a folder the user names must exist
+        out = Path("results") / (Path(args.study).stem + ".parquet")
+        out.parent.mkdir(exist_ok=True)
+    run_study(
+        study,
+        out,
+        resume=args.resume,
+        restart=args.restart,
+        progress=not args.no_progress,
+        force=args.force,
+        yes=args.yes,
+        load_result=False,  # the result is not held in memory unless it is plotted
     )
-    counts = df["status"].value_counts().to_dict() if "status" in df else {}
-    print(f"wrote {out} ({len(df)} rows" + (f"; status {counts}" if counts else "") + ")")
+    import pyarrow.parquet as pq
+
+    rows = pq.ParquetFile(out).metadata.num_rows
+    names = pq.read_schema(out).names
+    counts = _status_counts(pq.read_table(out, columns=["status"])) if "status" in names else {}
+    print(f"wrote {out} ({rows} rows" + (f"; status {counts}" if counts else "") + ")")
     if args.plot:
-        from .study.io import read_metadata
+        from .study.io import load
         from .study.plot import plot_result
 
-        plot_result(df, read_metadata(out), args.plot)
+        df = load(out)
+        plot_result(df, df.attrs["ndsweep"], args.plot)
         print(f"wrote {args.plot}")
     return 0
+
+
+def _status_counts(table: Any) -> dict[str, int]:
+    """How many rows have each status (a one-column Arrow table)."""
+    return table.column("status").to_pandas().value_counts().to_dict()
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -506,13 +541,27 @@ def _print_torque(args: argparse.Namespace, cart: Any, p: Any, out: dict) -> Non
     )
 
 
+def _is_trajectory(path: Path) -> bool | None:
+    """Whether an existing file is a time series written by `ndsweep simulate`."""
+    from .study.io import read_metadata
+
+    if not path.exists():
+        return None
+    try:
+        return read_metadata(path).get("kind") == "trajectory"
+    except UserError:
+        return False
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .engine.status import STATUS_NAMES
     from .engine.trajectory import trajectory, trajectory_to_si
     from .model.inputs import ramp_input, step_input
     from .study.io import write_parquet
+    from .study.store import check_output
 
     cart, p, solver, thresholds, rate = _design(args)
+    check_output(Path(args.out), _is_trajectory(Path(args.out)), args.force)
     u = cart.units
     if args.input == "step":
         if args.torque is None:
@@ -582,9 +631,30 @@ def strict_json(obj: Any) -> str:
     return json.dumps(clean(obj), allow_nan=False)
 
 
+def _show_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: Any = None,
+    line: str | None = None,
+) -> None:
+    """ndsweep's own warnings as one line each; others as Python shows them."""
+    from .errors import NdsweepWarning
+
+    if issubclass(category, NdsweepWarning):
+        print(f"ndsweep: warning: {message}", file=sys.stderr)
+    else:
+        _python_showwarning(message, category, filename, lineno, file, line)
+
+
+_python_showwarning = warnings.showwarning
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv[:1]
+    warnings.showwarning = _show_warning
     try:
         args = build_parser().parse_args(argv)  # (importing the engine layer configured JAX)
         return _COMMANDS[args.command](args)
@@ -609,6 +679,8 @@ def main(argv: list[str] | None = None) -> int:
             msg = f"ndsweep: error: {msg}"
         print(msg.splitlines()[0] if msg else "ndsweep: error", file=sys.stderr)
         return 2
+    finally:
+        warnings.showwarning = _python_showwarning
 
 
 if __name__ == "__main__":

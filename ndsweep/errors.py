@@ -3,3 +3,9 @@
 
 class UserError(ValueError):
     """A problem with the user's input. The CLI prints its message on one line and exits 2."""
+
+
+class NdsweepWarning(UserWarning):
+    """Something the user should know that does not stop the run (a doubtful design, a
+    damaged saved chunk computed again). The CLI prints it as one line,
+    `ndsweep: warning: ...`."""

@@ -31,10 +31,10 @@ def test_shipped_study_points_are_reproduced_exactly(name):
     df = load(ROOT / "results" / f"{name}.parquet")
     study = load_study(ROOT / "studies" / f"{name}.toml")
     assert study.digest == df.attrs["ndsweep"]["study_digest"]  # the shipped study file
-    grid, n = study.grid(), study.n_points
+    n = study.n_points
     index = np.unique(np.array([0, n // 3, n - 1]))
     for k, kind in enumerate(study.inputs):
-        rows = compute_chunk(study, grid, kind, index)  # the study's own chunk size
+        rows = compute_chunk(study, kind, index)  # the study's own chunk size
         stored = df.iloc[k * n + index].reset_index(drop=True)
         for col in rows.columns:
             a, b = rows[col].to_numpy(), stored[col].to_numpy()

@@ -11,7 +11,8 @@ import ndsweep
 from ndsweep.cli import main
 from ndsweep.engine.batch import TRACE_COUNT, clear_compiled
 from ndsweep.study.spec import load_study
-from ndsweep.study.sweep import parts_dir, run_study
+from ndsweep.study.store import parts_dir
+from ndsweep.study.sweep import run_study
 
 from .helpers import ROOT, assert_png, data_lines, one_line_error
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from importlib import metadata as _md
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pyarrow as pa
@@ -27,14 +28,15 @@ def versions() -> dict[str, str]:
     return out
 
 
-def write_parquet(df: pd.DataFrame, path: str | Path, meta: dict) -> None:
-    """Write `df` to `path` atomically, with `meta` (JSON) plus versions in the metadata."""
+def write_parquet(df: pd.DataFrame, path: str | Path, meta: dict, **options: Any) -> None:
+    """Write `df` to `path` atomically, with `meta` (JSON) plus versions in the metadata;
+    `options` go to `pyarrow.parquet.write_table`."""
     table = pa.Table.from_pandas(df, preserve_index=False)
     info = {"versions": versions(), **meta}
     table = table.replace_schema_metadata(
         {**(table.schema.metadata or {}), METADATA_KEY: json.dumps(info).encode()}
     )
-    atomic_write_bytes(path, lambda tmp: pq.write_table(table, tmp))
+    atomic_write_bytes(path, lambda tmp: pq.write_table(table, tmp, **options))
 
 
 def read_metadata(path: str | Path) -> dict:

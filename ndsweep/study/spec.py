@@ -61,9 +61,11 @@ _BASE_KEYS = {"cart", "step_height", "groups", "clamp_floor"}
 _THRESHOLD_KEYS = {"horizon", "horizon_s", "tol", "bracket", "clamp_floor"}
 _SOLVER_KEYS = {f.name for f in dataclasses.fields(SolverSettings)} | _THRESHOLD_KEYS
 _INPUT_KEYS = {"type", "ramp_rate", "ramp_rate_Nm_s"}
-_RUN_KEYS = {"chunk_size"}
+_RUN_KEYS = {"chunk_size", "max_points"}
 _PLOT_KEYS = {"style", "x", "y", "hue", "facet"}
 DEFAULT_CHUNK_SIZE = 256
+#: A grid with more points (times input types) is refused unless the user says so.
+DEFAULT_MAX_POINTS = 10_000_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +87,8 @@ class Study:
         plot: defaults for `ndsweep plot`.
         tied: groups that follow an axis (group -> axis): a `mu` axis sets both the corner's
             and the floor's friction coefficient, and is stored as the `mu_corner` axis.
+        path: the study file (resolved), or None for a study built in Python.
+        max_points: the largest grid (points times input types) run without `yes`.
     """
 
     kind: str
@@ -100,6 +104,13 @@ class Study:
     chunk_size: int
     plot: dict[str, str]
     tied: dict[str, str] = dataclasses.field(default_factory=dict)
+    path: Path | None = None
+    max_points: int = DEFAULT_MAX_POINTS
+
+    @property
+    def source(self) -> str:
+        """Where the study came from, for messages: its file, or its title."""
+        return str(self.path) if self.path is not None else self.title
 
     @property
     def n_points(self) -> int:
@@ -111,25 +122,35 @@ class Study:
         """A short hash of the study file's text."""
         return hashlib.sha256(self.text.encode()).hexdigest()[:16]
 
-    def grid(self) -> dict[str, np.ndarray]:
-        """The flattened grid: axis -> array of n_points (C order, last axis fastest)."""
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """The grid's shape: one length per axis, in file order."""
+        return tuple(len(v) for v in self.axes.values())
+
+    def points(self, index: np.ndarray) -> dict[str, np.ndarray]:
+        """The axis values at the flat grid indices `index` (C order, last axis fastest),
+        without building the whole grid."""
         if not self.axes:
             return {}
-        mesh = np.meshgrid(*self.axes.values(), indexing="ij")
-        return {k: m.ravel() for k, m in zip(self.axes, mesh, strict=True)}
+        where = np.unravel_index(np.asarray(index), self.shape)
+        return {k: v[i] for (k, v), i in zip(self.axes.items(), where, strict=True)}
 
-    def groups_at(self, grid: dict[str, np.ndarray], index: np.ndarray) -> Groups:
-        """The batched groups of the grid points `index` of the flattened `grid`."""
+    def grid(self) -> dict[str, np.ndarray]:
+        """The flattened grid: axis -> array of n_points (C order, last axis fastest)."""
+        return self.points(np.arange(self.n_points))
+
+    def groups_at(self, points: dict[str, np.ndarray], n: int) -> Groups:
+        """The batched groups of `n` grid points with these axis values (`points`)."""
         cols = {}
         for name in GROUP_NAMES:
             source = self.tied.get(name, name)
-            if source in grid:
-                cols[name] = np.asarray(grid[source][index], dtype=float)
+            if source in points:
+                cols[name] = np.asarray(points[source], dtype=float)
                 if name != source:  # mu = inf is the no-slip model: a frictionless floor
                     cols[name] = np.where(np.isinf(cols[name]), OPTIONAL_GROUPS[name], cols[name])
             else:
-                cols[name] = np.full(index.size, self.base[name])
-        cols["clamp_floor"] = np.full(index.size, self.base.get("clamp_floor", 0.0))
+                cols[name] = np.full(n, self.base[name])
+        cols["clamp_floor"] = np.full(n, self.base.get("clamp_floor", 0.0))
         return Groups(**cols)
 
 
@@ -376,11 +397,14 @@ def _parse_solver(
     return settings, thresholds, clamp
 
 
-def _parse_run(run_t: dict, source: str) -> int:
+def _parse_run(run_t: dict, source: str) -> tuple[int, int]:
     chunk = run_t.get("chunk_size", DEFAULT_CHUNK_SIZE)
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise UserError(f"{source}: [run] chunk_size must be a positive integer")
-    return chunk
+    limit = run_t.get("max_points", DEFAULT_MAX_POINTS)
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        raise UserError(f"{source}: [run] max_points must be a positive integer")
+    return chunk, limit
 
 
 def _parse_plot(plot_t: dict, axes: dict, source: str) -> dict[str, str]:
@@ -445,6 +469,7 @@ def load_study(path: str | Path) -> Study:
         }
         settings = settings.for_groups(grid_groups)
         check_friction_inertia(grid_groups, settings, source)
+    chunk_size, max_points = _parse_run(_table(data, "run", _RUN_KEYS, source), source)
     return Study(
         kind=kind,
         title=str(data.get("title", path.stem)),
@@ -456,7 +481,9 @@ def load_study(path: str | Path) -> Study:
         ramp_rate=rate,
         settings=settings,
         thresholds=thresholds,
-        chunk_size=_parse_run(_table(data, "run", _RUN_KEYS, source), source),
+        chunk_size=chunk_size,
+        max_points=max_points,
+        path=path.resolve(),
         plot=_parse_plot(_table(data, "plot", _PLOT_KEYS, source), axes, source),
         tied=tied,
     )

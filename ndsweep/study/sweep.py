@@ -9,8 +9,7 @@ chunks it has.
 from __future__ import annotations
 
 import dataclasses
-import json
-import shutil
+import hashlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -27,8 +26,9 @@ from ..errors import UserError
 from ..model.groups import GROUP_NAMES
 from ..model.static import static_torque
 from .columns import add_dimensional_columns
-from .io import write_parquet
-from .spec import Study, load_study
+from .io import load, read_metadata
+from .spec import DEFAULT_MAX_POINTS, Study, load_study
+from .store import SweepStore, check_output, fingerprint_versions
 
 _RUN_FIELDS = (
     "climbed",
@@ -44,27 +44,28 @@ _RUN_FIELDS = (
 )
 
 
-def _levels(grid: dict, index: np.ndarray, t_static: np.ndarray) -> np.ndarray:
+def _levels(points: dict, t_static: np.ndarray) -> np.ndarray:
     """The step level of each point of a climb map (over m g b)."""
-    if "T_ratio" in grid:
-        return grid["T_ratio"][index] * t_static
-    return np.asarray(grid["T_mgb"][index], dtype=float)
+    if "T_ratio" in points:
+        return points["T_ratio"] * t_static
+    return np.asarray(points["T_mgb"], dtype=float)
 
 
-def compute_chunk(study: Study, grid: dict, input_type: str, index: np.ndarray) -> pd.DataFrame:
-    """Rows (a DataFrame) for the grid points `index` of one input type."""
-    p = study.groups_at(grid, index)
+def compute_chunk(study: Study, input_type: str, index: np.ndarray) -> pd.DataFrame:
+    """Rows (a DataFrame) for the grid points `index` (flat indices) of one input type."""
+    points = study.points(index)
+    p = study.groups_at(points, index.size)
     t_static = np.asarray(static_torque(p.h_r, p.b_r, p.cx_b))
     cols: dict[str, Any] = {name: np.asarray(getattr(p, name)) for name in GROUP_NAMES}
     cols["input"] = np.full(index.size, input_type)
     cols["static_torque_mgb"] = t_static
     if study.kind == "static":
         return pd.DataFrame(cols)
-    if "T_ratio" in grid:
-        cols["T_ratio"] = grid["T_ratio"][index]
+    if "T_ratio" in points:
+        cols["T_ratio"] = points["T_ratio"]
     solver, thresholds, block = study.settings, study.thresholds, study.chunk_size
     if study.kind == "climb_map":
-        level = _levels(grid, index, t_static)
+        level = _levels(points, t_static)
         cols["T_mgb"] = level
         run = run_batch(p, level, thresholds.step_horizon_for(p), solver, block=block)
         status = run.status
@@ -91,6 +92,7 @@ def _meta(study: Study) -> dict:
         "title": study.title,
         "study": study.text,
         "study_digest": study.digest,
+        "study_path": None if study.path is None else str(study.path),
         "axes": {k: v.tolist() for k, v in study.axes.items()},
         "base": study.base,
         "inputs": list(study.inputs),
@@ -106,48 +108,43 @@ def _meta(study: Study) -> dict:
     }
 
 
-def parts_dir(out: Path) -> Path:
-    """The folder of an unfinished run's saved chunks."""
-    return out.with_name(out.name + ".parts")
-
-
-def _jobs(study: Study) -> list[tuple[str, np.ndarray]]:
-    """(input type, grid indices) of every chunk, in order."""
-    size = study.chunk_size if study.kind != "static" else max(study.n_points, 1)
+def _jobs(study: Study) -> list[tuple[str, int, int]]:
+    """(input type, first and past-last flat grid index) of every chunk, in order (every
+    kind in chunks of `chunk_size`, so memory stays flat in the grid size)."""
+    size = study.chunk_size
     return [
-        (t, np.arange(a, min(a + size, study.n_points)))
+        (t, a, min(a + size, study.n_points))
         for t in study.inputs
         for a in range(0, study.n_points, size)
     ]
 
 
-def _prepare_parts(study: Study, parts: Path, resume: bool, restart: bool) -> None:
-    """Check an earlier run's saved chunks against this study, or start afresh."""
-    manifest = {
-        "study_digest": study.digest,
-        "chunk_size": study.chunk_size,
+def fingerprint(study: Study) -> dict:
+    """Every input a study's result depends on: the study text, the resolved cart, the
+    solver settings (and chunking), the grid's shape, the versions and ndsweep's source."""
+    meta = _meta(study)
+    return {
+        "study_sha256": hashlib.sha256(study.text.encode()).hexdigest(),
+        "kind": study.kind,
         "n_points": study.n_points,
         "inputs": list(study.inputs),
+        "cart": meta["cart"],
+        "solver": meta["solver"],
+        **fingerprint_versions(),
     }
-    if parts.exists():
-        old = None
-        try:
-            old = json.loads((parts / "manifest.json").read_text())
-        except (OSError, ValueError):
-            pass
-        if restart or old is None:
-            shutil.rmtree(parts)
-        elif not resume:
-            raise UserError(
-                f"{parts} holds an interrupted run: add --resume to continue "
-                f"it or --restart to discard it"
-            )
-        elif old != manifest:
-            raise UserError(
-                f"{parts} belongs to a different study or chunk size: use --restart to discard it"
-            )
-    parts.mkdir(parents=True, exist_ok=True)
-    (parts / "manifest.json").write_text(json.dumps(manifest))
+
+
+def is_previous_result(out: Path, study: Study) -> bool | None:
+    """Whether the existing file `out` is a result of this study (its text, or the same
+    study file); None if there is no file."""
+    if not out.exists():
+        return None
+    try:
+        meta = read_metadata(out)
+    except UserError:
+        return False
+    same_file = study.path is not None and meta.get("study_path") == str(study.path)
+    return meta.get("study_digest") == study.digest or same_file
 
 
 def run_study(
@@ -157,8 +154,11 @@ def run_study(
     progress: bool = True,
     *,
     restart: bool = False,
+    force: bool = False,
+    yes: bool = False,
+    load_result: bool = True,
     on_chunk: Callable[[int], None] | None = None,
-) -> pd.DataFrame:
+) -> pd.DataFrame | None:
     """Run a study: every grid point, chunk by chunk.
 
     **Arguments:**
@@ -170,11 +170,18 @@ def run_study(
             unfinished chunks.
         progress: show a progress bar.
         restart: discard an interrupted run's saved chunks.
+        force: overwrite an existing `out` that is not a previous result of this study.
+        yes: run a grid larger than the study's `max_points`.
+        load_result: return the result (read back from `out`); False returns None, so
+            that a grid larger than memory can be written to a file.
         on_chunk: called with the chunk's number after each chunk is saved.
 
-    **Returns:** the results as a pandas DataFrame (the README's schema).
+    **Returns:** the results as a pandas DataFrame (the README's schema), with the
+    metadata in `df.attrs["ndsweep"]` when written to `out`.
 
-    **Raises:** `UserError` for a bad study file, or saved chunks that do not match.
+    **Raises:** `UserError` for a bad study file, an output that cannot or must not be
+    written, a live run on the same `out`, or saved chunks of a run with other inputs.
+    A damaged or foreign saved chunk is computed again, with an `NdsweepWarning`.
 
     Example:
         >>> df = ndsweep.run_study("studies/fig7.toml", out="results/fig7.parquet")
@@ -182,39 +189,54 @@ def run_study(
     """
     if not isinstance(study, Study):
         study = load_study(study)
-    parts = None
-    if out is not None:
-        out = Path(out)
-        parts = parts_dir(out)
-        _prepare_parts(study, parts, resume, restart)
-    grid = study.grid()
+    total = study.n_points * len(study.inputs)
+    if total > study.max_points and not yes:
+        raise UserError(
+            f"{study.source}: the grid has {total:.3g} points, more than max_points = "
+            f"{study.max_points:.3g} ([run] max_points, default {DEFAULT_MAX_POINTS:.0e}); "
+            "raise it, or pass --yes (yes=True) to run it anyway"
+        )
     jobs = _jobs(study)
-    files = [None if parts is None else parts / f"chunk_{i:06d}.parquet" for i in range(len(jobs))]
-    frames: list[pd.DataFrame | None] = [
-        None if f is None or not f.exists() else pd.read_parquet(f) for f in files
-    ]
-    done_points = sum(j[1].size for j, f in zip(jobs, frames, strict=True) if f is not None)
+    if out is None:
+        frames: list[pd.DataFrame] = []
+        _compute(
+            study, jobs, [False] * len(jobs), lambda i, df: frames.append(df), progress, on_chunk
+        )
+        return _with_si(study, pd.concat(frames, ignore_index=True))
+    out = Path(out)
+    check_output(out, is_previous_result(out, study), force)
+    store = SweepStore(out, fingerprint(study), [stop - start for _, start, stop in jobs])
+    with store.open(resume, restart) as done:
+        _compute(study, jobs, done, store.save, progress, on_chunk)
+        store.finish(_meta(study), lambda df: _with_si(study, df))
+    return load(out) if load_result else None
+
+
+def _compute(
+    study: Study,
+    jobs: list[tuple[str, int, int]],
+    done: list[bool],
+    sink: Callable[[int, pd.DataFrame], None],
+    progress: bool,
+    on_chunk: Callable[[int], None] | None,
+) -> None:
+    """Every chunk not `done`, computed and handed to `sink` (typed as it reads back from
+    Parquet) as it finishes."""
+    done_points = sum(stop - start for (_, start, stop), d in zip(jobs, done, strict=True) if d)
     total = study.n_points * len(study.inputs)
     with tqdm(
         total=total, unit="pt", disable=not progress, desc=study.title[:30], initial=done_points
     ) as bar:
-        for i, (input_type, index) in enumerate(jobs):
-            if frames[i] is not None:
+        for i, (input_type, start, stop) in enumerate(jobs):
+            if done[i]:
                 continue
-            df = compute_chunk(study, grid, input_type, index)
-            f = files[i]
-            if f is None:  # in memory, typed as a saved chunk reads back
-                frames[i] = pa.Table.from_pandas(df, preserve_index=False).to_pandas()
-            else:
-                write_parquet(df, f, {"chunk": i})
-                frames[i] = pd.read_parquet(f)
-            bar.update(index.size)
+            df = compute_chunk(study, input_type, np.arange(start, stop))
+            sink(i, pa.Table.from_pandas(df, preserve_index=False).to_pandas())
+            bar.update(stop - start)
             if on_chunk is not None:
                 on_chunk(i)
-    df = pd.concat(frames, ignore_index=True)
-    if study.cart is not None:
-        df = add_dimensional_columns(df, study.cart)
-    if out is not None and parts is not None:
-        write_parquet(df, out, _meta(study))
-        shutil.rmtree(parts)
-    return df
+
+
+def _with_si(study: Study, df: pd.DataFrame) -> pd.DataFrame:
+    """Rows with the SI columns of the study's cart, if it has one."""
+    return df if study.cart is None else add_dimensional_columns(df, study.cart)

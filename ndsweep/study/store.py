@@ -1,0 +1,301 @@
+"""The sweep store: where a run's finished chunks wait until the result file is written,
+made so that no interrupted, damaged or concurrent run can lose or mix results.
+
+`OUT.parts/` holds
+
+- `lock`: an OS file lock (`filelock`, flock on POSIX), held for the whole run. A second
+  run on the same output is refused at once; the operating system releases the lock of a
+  killed run, so a stale lock is simply taken over.
+- `owner.json`: who holds the lock (pid, host, start time), for the refusal message, and
+  left behind by a killed run, which is how a take-over is recognised and reported.
+- `manifest.json`: the fingerprint of every input the result depends on (the study text,
+  the resolved cart values, the solver settings, the package versions and a hash of
+  ndsweep's own source). `--resume` refuses a run whose fingerprint differs, saying what
+  changed.
+- `chunk_NNNNNN.parquet`: one file per finished chunk, written atomically, with Parquet
+  page checksums, and in its metadata its chunk index, row count, the run's fingerprint
+  and a hash of its values. On resume every part is checked before anything is computed;
+  a damaged or foreign part is deleted, reported, and computed again.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import os
+import shutil
+import socket
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import filelock
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ..atomic import atomic_write_bytes, atomic_write_text
+from ..errors import NdsweepWarning, UserError
+from .io import METADATA_KEY, versions, write_parquet
+
+_LOCK, _OWNER, _MANIFEST = "lock", "owner.json", "manifest.json"
+FORMAT = 2  # of the store's files; a store of another format is not resumed
+
+
+def parts_dir(out: Path) -> Path:
+    """The folder of an unfinished run's saved chunks."""
+    return out.with_name(out.name + ".parts")
+
+
+def source_digest() -> str:
+    """A hash of ndsweep's own source files: an edited installation is a different
+    version even when the version number did not change."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def frame_digest(df: pd.DataFrame) -> str:
+    """A hash of a frame's column names, dtypes and values (as read back from Parquet)."""
+    h = hashlib.sha256(json.dumps([[str(c), str(t)] for c, t in df.dtypes.items()]).encode())
+    h.update(pd.util.hash_pandas_object(df, index=False).to_numpy().tobytes())
+    return h.hexdigest()
+
+
+def _describe_change(old: dict, new: dict) -> str | None:
+    """What differs between two fingerprints, in words (None when they are equal)."""
+    names = {
+        "study_sha256": "the study file",
+        "cart": "the cart",
+        "solver": "the solver settings",
+        "versions": "the package versions",
+        "source": "ndsweep's source code",
+    }
+    for key in new.keys() | old.keys():
+        a, b = old.get(key), new.get(key)
+        if a == b:
+            continue
+        what = names.get(key, key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            diff = [k for k in b.keys() | a.keys() if a.get(k) != b.get(k)]
+            k = sorted(diff)[0]
+            return f"{what} changed ({k}: {a.get(k)!r} -> {b.get(k)!r})"
+        if key in ("study_sha256", "source"):
+            return f"{what} changed"
+        return f"{what} changed ({a!r} -> {b!r})"
+    return None
+
+
+class SweepStore:
+    """The saved chunks of one run on `out` (see the module's doc)."""
+
+    def __init__(self, out: Path, fingerprint: dict, rows: list[int]):
+        self.out = Path(out)
+        self.dir = parts_dir(self.out)
+        self.fingerprint = {"format": FORMAT, **fingerprint}
+        self.digest = hashlib.sha256(
+            json.dumps(self.fingerprint, sort_keys=True).encode()
+        ).hexdigest()[:16]
+        self.rows = rows  # the row count of every chunk
+        self._lock: filelock.BaseFileLock | None = None
+
+    def part(self, i: int) -> Path:
+        return self.dir / f"chunk_{i:06d}.parquet"
+
+    # ------------------------------------------------------------------ lock
+
+    def _read_owner(self) -> dict | None:
+        try:
+            return json.loads((self.dir / _OWNER).read_text())
+        except (OSError, ValueError):
+            return None
+
+    def _acquire(self) -> None:
+        for attempt in range(3):  # the folder may vanish under us as a finishing run ends
+            self.dir.mkdir(parents=True, exist_ok=True)
+            lock = filelock.FileLock(str(self.dir / _LOCK), timeout=0)
+            try:
+                lock.acquire()
+                break
+            except filelock.Timeout:
+                owner = self._read_owner() or {}
+                who = f"pid {owner.get('pid', '?')} on {owner.get('host', '?')}"
+                since = f", started {owner['started']}" if "started" in owner else ""
+                raise UserError(
+                    f"{self.out}: a live run ({who}{since}) is writing this result; wait for "
+                    "it to finish, or give another --out"
+                ) from None
+            except FileNotFoundError:
+                if attempt == 2:
+                    raise
+        self._lock = lock
+        stale = self._read_owner()
+        if stale is not None:  # its owner file is there, but the OS has released its lock
+            warnings.warn(
+                f"{self.dir}: took over the lock of an earlier run that ended without "
+                f"finishing (pid {stale.get('pid')}, started {stale.get('started')})",
+                NdsweepWarning,
+                stacklevel=3,
+            )
+        owner = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": datetime.datetime.now().isoformat(timespec="seconds"),
+        }
+        atomic_write_text(self.dir / _OWNER, json.dumps(owner))
+
+    def release(self) -> None:
+        """Let go of the lock (the owner file goes with it: a clean end leaves no stale
+        lock behind)."""
+        if self._lock is not None:
+            (self.dir / _OWNER).unlink(missing_ok=True)
+            self._lock.release()
+            self._lock = None
+
+    # ------------------------------------------------------------------ manifest
+
+    def _clear(self) -> None:
+        """Delete every saved chunk (and the manifest), keeping the lock we hold."""
+        for f in self.dir.iterdir():
+            if f.name not in (_LOCK, _OWNER):
+                shutil.rmtree(f) if f.is_dir() else f.unlink()
+
+    def _check_manifest(self, resume: bool, restart: bool) -> None:
+        chunks = sorted(self.dir.glob("chunk_*.parquet"))
+        path = self.dir / _MANIFEST
+        old = None
+        if path.exists():
+            try:
+                old = json.loads(path.read_text())
+            except (OSError, ValueError):
+                old = None
+        if restart or not chunks:  # nothing saved that could be lost
+            self._clear()
+        elif not resume:
+            raise UserError(
+                f"{self.dir} holds an interrupted run ({len(chunks)} chunks saved): add "
+                "--resume to continue it or --restart to discard it"
+            )
+        elif old is None:
+            raise UserError(
+                f"{self.dir}: its manifest is missing or unreadable, so its saved chunks "
+                "cannot be checked against this run; --restart discards them"
+            )
+        else:
+            change = _describe_change(old, self.fingerprint)
+            if change is not None:
+                raise UserError(
+                    f"{self.dir}: cannot resume: {change} since the interrupted run; "
+                    "--restart discards its saved chunks"
+                )
+        atomic_write_text(path, json.dumps(self.fingerprint, sort_keys=True))
+
+    # ------------------------------------------------------------------ parts
+
+    def _verify(self, i: int) -> bool:
+        """Whether the saved chunk `i` is there, whole and this run's; a damaged or foreign
+        one is deleted, with a warning."""
+        f = self.part(i)
+        if not f.exists():
+            return False
+        try:
+            table = pq.read_table(f, page_checksum_verification=True)
+            meta = json.loads((table.schema.metadata or {})[METADATA_KEY])
+            df = table.to_pandas()
+            problem = None
+            if meta.get("chunk") != i:
+                problem = f"it holds chunk {meta.get('chunk')}, not chunk {i}"
+            elif meta.get("run") != self.digest:
+                problem = "it belongs to another run"
+            elif len(df) != meta.get("rows") or len(df) != self.rows[i]:
+                problem = f"it has {len(df)} rows, not {self.rows[i]}"
+            elif frame_digest(df) != meta.get("values_sha256"):
+                problem = "its values do not match their checksum"
+        except Exception as err:  # truncated, not Parquet, bad page checksum, no metadata
+            problem = f"it cannot be read ({type(err).__name__})"
+        if problem is None:
+            return True
+        warnings.warn(
+            f"{f}: damaged or foreign part ({problem}); it will be computed again",
+            NdsweepWarning,
+            stacklevel=4,
+        )
+        f.unlink()
+        return False
+
+    def save(self, i: int, df: pd.DataFrame) -> None:
+        """Save chunk `i` atomically (`df` as it reads back from Parquet, so that its
+        checksum is that of what a resume reads)."""
+        meta = {"chunk": i, "rows": len(df), "run": self.digest, "values_sha256": frame_digest(df)}
+        write_parquet(df, self.part(i), meta, write_page_checksum=True)
+
+    @contextmanager
+    def open(self, resume: bool, restart: bool) -> Iterator[list[bool]]:
+        """Lock the output, check the saved run against this one, and yield which chunks
+        are saved (verified). The lock is held until the block ends."""
+        self._acquire()
+        try:
+            self._check_manifest(resume, restart)
+            for tmp in self.dir.glob(".chunk_*.tmp"):  # a write cut short by a kill
+                tmp.unlink()
+            yield [self._verify(i) for i in range(len(self.rows))]
+        finally:
+            self.release()
+
+    def finish(self, meta: dict, transform: Callable[[pd.DataFrame], pd.DataFrame]) -> None:
+        """Write the result file from the saved chunks, one row group per chunk (so memory
+        stays that of a chunk), each through `transform`; then remove the saved chunks.
+        The folder goes while the lock is still held: a run starting meanwhile is refused,
+        or finds no folder."""
+        info = json.dumps({"versions": versions(), **meta}).encode()
+
+        def write(tmp: str) -> None:
+            writer = None
+            try:
+                for i in range(len(self.rows)):
+                    df = transform(pq.read_table(self.part(i)).to_pandas())
+                    table = pa.Table.from_pandas(df, preserve_index=False)
+                    if writer is None:
+                        schema = table.schema.with_metadata(
+                            {**(table.schema.metadata or {}), METADATA_KEY: info}
+                        )
+                        writer = pq.ParquetWriter(tmp, schema)
+                    writer.write_table(table.cast(writer.schema))
+            finally:
+                if writer is not None:
+                    writer.close()
+
+        atomic_write_bytes(self.out, write)
+        shutil.rmtree(self.dir, ignore_errors=True)
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+
+def fingerprint_versions() -> dict:
+    """The versions a result depends on, and a hash of ndsweep's source."""
+    return {"versions": versions(), "source": source_digest()}
+
+
+def check_output(out: Path, is_previous: bool | None, force: bool, flag: str = "--force") -> None:
+    """Check an output path before anything is computed: its folder exists and is
+    writable, it is not a folder, and an existing file is overwritten only if it is a
+    previous result of the same work (`is_previous`, None when `out` does not exist or
+    cannot be told) or with `force`."""
+    out = Path(out)
+    parent = out.parent if str(out.parent) else Path(".")
+    if out.is_dir():
+        raise UserError(f"{out}: is a folder; give a file name, e.g. {out / 'result.parquet'}")
+    if not parent.is_dir():
+        raise UserError(f"{out}: its folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"{out}: its folder {parent} is not writable")
+    if out.exists() and not is_previous and not force:
+        raise UserError(
+            f"{out}: exists and is not a previous result of this study; {flag} overwrites it"
+        )
