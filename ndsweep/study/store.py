@@ -26,6 +26,7 @@ import json
 import os
 import shutil
 import socket
+import tempfile
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -68,27 +69,30 @@ def frame_digest(df: pd.DataFrame) -> str:
 
 
 def _describe_change(old: dict, new: dict) -> str | None:
-    """What differs between two fingerprints, in words (None when they are equal)."""
+    """What differs between two fingerprints, in words, in a fixed order (None when they
+    are equal)."""
     names = {
+        "format": "the store's format",
         "study_sha256": "the study file",
         "cart": "the cart",
         "solver": "the solver settings",
         "versions": "the package versions",
         "source": "ndsweep's source code",
     }
-    for key in new.keys() | old.keys():
+    changes = []
+    for key in [*names, *sorted((new.keys() | old.keys()) - names.keys())]:
         a, b = old.get(key), new.get(key)
         if a == b:
             continue
         what = names.get(key, key)
         if isinstance(a, dict) and isinstance(b, dict):
-            diff = [k for k in b.keys() | a.keys() if a.get(k) != b.get(k)]
-            k = sorted(diff)[0]
-            return f"{what} changed ({k}: {a.get(k)!r} -> {b.get(k)!r})"
-        if key in ("study_sha256", "source"):
-            return f"{what} changed"
-        return f"{what} changed ({a!r} -> {b!r})"
-    return None
+            k = sorted(k for k in b.keys() | a.keys() if a.get(k) != b.get(k))[0]
+            changes.append(f"{what} changed ({k}: {a.get(k)!r} -> {b.get(k)!r})")
+        elif key in ("study_sha256", "source"):
+            changes.append(f"{what} changed")
+        else:
+            changes.append(f"{what} changed ({a!r} -> {b!r})")
+    return ", ".join(changes) or None
 
 
 class SweepStore:
@@ -293,8 +297,13 @@ def check_output(out: Path, is_previous: bool | None, force: bool, flag: str = "
         raise UserError(f"{out}: is a folder; give a file name, e.g. {out / 'result.parquet'}")
     if not parent.is_dir():
         raise UserError(f"{out}: its folder {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UserError(f"{out}: its folder {parent} is not writable")
+    try:  # by trying: permissions, a read-only file system, root's exemptions
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as err:
+        raise UserError(
+            f"{out}: its folder {parent} is not writable ({err.strerror or err})"
+        ) from None
     if out.exists() and not is_previous and not force:
         raise UserError(
             f"{out}: exists and is not a previous result of this study; {flag} overwrites it"
