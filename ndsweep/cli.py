@@ -396,7 +396,7 @@ def _status_counts(table: Any) -> dict[str, int]:
 def cmd_plot(args: argparse.Namespace) -> int:
     from .study.io import load
     from .study.plot import plot_result
-    from .study.spec import KINDS
+    from .study.schemas import KINDS
 
     df = load(args.result)
     meta = df.attrs["ndsweep"]

@@ -52,7 +52,7 @@ def test_unknown_and_missing_keys(tmp_path):
         ndsweep.load_cart(write(tmp_path, toml(d)))
     with pytest.raises(UserError, match="not valid TOML"):
         ndsweep.load_cart(write(tmp_path, "mass = = 3"))
-    with pytest.raises(UserError, match="'mass' must be a finite number"):
+    with pytest.raises(UserError, match=r"cart key 'mass' = 'heavy': expected a number > 0 \[kg\]"):
         ndsweep.load_cart(write(tmp_path, toml({**GOOD, "mass": "heavy"})))
 
 

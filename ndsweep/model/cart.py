@@ -10,48 +10,99 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import UserError
+from ..schema import ANY, NON_NEGATIVE, POSITIVE, REQUIRED, Key, check, schema, validate
 from .effects import EFFECT_BY_KEY
 from .groups import OPTIONAL_GROUPS, Groups
 from .units import Units
 
-#: Cart keys, their SI units and a one-line meaning (used for validation and messages).
-CART_KEYS = {
-    "mass": ("kg", "cart mass m"),
-    "wheelbase": ("m", "wheelbase b (front to rear wheel centre)"),
-    "wheel_radius": ("m", "undeformed wheel radius r"),
-    "cm_behind": ("m", "centre of mass behind the front wheel centre, c_x"),
-    "cm_above": ("m", "centre of mass above the front wheel centre, c_y"),
-    "pitch_inertia": ("kg m^2", "pitch inertia about the centre of mass, I"),
-    "k_radial": ("N/m", "radial tire stiffness at the corner, k_c"),
-    "k_vertical": ("N/m", "vertical tire stiffness on the floor, k_v"),
-    "damping": ("N s/m", "damping of both tire dampers, k_d"),
-    "preload": ("N m", "preload torque T_pre before the input starts"),
-    "gravity": ("m/s^2", "gravitational acceleration g"),
-    "wheel_inertia": ("kg m^2", "spin inertia of the driven wheel about its axle, J_w"),
+STANDARD_GRAVITY = 9.81
+
+
+def _effect_key(key: str, unit: str, meaning: str) -> Key:
+    """An effect's cart key: its range and neutral default from the effects registry."""
+    e = EFFECT_BY_KEY[key]
+    return Key("number", f"{meaning} (effect {e.name})", unit, e.range, e.neutral)
+
+
+#: Every key of a cart file: type, SI unit, range, default and meaning (`ndsweep.schema`);
+#: the README's cart reference is this table.
+CART_SCHEMA: dict[str, Key] = {
+    "mass": Key("number", "cart mass m", "kg", POSITIVE),
+    "wheelbase": Key("number", "wheelbase b, front to rear wheel centre (> 2r)", "m", POSITIVE),
+    "wheel_radius": Key("number", "undeformed wheel radius r", "m", POSITIVE),
+    "cm_behind": Key("number", "centre of mass behind the front wheel centre, c_x (< b)", "m", ANY),
+    "cm_above": Key("number", "centre of mass above the front wheel centre, c_y", "m", ANY),
+    "pitch_inertia": Key("number", "pitch inertia about the centre of mass, I", "kg m^2", POSITIVE),
+    "k_radial": Key("number", "radial tire stiffness at the corner, k_c", "N/m", POSITIVE),
+    "k_vertical": Key("number", "vertical tire stiffness on the floor, k_v", "N/m", POSITIVE),
+    "damping": Key("number", "damping of both tire dampers, k_d", "N s/m", NON_NEGATIVE),
+    "preload": Key("number", "preload torque T_pre before the input starts", "N m", NON_NEGATIVE),
+    "gravity": Key("number", "gravitational acceleration g", "m/s^2", POSITIVE, STANDARD_GRAVITY),
+    "wheel_inertia": Key(
+        "number",
+        "spin inertia of the driven wheel about its axle, J_w (0: the paper's massless "
+        "wheel; the paper's wheel has about 8e-4)",
+        "kg m^2",
+        NON_NEGATIVE,
+        OPTIONAL_GROUPS["Jw_mb2"],  # 0 scales to 0
+    ),
     # the contact model (docs/model.md, "Contacts with friction")
-    "corner_friction": (
+    "corner_friction": _effect_key(
+        "corner_friction",
         "-",
         "friction coefficient of tire on step corner, mu_corner (inf: no slip)",
     ),
-    "floor_friction": ("-", "friction coefficient of tire on the lower floor, mu_floor"),
-    "approach_speed": ("m/s", "speed v0 at which the wheel rolls into the corner"),
+    "floor_friction": Key(
+        "number",
+        "friction coefficient of tire on the lower floor, mu_floor (0: the paper's "
+        "frictionless floor)",
+        "-",
+        NON_NEGATIVE,
+        OPTIONAL_GROUPS["mu_floor"],
+    ),
+    "approach_speed": Key(
+        "number",
+        "speed v0 at which the wheel rolls into the corner (0: at rest against it)",
+        "m/s",
+        NON_NEGATIVE,
+        OPTIONAL_GROUPS["v0_gb"],  # 0 scales to 0
+    ),
     # optional effects (ndsweep.effects); the defaults are neutral: the paper's model
-    "friction_torque": ("N m", "Coulomb friction torque of the drive T_c (drivetrain_friction)"),
-    "drive_efficiency": ("-", "drivetrain efficiency eta, 0 < eta <= 1 (drivetrain_efficiency)"),
-    "motor_lag": ("s", "first-order lag tau of the applied torque (motor_lag)"),
-    "tire_stiffening": ("-", "tire stiffening beta: k_c c (1 + beta c/r) (tire_stiffening)"),
+    "friction_torque": _effect_key(
+        "friction_torque", "N m", "Coulomb friction torque of the drive T_c"
+    ),
+    "drive_efficiency": _effect_key("drive_efficiency", "-", "drivetrain efficiency eta"),
+    "motor_lag": _effect_key("motor_lag", "s", "first-order lag tau of the applied torque"),
+    "tire_stiffening": _effect_key(
+        "tire_stiffening", "-", "tire stiffening beta: radial force k_c c (1 + beta c/r)"
+    ),
+    "name": Key("text", "a label", default=""),
 }
-STANDARD_GRAVITY = 9.81
+#: The numeric cart keys, their SI units and meaning.
+CART_KEYS = {k: (key.unit, key.meaning) for k, key in CART_SCHEMA.items() if key.kind == "number"}
 #: Keys that may be left out, with their defaults (an effect's is its neutral value).
 OPTIONAL_DEFAULTS = {
-    "gravity": STANDARD_GRAVITY,
-    "wheel_inertia": OPTIONAL_GROUPS["Jw_mb2"],  # the paper's massless wheel (0 scales to 0)
-    "corner_friction": OPTIONAL_GROUPS["mu_corner"],  # no slip (dimensionless)
-    "floor_friction": OPTIONAL_GROUPS["mu_floor"],  # frictionless floor (dimensionless)
-    "approach_speed": OPTIONAL_GROUPS["v0_gb"],  # standing start (0 scales to 0)
-    **{k: e.neutral for k, e in EFFECT_BY_KEY.items()},
+    k: key.default
+    for k, key in CART_SCHEMA.items()
+    if key.kind == "number" and key.default is not REQUIRED
 }
-_OPTIONAL_TEXT_KEYS = ("name",)
+
+
+def _cart_rules(c: Any) -> None:
+    """The rules between cart keys."""
+    if c.wheelbase <= 2 * c.wheel_radius:
+        raise ValueError(
+            f"cart key 'wheelbase' ({c.wheelbase} m) is too short for the geometry: "
+            f"it must exceed two wheel radii ({2 * c.wheel_radius} m)"
+        )
+    if not c.cm_behind < c.wheelbase:
+        raise ValueError(
+            f"cart key 'cm_behind' ({c.cm_behind} m) must be less than the wheelbase "
+            f"({c.wheelbase} m): the centre of mass would lie behind the rear wheel"
+        )
+
+
+CART_MODEL = schema("CartFile", CART_SCHEMA, noun="cart key", check=_cart_rules)
 #: The group each cart key becomes, and the kind of quantity it is (`Units`). The mass,
 #: wheelbase and g are the units themselves; the wheel radius enters as b/r and h/r.
 CART_GROUPS = {
@@ -100,46 +151,9 @@ class Cart:
     name: str = ""
 
     def __post_init__(self):
+        valid = check(CART_MODEL, {**self.to_dict(), "name": self.name})
         for key in CART_KEYS:
-            v = getattr(self, key)
-            bad_type = isinstance(v, bool) or not isinstance(v, (int, float))
-            if bad_type or not (math.isfinite(v) or (key == "corner_friction" and v == math.inf)):
-                what = (
-                    "a number > 0 (inf: no slip)" if key == "corner_friction" else "a finite number"
-                )
-                raise UserError(f"cart key '{key}' must be {what}, got {v!r}")
-            object.__setattr__(self, key, float(v))
-        for key in (
-            "mass",
-            "wheelbase",
-            "wheel_radius",
-            "pitch_inertia",
-            "k_radial",
-            "k_vertical",
-            "gravity",
-        ):
-            if getattr(self, key) <= 0:
-                raise UserError(f"cart key '{key}' must be positive, got {getattr(self, key)}")
-        for key in ("damping", "preload", "wheel_inertia", "floor_friction", "approach_speed"):
-            if getattr(self, key) < 0:
-                raise UserError(f"cart key '{key}' must be >= 0, got {getattr(self, key)}")
-        if self.corner_friction <= 0:
-            raise UserError(
-                f"cart key 'corner_friction' must be > 0 (inf: no slip), got {self.corner_friction}"
-            )
-        for key, effect in EFFECT_BY_KEY.items():
-            if not effect.is_valid(getattr(self, key)):
-                raise UserError(f"cart key '{key}' {effect.valid_text}, got {getattr(self, key)}")
-        if self.wheelbase <= 2 * self.wheel_radius:
-            raise UserError(
-                f"cart key 'wheelbase' ({self.wheelbase} m) is too short for the geometry: "
-                f"it must exceed two wheel radii ({2 * self.wheel_radius} m)"
-            )
-        if not (self.cm_behind < self.wheelbase):
-            raise UserError(
-                f"cart key 'cm_behind' ({self.cm_behind} m) must be less than the wheelbase "
-                f"({self.wheelbase} m): the centre of mass would lie behind the rear wheel"
-            )
+            object.__setattr__(self, key, float(getattr(valid, key)))
 
     @property
     def units(self) -> Units:
@@ -200,17 +214,10 @@ def from_groups(
 
 
 def parse_cart_dict(data: dict, source: str = "cart") -> Cart:
-    """Build a Cart from a dict of TOML keys, naming any unknown or missing key."""
-    for key in data:
-        if key not in CART_KEYS and key not in _OPTIONAL_TEXT_KEYS:
-            raise UserError(f"{source}: unknown cart key '{key}' (known: {', '.join(CART_KEYS)})")
-    missing = [k for k in CART_KEYS if k not in data and k not in OPTIONAL_DEFAULTS]
-    if missing:
-        raise UserError(f"{source}: missing cart key '{missing[0]}'")
-    try:
-        return Cart(**data)
-    except UserError as err:
-        raise UserError(f"{source}: {err}") from None
+    """Build a Cart from a dict of TOML keys (validated by `CART_MODEL`: one line naming
+    the file, the key, the value and what was expected)."""
+    valid = validate(CART_MODEL, data, source)
+    return Cart(**valid.model_dump())
 
 
 def load_cart(path: str | Path, overrides: dict | None = None) -> Cart:

@@ -34,6 +34,7 @@ import dataclasses
 import math
 
 from ..errors import UserError
+from ..schema import Range
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,17 +67,11 @@ class Effect:
     inverse: bool = False  # fitted in 1/value (a neutral value of inf is 0 there)
 
     @property
-    def valid_text(self) -> str:
-        """The physical range, as an error message says it."""
+    def range(self) -> Range:
+        """The physical range (of the key and the group alike); inf is a value where it
+        is the neutral one (a corner that cannot slip)."""
         lo, hi = self.valid
-        if math.isinf(hi):
-            return f"must be {'>' if self.open_low else '>='} {lo:g}"
-        return f"must lie in {'(' if self.open_low else '['}{lo:g}, {hi:g}]"
-
-    def is_valid(self, value: float) -> bool:
-        """Whether `value` (of the key or the group) is in the physical range."""
-        lo, hi = self.valid
-        return (lo < value if self.open_low else lo <= value) and value <= hi
+        return Range(lo=lo, hi=hi, open_lo=self.open_low, inf=math.isinf(self.neutral))
 
 
 EFFECTS: dict[str, Effect] = {

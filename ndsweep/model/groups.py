@@ -12,6 +12,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ..schema import ANY, NON_NEGATIVE, POSITIVE, REQUIRED, UNIT_INTERVAL, Key, Range
 from .effects import EFFECT_BY_GROUP
 
 #: Names of the groups, in a fixed order (this is also their column order in results).
@@ -52,6 +53,39 @@ OPTIONAL_GROUPS: dict[str, float] = {
 #: the friction model (`needs_friction_model`).
 CONTACT_DEFAULTS: dict[str, float] = {
     g: OPTIONAL_GROUPS[g] for g in ("mu_corner", "mu_floor", "v0_gb")
+}
+
+
+_GROUP_TEXT = (
+    ("h_r", "step height over wheel radius, h/r (the model holds for 0 < h < r)", UNIT_INTERVAL),
+    ("b_r", "wheelbase over wheel radius, b/r (two wheels fit: b > 2r)", Range(2, open_lo=True)),
+    ("cx_b", "centre of mass behind the front wheel centre, c_x/b", Range(hi=1.0, open_hi=True)),
+    ("cy_b", "centre of mass above the front wheel centre, c_y/b", ANY),
+    ("K", "radial tire stiffness k_c b/(m g)", POSITIVE),
+    ("K_v", "vertical tire stiffness k_v b/(m g)", POSITIVE),
+    ("D", "damping k_d sqrt(b/g)/m", NON_NEGATIVE),
+    ("I_mb2", "pitch inertia about the centre of mass, I/(m b^2)", POSITIVE),
+    ("preload_mgb", "preload torque T_pre/(m g b)", NON_NEGATIVE),
+    ("friction_mgb", "drive friction torque T_c/(m g b)", None),
+    ("stiffening", "tire stiffening beta", None),
+    ("efficiency", "drivetrain efficiency eta", None),
+    ("lag", "motor lag tau/sqrt(b/g)", None),
+    ("Jw_mb2", "the wheel's spin inertia J_w/(m b^2)", NON_NEGATIVE),
+    ("mu_corner", "friction coefficient at the corner (inf: no slip)", None),
+    ("mu_floor", "friction coefficient on the lower floor", NON_NEGATIVE),
+    ("v0_gb", "approach speed v0/sqrt(g b)", NON_NEGATIVE),
+)  # fmt: skip
+#: Every group's meaning and valid range (`ndsweep.schema`; an effect's comes from the
+#: effects registry): study files' [base.groups] and grid axes are checked against it.
+GROUP_SCHEMA: dict[str, Key] = {
+    name: Key(
+        "number",
+        meaning if rng is not None else f"{meaning} (effect {EFFECT_BY_GROUP[name].name})",
+        "-",
+        rng if rng is not None else EFFECT_BY_GROUP[name].range,
+        OPTIONAL_GROUPS.get(name, REQUIRED),
+    )
+    for name, meaning, rng in _GROUP_TEXT
 }
 
 

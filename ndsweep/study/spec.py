@@ -33,16 +33,26 @@ import hashlib
 import math
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..engine.settings import SolverSettings, ThresholdSettings
 from ..errors import UserError
 from ..model.cart import Cart, load_cart, to_groups
-from ..model.effects import EFFECT_BY_GROUP
-from ..model.groups import GROUP_NAMES, OPTIONAL_GROUPS, Groups
+from ..model.groups import GROUP_NAMES, GROUP_SCHEMA, OPTIONAL_GROUPS, Groups
+from ..schema import POSITIVE, Key, validate
+from .schemas import (
+    BASE,
+    BASE_GROUPS,
+    DEFAULT_MAX_POINTS,
+    INPUT,
+    PLOT,
+    RUN,
+    SOLVER,
+    TOP,
+)
 
-KINDS = ("min_torque", "climb_map", "static")
 #: Axes a grid may have: every group, and for climb maps the torque (absolute, or as a
 #: ratio of the rigid static torque).
 TORQUE_AXES = ("T_mgb", "T_ratio")
@@ -56,16 +66,6 @@ SI_AXES = {
 #: An axis that sets two groups at once: the tire's friction at both contacts.
 #: (mu = inf stands for the no-slip model: a corner that cannot slip, a frictionless floor.)
 TIED_AXES = {"mu": ("mu_corner", "mu_floor")}
-_TOP_KEYS = {"kind", "title", "description", "base", "grid", "input", "solver", "run", "plot"}
-_BASE_KEYS = {"cart", "step_height", "groups", "clamp_floor"}
-_THRESHOLD_KEYS = {"horizon", "horizon_s", "tol", "bracket", "clamp_floor"}
-_SOLVER_KEYS = {f.name for f in dataclasses.fields(SolverSettings)} | _THRESHOLD_KEYS
-_INPUT_KEYS = {"type", "ramp_rate", "ramp_rate_Nm_s"}
-_RUN_KEYS = {"chunk_size", "max_points"}
-_PLOT_KEYS = {"style", "x", "y", "hue", "facet"}
-DEFAULT_CHUNK_SIZE = 256
-#: A grid with more points (times input types) is refused unless the user says so.
-DEFAULT_MAX_POINTS = 10_000_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,10 +169,13 @@ def _axis_values(name, spec, source):
         if (
             not isinstance(args, list)
             or len(args) != 3
-            or not all(isinstance(a, (int, float)) for a in args)
-            or not float(args[2]).is_integer()
+            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args)
+            or not isinstance(args[2], int)
         ):
-            raise UserError(f"{where}: {how} needs [start, stop, count]")
+            raise UserError(
+                f"{where}: {how} needs [start, stop, count] (two numbers and an integer), "
+                f"got {args!r}"
+            )
         n = int(args[2])
         if n < 1:
             raise UserError(f"{where} is empty ({how} count {n})")
@@ -191,40 +194,17 @@ def _axis_values(name, spec, source):
     return np.asarray(vals, dtype=float)
 
 
-def _check_unknown(table, allowed, what, source):
-    for key in table:
-        if key not in allowed:
-            raise UserError(
-                f"{source}: unknown key '{key}' in {what} (known: {', '.join(sorted(allowed))})"
-            )
-
-
 def check_group_values(name: str, values: object, source: str) -> None:
-    """Raise UserError for group values outside the model's validity."""
+    """Raise UserError for group values outside the model's validity (`GROUP_SCHEMA`;
+    the torque axes must be positive)."""
+    key = GROUP_SCHEMA.get(name) or Key("number", "a torque", range=POSITIVE)
     v = np.asarray(values, dtype=float)
-    where = f"{source}: {name}"
-    if name == "h_r" and np.any((v <= 0) | (v >= 1)):
+    bad = ~key.range.ok(v)
+    if np.any(bad):
         raise UserError(
-            f"{where} must lie in (0, 1): the model holds only for 0 < h < r "
-            f"(got {v[(v <= 0) | (v >= 1)][0]:g})"
+            f"{source}: {name} = {v[bad].ravel()[0]:g}: expected a number {key.range.text} "
+            f"({key.meaning})"
         )
-    if name == "b_r" and np.any(v <= 2):
-        raise UserError(f"{where} must exceed 2 (wheels of radius r, b > 2r), got {v[v <= 2][0]:g}")
-    if name in ("K", "K_v", "I_mb2") and np.any(v <= 0):
-        raise UserError(f"{where} must be positive, got {v[v <= 0][0]:g}")
-    if name in EFFECT_BY_GROUP:
-        effect = EFFECT_BY_GROUP[name]
-        bad = [x for x in v.ravel() if not effect.is_valid(float(x))]
-        if bad:
-            raise UserError(f"{where} {effect.valid_text}, got {bad[0]:g}")
-    if name in ("D", "preload_mgb", "Jw_mb2", "mu_floor", "v0_gb") and np.any(v < 0):
-        raise UserError(f"{where} must be >= 0, got {v[v < 0][0]:g}")
-    if name == "mu_corner" and np.any(~(v > 0)):
-        raise UserError(f"{where} must be > 0 (inf: no slip), got {v[~(v > 0)][0]:g}")
-    if name == "cx_b" and np.any(v >= 1):
-        raise UserError(f"{where} must be < 1 (centre of mass ahead of the rear wheel)")
-    if name in TORQUE_AXES and np.any(v <= 0):
-        raise UserError(f"{where} must be positive")
 
 
 def check_friction_inertia(groups: dict, settings: SolverSettings, source: str) -> None:
@@ -250,16 +230,6 @@ def _read_toml(path: Path) -> tuple[str, dict]:
         raise UserError(f"{path}: not valid TOML ({err})") from None
 
 
-def _table(data: dict, name: str, allowed: set[str] | None, source: str) -> dict:
-    """The table `name` of the study (empty if absent), its keys checked against `allowed`."""
-    table = data.get(name, {})
-    if not isinstance(table, dict):
-        raise UserError(f"{source}: '{name}' must be a table")
-    if allowed is not None:
-        _check_unknown(table, allowed, f"[{name}]", source)
-    return table
-
-
 def _parse_grid(grid_t: dict, source: str) -> dict[str, np.ndarray]:
     """[grid]: the axes (a step_height axis, in metres, stays under its own name)."""
     for name in grid_t:
@@ -272,20 +242,21 @@ def _parse_grid(grid_t: dict, source: str) -> dict[str, np.ndarray]:
 
 
 def _base_from_cart(
-    base_t: dict, axes: dict, path: Path, source: str
+    base_t: Any, axes: dict, path: Path, source: str
 ) -> tuple[dict[str, float], Cart, dict[str, np.ndarray]]:
     """[base] with a cart: its groups at the step height; a step_height axis becomes h_r."""
-    cart = load_cart((path.parent / base_t["cart"]).resolve())
-    if "groups" in base_t:
+    cart = load_cart((path.parent / base_t.cart).resolve())
+    if base_t.groups is not None:
         raise UserError(f"{source}: [base] has both 'cart' and 'groups'; give one")
-    h = base_t.get("step_height")
+    h = base_t.step_height
     if h is None:
         if "h_r" not in axes and "step_height" not in axes:
             raise UserError(f"{source}: [base] needs 'step_height' (or an h_r or step_height axis)")
         h = 0.5 * cart.wheel_radius  # placeholder: every point takes h_r from the axis
-    if isinstance(h, bool) or not isinstance(h, (int, float)):
-        raise UserError(f"{source}: [base] step_height must be a number")
-    base = to_groups(cart, float(h)).as_dict()
+    try:
+        base = to_groups(cart, float(h)).as_dict()
+    except UserError as err:
+        raise UserError(f"{source}: [base] {err}") from None
     axes = {**axes}
     for name in ("approach_speed", "wheel_inertia"):  # SI, with a cart: a group axis
         group, kind = SI_AXES[name]
@@ -301,27 +272,20 @@ def _base_from_cart(
     return base, cart, axes
 
 
-def _base_from_groups(base_t: dict, axes: dict, kind: str, source: str) -> dict[str, float]:
+def _base_from_groups(base_t: Any, axes: dict, kind: str, source: str) -> dict[str, float]:
     """[base.groups]: every group not on an axis (an effect not named is off)."""
-    groups_t = base_t.get("groups")
-    if not isinstance(groups_t, dict):
+    if base_t.groups is None:
         raise UserError(f"{source}: [base] needs 'cart' or a [base.groups] table")
-    _check_unknown(groups_t, set(GROUP_NAMES), "[base.groups]", source)
+    groups_t = validate(BASE_GROUPS, base_t.groups, source)
+    given = groups_t.model_fields_set
     for name, (group, _) in SI_AXES.items():
         if name in axes:
             raise UserError(f"{source}: a {name} axis needs a cart; use {group}")
     needed = ("h_r", "b_r", "cx_b") if kind == "static" else GROUP_NAMES
     base = {}
     for name in GROUP_NAMES:
-        if name in groups_t:
-            v = groups_t[name]
-            bad = isinstance(v, bool) or not isinstance(v, (int, float))
-            if bad or not (math.isfinite(v) or (name == "mu_corner" and v == math.inf)):
-                raise UserError(
-                    f"{source}: [base.groups] {name} must be a finite number"
-                    f"{' or inf' if name == 'mu_corner' else ''}, got {v!r}"
-                )
-            base[name] = float(v)
+        if name in given:
+            base[name] = float(getattr(groups_t, name))
         elif name in OPTIONAL_GROUPS and name not in axes:
             base[name] = OPTIONAL_GROUPS[name]
         elif name not in axes and name in needed:
@@ -345,88 +309,61 @@ def _check_axes(kind: str, base: dict, axes: dict, source: str) -> None:
 
 
 def _parse_input(
-    input_t: dict, kind: str, cart: Cart | None, source: str
+    input_t: Any, kind: str, cart: Cart | None, source: str
 ) -> tuple[tuple[str, ...], float | None]:
     """[input]: the input types and the non-dimensional ramp rate (None without ramps)."""
-    types = input_t.get("type", "step")
-    types = (types,) if isinstance(types, str) else tuple(types)
-    if not types or any(t not in ("step", "ramp") for t in types):
-        raise UserError(f"{source}: [input] type must be 'step', 'ramp' or a list of them")
+    types = (input_t.type,) if isinstance(input_t.type, str) else tuple(input_t.type)
     if kind == "climb_map" and "ramp" in types:
         raise UserError(f"{source}: a climb_map applies step inputs; use min_torque for ramps")
     if "ramp" not in types:
         return types, None
-    if "ramp_rate" in input_t:
-        rate = float(input_t["ramp_rate"])
-    elif "ramp_rate_Nm_s" in input_t:
+    if input_t.ramp_rate is not None:
+        return types, input_t.ramp_rate
+    if input_t.ramp_rate_Nm_s is not None:
         if cart is None:
             raise UserError(f"{source}: ramp_rate_Nm_s needs a cart; give ramp_rate")
-        rate = cart.units.to_nd(float(input_t["ramp_rate_Nm_s"]), "torque_rate")
-    else:
-        raise UserError(f"{source}: a ramp input needs [input] ramp_rate")
-    if not rate > 0:
-        raise UserError(f"{source}: [input] ramp rate must be positive")
-    return types, rate
+        return types, cart.units.to_nd(input_t.ramp_rate_Nm_s, "torque_rate")
+    raise UserError(f"{source}: a ramp input needs [input] ramp_rate")
 
 
 def _parse_solver(
-    solver_t: dict, cart: Cart | None, source: str
-) -> tuple[SolverSettings, ThresholdSettings, bool]:
-    """[solver]: (integrator settings, threshold settings, clamp_floor)."""
-    solver_t = dict(solver_t)
-    horizon = solver_t.pop("horizon", None)
-    if "horizon_s" in solver_t:
+    solver_t: Any, cart: Cart | None, source: str
+) -> tuple[SolverSettings, ThresholdSettings]:
+    """[solver]: (integrator settings, threshold settings)."""
+    horizon = solver_t.horizon
+    if solver_t.horizon_s is not None:
         if cart is None:
             raise UserError(f"{source}: horizon_s needs a cart; give horizon")
-        horizon = cart.units.to_nd(solver_t.pop("horizon_s"), "time")
-    if horizon is not None and not horizon > 0:
-        raise UserError(f"{source}: [solver] horizon must be positive")
-    defaults = ThresholdSettings()
-    thresholds = ThresholdSettings(
-        tol=float(solver_t.pop("tol", defaults.tol)),
-        bracket=float(solver_t.pop("bracket", defaults.bracket)),
-        horizon=horizon,
+        horizon = cart.units.to_nd(solver_t.horizon_s, "time")
+    thresholds = ThresholdSettings(tol=solver_t.tol, bracket=solver_t.bracket, horizon=horizon)
+    settings = SolverSettings(
+        **{f.name: getattr(solver_t, f.name) for f in dataclasses.fields(SolverSettings)}
     )
-    if not (0 < thresholds.tol < 1) or thresholds.bracket <= 1:
-        raise UserError(f"{source}: [solver] needs 0 < tol < 1 and bracket > 1")
-    clamp = bool(solver_t.pop("clamp_floor", False))
-    try:
-        settings = SolverSettings(**solver_t)
-    except (TypeError, ValueError) as err:
-        raise UserError(f"{source}: [solver] {err}") from None
-    return settings, thresholds, clamp
+    return settings, thresholds
 
 
-def _parse_run(run_t: dict, source: str) -> tuple[int, int]:
-    chunk = run_t.get("chunk_size", DEFAULT_CHUNK_SIZE)
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-        raise UserError(f"{source}: [run] chunk_size must be a positive integer")
-    limit = run_t.get("max_points", DEFAULT_MAX_POINTS)
-    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
-        raise UserError(f"{source}: [run] max_points must be a positive integer")
-    return chunk, limit
-
-
-def _parse_plot(plot_t: dict, axes: dict, source: str) -> dict[str, str]:
-    plot_t = {  # a tied axis is stored under its lead group (mu -> mu_corner)
-        k: (TIED_AXES[v][0] if isinstance(v, str) and v in TIED_AXES else v)
-        for k, v in plot_t.items()
+def _parse_plot(plot_t: Any, axes: dict, source: str) -> dict[str, str]:
+    given = {k: getattr(plot_t, k) for k in plot_t.model_fields_set}
+    plot = {  # a tied axis is stored under its lead group (mu -> mu_corner)
+        k: (TIED_AXES[v][0] if k != "style" and v in TIED_AXES else v) for k, v in given.items()
     }
     for key in ("x", "y", "hue", "facet"):
-        if key in plot_t and plot_t[key] not in axes:
-            raise UserError(f"{source}: [plot] {key} = '{plot_t[key]}' is not a grid axis")
-    return dict(plot_t)
+        if key in plot and plot[key] not in axes:
+            raise UserError(f"{source}: [plot] {key} = '{plot[key]}' is not a grid axis")
+    return plot
 
 
 def load_study(path: str | Path) -> Study:
-    """Read and validate a study file (TOML; see the README, "Study files").
+    """Read and validate a study file (TOML; see the README, "Study files"), table by
+    table against its schema (`ndsweep.study.schemas`).
 
     **Arguments:**
         path: the study file; a cart it names is found relative to it.
 
     **Returns:** a `Study`.
 
-    **Raises:** `UserError` naming the file, the key and what was expected.
+    **Raises:** `UserError` naming the file, the table, the key, the value and what was
+    expected.
 
     Example:
         >>> study = ndsweep.load_study("studies/fig7.toml")
@@ -436,12 +373,10 @@ def load_study(path: str | Path) -> Study:
     path = Path(path)
     source = str(path)
     text, data = _read_toml(path)
-    _check_unknown(data, _TOP_KEYS, "the study", source)
-    kind = data.get("kind")
-    if kind not in KINDS:
-        raise UserError(f"{source}: 'kind' must be one of {', '.join(KINDS)}, got {kind!r}")
-    base_t = _table(data, "base", _BASE_KEYS, source)
-    axes = _parse_grid(_table(data, "grid", None, source), source)
+    top = validate(TOP, data, source)
+    kind = top.kind
+    base_t = validate(BASE, top.base or {}, source)
+    axes = _parse_grid(top.grid or {}, source)
     tied: dict[str, str] = {}
     for name, (lead, follower) in TIED_AXES.items():
         if name in axes:
@@ -449,17 +384,17 @@ def load_study(path: str | Path) -> Study:
                 raise UserError(f"{source}: grid has '{name}' and {lead} or {follower}; give one")
             axes = {(lead if k == name else k): v for k, v in axes.items()}
             tied[follower] = lead
-    if "cart" in base_t:
+    if base_t.cart is not None:
         base, cart, axes = _base_from_cart(base_t, axes, path, source)
     else:
         base, cart = _base_from_groups(base_t, axes, kind, source), None
     for follower in tied:
         base[follower] = float("nan")
     _check_axes(kind, base, axes, source)
-    types, rate = _parse_input(_table(data, "input", _INPUT_KEYS, source), kind, cart, source)
-    solver_t = _table(data, "solver", _SOLVER_KEYS, source)
-    settings, thresholds, clamp = _parse_solver(solver_t, cart, source)
-    if base_t.get("clamp_floor") or clamp:
+    types, rate = _parse_input(validate(INPUT, top.input or {}, source), kind, cart, source)
+    solver_t = validate(SOLVER, top.solver or {}, source)
+    settings, thresholds = _parse_solver(solver_t, cart, source)
+    if base_t.clamp_floor or solver_t.clamp_floor:
         base["clamp_floor"] = 1.0
     if kind != "static":
         grid_groups = {
@@ -469,10 +404,10 @@ def load_study(path: str | Path) -> Study:
         }
         settings = settings.for_groups(grid_groups)
         check_friction_inertia(grid_groups, settings, source)
-    chunk_size, max_points = _parse_run(_table(data, "run", _RUN_KEYS, source), source)
+    run_t = validate(RUN, top.run or {}, source)
     return Study(
         kind=kind,
-        title=str(data.get("title", path.stem)),
+        title=top.title if top.title is not None else path.stem,
         text=text,
         base=base,
         cart=cart,
@@ -481,9 +416,9 @@ def load_study(path: str | Path) -> Study:
         ramp_rate=rate,
         settings=settings,
         thresholds=thresholds,
-        chunk_size=chunk_size,
-        max_points=max_points,
+        chunk_size=run_t.chunk_size,
+        max_points=run_t.max_points,
         path=path.resolve(),
-        plot=_parse_plot(_table(data, "plot", _PLOT_KEYS, source), axes, source),
+        plot=_parse_plot(validate(PLOT, top.plot or {}, source), axes, source),
         tied=tied,
     )
