@@ -42,6 +42,7 @@ _EXPORTS = {
     "static_torque": "model.static",
     "static_torque_along_climb": "model.static",
     "rigid_min_friction": "model.static",
+    "check_start": "model.plausibility",
     # engine
     "SolverSettings": "engine.settings",
     "ThresholdSettings": "engine.settings",

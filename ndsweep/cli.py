@@ -249,6 +249,48 @@ def _add_fit_commands(sub: Any) -> None:
             p.add_argument("--out", required=True, help="output cart file (TOML)")
 
 
+def _add_reference(sub: Any) -> None:
+    sub.add_parser(
+        "reference",
+        help="print the reference of every file format (Markdown)",
+        description="Print the keys of cart, study and measured-data files: type, unit, "
+        "range, default and meaning, from the schemas that validate them (the README's "
+        "file reference is this output).",
+    )
+
+
+def file_reference() -> str:
+    """The Markdown reference of the cart, study and data files, from their schemas."""
+    from .calibration.data import DATA_SCHEMA
+    from .model.cart import CART_SCHEMA
+    from .schema import reference_table
+    from .study.schemas import TABLES
+
+    notes = {
+        "[base.groups]": "Without a cart. A required group may be a grid axis instead; a "
+        "static study needs only h_r, b_r and cx_b. The same ranges hold for grid axes.",
+        "[solver]": "All optional. `horizon_s` and `ramp_rate_Nm_s` need a cart.",
+    }
+    parts = ["#### Cart files (TOML, SI units)", "", reference_table(CART_SCHEMA), ""]
+    for table, keys in TABLES.items():
+        header = "group" if table == "[base.groups]" else "key"
+        note = [notes[table], ""] if table in notes else []
+        parts += [f"#### Study files: {table}", "", *note, reference_table(keys, header), ""]
+    parts += [
+        "#### Measured-data files (CSV or Parquet, one row per condition)",
+        "",
+        reference_table(DATA_SCHEMA, "column"),
+        "",
+        "Any numeric cart key may also be a column: it overrides the cart for that row.",
+    ]
+    return "\n".join(parts)
+
+
+def cmd_reference(args: argparse.Namespace) -> int:
+    print(file_reference())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The `ndsweep` argument parser."""
     from . import __version__
@@ -270,6 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate(sub)
     _add_run_and_plot(sub)
     _add_fit_commands(sub)
+    _add_reference(sub)
     return parser
 
 
@@ -427,6 +470,7 @@ def _design(args):
             overrides[key] = value
     cart = load_cart(args.cart, overrides)
     groups = to_groups(cart, args.step_height, clamp_floor=args.clamp_floor)
+    args.notes = _check_start(groups, cart, f"{args.cart} at step {args.step_height} m")
     if args.input == "ramp" and args.ramp_rate is None:
         raise UserError("--input ramp needs --ramp-rate [N m/s]")
     solver = SolverSettings(rtol=args.rtol, atol=args.rtol * 1e-2).for_groups(groups)
@@ -442,6 +486,22 @@ def _design(args):
     )
     rate = None if args.ramp_rate is None else cart.units.to_nd(args.ramp_rate, "torque_rate")
     return cart, groups, solver, thresholds, rate
+
+
+def _check_start(groups: Any, cart: Any, where: str) -> list[str]:
+    """Refuse an impossible start (UserError); warn about a doubtful one (its lines)."""
+    from .errors import NdsweepWarning
+    from .model.plausibility import check_start
+
+    notes = []
+    for f in check_start(groups.as_dict(), units=cart.units):
+        if f.level == "impossible":
+            raise UserError(f"{where}: impossible starting state: {f.message}")
+        warnings.warn(
+            f"{where}: doubtful starting state: {f.message}", NdsweepWarning, stacklevel=2
+        )
+        notes.append(f.message)
+    return notes
 
 
 def cmd_torque(args: argparse.Namespace) -> int:
@@ -481,6 +541,7 @@ def cmd_torque(args: argparse.Namespace) -> int:
         "status": STATUS_NAMES[int(th.status)],
         "groups": p.as_dict(),
         "contact_model": solver.contact,
+        "warnings": args.notes,
     }
     if solver.friction:
         out.update(
@@ -584,6 +645,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "settings": dataclasses.asdict(solver),
         "climbed": bool(run.climbed),
         "status": STATUS_NAMES[int(run.status)],
+        "warnings": args.notes,
     }
     write_parquet(si, args.out, meta)
     print(
@@ -612,6 +674,7 @@ _COMMANDS = {
     "plot": cmd_plot,
     "calibrate": cmd_calibrate,
     "discover": cmd_discover,
+    "reference": cmd_reference,
 }
 
 

@@ -159,6 +159,7 @@ class Schema(BaseModel):
     __keys__: dict[str, Key] = {}
     __where__: str = ""  # the table, as messages name it ("[solver]"; "" for a whole file)
     __noun__: str = "key"  # what its keys are called ("cart key")
+    __blank__: bool = False  # a missing key is a blank cell (a data file's row)
 
 
 def schema(
@@ -167,6 +168,7 @@ def schema(
     where: str = "",
     noun: str = "key",
     check: Callable[[Any], Any] | None = None,
+    blank: bool = False,
 ) -> type[Schema]:
     """A pydantic model of the table `where` with these keys, called `noun`s in messages
     (`check`, if given, validates the whole table, for rules between keys: it raises
@@ -189,6 +191,7 @@ def schema(
     model.__keys__ = dict(keys)
     model.__where__ = where
     model.__noun__ = noun
+    model.__blank__ = blank
     return model
 
 
@@ -196,41 +199,44 @@ def _value(v: Any) -> str:
     return repr(v) if not isinstance(v, dict) else "a table"
 
 
-def check(model: type[Schema], data: Any) -> Any:
-    """`data` validated by `model`, or UserError with `describe`'s line."""
+def check(model: type[Schema], data: Any, where: str | None = None) -> Any:
+    """`data` validated by `model`, or UserError with `describe`'s line (`where` names
+    the table, if not the model's own, e.g. a data file's row)."""
     if not isinstance(data, dict):
-        where = model.__where__ or "the file"
-        raise UserError(f"{where} must be a table, got {_value(data)}")
+        raise UserError(f"{where or model.__where__ or 'the file'} must be a table")
     try:
         return model(**data)
     except ValidationError as err:
-        raise UserError(describe(model, err)) from None
+        raise UserError(describe(model, err, where)) from None
 
 
-def validate(model: type[Schema], data: Any, source: str) -> Any:
+def validate(model: type[Schema], data: Any, source: str, where: str | None = None) -> Any:
     """`data` validated by `model`, or UserError: one line with the file (`source`), the
     table, the key, the value and what was expected."""
     try:
-        return check(model, data)
+        return check(model, data, where)
     except UserError as err:
         raise UserError(f"{source}: {err}") from None
 
 
-def describe(model: type[Schema], err: ValidationError) -> str:
+def describe(model: type[Schema], err: ValidationError, where: str | None = None) -> str:
     """The first error of a validation, in one line."""
     e = err.errors(include_url=False)[0]
     keys, noun = model.__keys__, model.__noun__
-    inside = f" in {model.__where__}" if model.__where__ else ""
-    where = f"{model.__where__} " if model.__where__ else ""
+    table = model.__where__ if where is None else where
+    inside = f" in {table.rstrip(',')}" if table else ""
+    prefix = f"{table} " if table else ""
     loc = e["loc"]
     key = str(loc[0]) if loc else None
     if e["type"] == "extra_forbidden":
         return f"unknown {noun} '{key}'{inside} (known: {', '.join(keys)})"
     if key is None or key not in keys:  # a rule between keys
         return str(e["msg"]).removeprefix("Value error, ")
+    if e["type"] == "missing" and model.__blank__:
+        return f"{prefix}{noun} '{key}' is blank (expected {keys[key].expected})"
     if e["type"] == "missing":
         return f"missing {noun} '{key}'{inside} ({keys[key].expected})"
-    return f"{where}{noun} '{key}' = {_value(e['input'])}: expected {keys[key].expected}"
+    return f"{prefix}{noun} '{key}' = {_value(e['input'])}: expected {keys[key].expected}"
 
 
 def reference_table(keys: Mapping[str, Key], key_header: str = "key") -> str:

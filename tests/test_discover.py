@@ -33,8 +33,14 @@ def _calibrate(data, out):
         ("step_height_m,input,torque_sd_Nm\n0.008,step,0.05\n", "missing column 'torque_Nm'"),
         (GOOD.replace("torque_sd_Nm", "torque_sd"), "unknown column 'torque_sd'"),
         (GOOD.replace("2.7", "abc"), "'abc' is not a number"),
-        (GOOD.replace("0.05", "-0.05"), "'torque_sd_Nm' must be positive"),
-        (GOOD.replace(",ramp,", ",staircase,"), "unknown input 'staircase'"),
+        (
+            GOOD.replace("0.05", "-0.05"),
+            "row 1, column 'torque_sd_Nm' = -0.05: expected a number > 0 [N m]",
+        ),
+        (
+            GOOD.replace(",ramp,", ",staircase,"),
+            "column 'input' = 'staircase': expected one of 'step', 'ramp'",
+        ),
         (GOOD.replace("0.016,ramp,1.0", "0.016,ramp,"), "needs a positive 'ramp_rate_Nm_s'"),
         (GOOD.replace("0.016,", "0.09,"), "must be less than wheel_radius"),
     ],

@@ -242,14 +242,20 @@ K = [100, 200]
         (lambda t: t.replace("K = [100, 200]", "Kappa = [1, 2]"), "unknown grid axis 'Kappa'"),
         (lambda t: t.replace("K = [100, 200]", "K = []"), "empty"),
         (lambda t: t.replace("K = [100, 200]", "K = {linspace = [1, 2, 0]}"), "empty"),
-        (lambda t: t.replace("K = [100, 200]", "h_r = [0.5, 1.2]"), "h_r = 1.2: expected a number in (0, 1)"),
+        (
+            lambda t: t.replace("K = [100, 200]", "h_r = [0.5, 1.2]"),
+            "h_r = 1.2: expected a number in (0, 1)",
+        ),
         (lambda t: t.replace('kind = "min_torque"', 'kind = "maximum"'), "'kind'"),
         (lambda t: "colour = 3\n" + t, "unknown key 'colour'"),
         (lambda t: t + "[solver]\nrtoll = 1e-6\n", "unknown key 'rtoll'"),
         (lambda t: t.replace("K = [100, 200]", "K = [100, 'x']"), "not a finite number"),
         (lambda t: t + "[input]\ntype = 'ramp'\n", "ramp_rate"),
         (lambda t: t.replace("K = [100, 200]", "T_mgb = [0.03]"), "climb_map"),
-        (lambda t: t.replace("K = [100, 200]", "Jw_mb2 = [0.0, -1e-4]"), "Jw_mb2 = -0.0001: expected a number >= 0"),
+        (
+            lambda t: t.replace("K = [100, 200]", "Jw_mb2 = [0.0, -1e-4]"),
+            "Jw_mb2 = -0.0001: expected a number >= 0",
+        ),
         (lambda t: "kind = [", "not valid TOML"),
     ],
 )

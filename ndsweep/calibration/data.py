@@ -9,19 +9,55 @@ cart-key columns (e.g. `mass`) that override the cart for that row.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from ..errors import UserError
-from ..model.cart import CART_KEYS, Cart, check_step_height, load_cart
+from ..errors import NdsweepWarning, UserError
+from ..model.cart import CART_KEYS, CART_SCHEMA, Cart, check_step_height, load_cart
+from ..schema import NON_NEGATIVE, POSITIVE, Key, schema, validate
 
-REQUIRED = ("step_height_m", "input", "torque_Nm")
-OPTIONAL = ("ramp_rate_Nm_s", "preload_Nm", "torque_sd_Nm", "label")
+#: The columns of a measured-data file (`ndsweep.schema`; the README's table is this one).
+DATA_SCHEMA: dict[str, Key] = {
+    "step_height_m": Key("number", "step height h (0 < h < r)", "m", POSITIVE),
+    "input": Key("choice", "the input", choices=("step", "ramp")),
+    "ramp_rate_Nm_s": Key("number", "ramp rows: the ramp rate", "N m/s", POSITIVE, None),
+    "preload_Nm": Key("number", "the preload (default: the cart's)", "N m", NON_NEGATIVE, None),
+    "torque_Nm": Key(
+        "number",
+        "the commanded torque at which it climbed: the step level, or for a ramp the torque "
+        "at the last lift-off before the top",
+        "N m",
+        POSITIVE,
+    ),
+    "torque_sd_Nm": Key(
+        "number", "its 1-sigma uncertainty (rows without one take --sd)", "N m", POSITIVE, None
+    ),
+    "label": Key("text", "a name of the condition", default=None),
+}
+REQUIRED = tuple(k for k, key in DATA_SCHEMA.items() if key.default is not None)
+OPTIONAL = tuple(k for k in DATA_SCHEMA if k not in REQUIRED)
 _TEXT = ("input", "label")
+#: A row: the columns above, and any numeric cart key (it overrides the cart for the row).
+_ROW = schema(
+    "DataRow",
+    {
+        **DATA_SCHEMA,
+        **{
+            k: dataclasses.replace(CART_SCHEMA[k], default=None)
+            for k in CART_KEYS
+            if k not in DATA_SCHEMA
+        },
+    },
+    noun="column",
+    blank=True,
+)
+_SEPARATORS = {";": "semicolons", "\t": "tabs", "|": "bars"}
 
 
 def _read_table(path: Path) -> pd.DataFrame:
@@ -29,7 +65,15 @@ def _read_table(path: Path) -> pd.DataFrame:
         if path.suffix.lower() in (".parquet", ".pq"):
             df = pd.read_parquet(path)
         elif path.suffix.lower() == ".csv":
-            df = pd.read_csv(path, dtype=str, skipinitialspace=True, comment="#")
+            # only an empty cell is blank: "nan", "NA" or "null" are not numbers, not gaps
+            df = pd.read_csv(
+                path,
+                dtype=str,
+                skipinitialspace=True,
+                comment="#",
+                keep_default_na=False,
+                na_values=[""],
+            )
         else:
             raise UserError(f"{path}: measured data must be .csv or .parquet")
     except FileNotFoundError:
@@ -39,6 +83,13 @@ def _read_table(path: Path) -> pd.DataFrame:
             raise
         raise UserError(f"{path}: cannot be read ({str(err).splitlines()[0]})") from None
     df.columns = [str(c).strip() for c in df.columns]
+    if path.suffix.lower() == ".csv" and len(df.columns) == 1:
+        for sep, name in _SEPARATORS.items():
+            if sep in df.columns[0]:
+                raise UserError(
+                    f"{path}: one column '{df.columns[0][:40]}': the file looks separated by "
+                    f"{name}; ndsweep reads comma-separated CSV with a decimal point"
+                )
     return df
 
 
@@ -61,8 +112,8 @@ def _typed(df: pd.DataFrame, src: str) -> pd.DataFrame:
     """Text columns stripped, every other column a finite float or blank (NaN)."""
     out = pd.DataFrame(index=range(len(df)))
     for col in df.columns:
-        if col in _TEXT:
-            out[col] = df[col].astype(str).str.strip().to_numpy()
+        if col in _TEXT:  # blank cells are ""
+            out[col] = df[col].fillna("").astype(str).str.strip().to_numpy()
             continue
         raw = df[col].to_numpy()
         num = pd.to_numeric(pd.Series(raw), errors="coerce").to_numpy(dtype=float)
@@ -80,17 +131,35 @@ def _first(mask: Any) -> int:
     return int(np.flatnonzero(mask)[0])
 
 
+def _check_rows(out: pd.DataFrame, src: str) -> None:
+    """Every row against the row schema: types, ranges, required columns not blank."""
+    for i, row in enumerate(out.to_dict("records")):
+        given = {
+            k: v for k, v in row.items() if not (isinstance(v, float) and math.isnan(v)) and v != ""
+        }
+        validate(_ROW, given, src, where=f"row {i + 1},")
+
+
+def _warn_duplicates(out: pd.DataFrame, src: str) -> int:
+    """Warn about exact duplicate rows (every column equal); returns how many there are."""
+    dup = out.duplicated(keep=False)
+    if not dup.any():
+        return 0
+    first = out[dup].groupby(list(out.columns), dropna=False, sort=False)
+    groups = [[int(i) + 1 for i in g.index] for _, g in first]
+    n = int(out.duplicated(keep="first").sum())
+    shown = "; ".join(" = ".join(f"row {i}" for i in g) for g in groups[:3])
+    warnings.warn(
+        f"{src}: {n} exact duplicate row(s) ({shown}): each counts as an independent "
+        "measurement; remove the copies if they were pasted twice",
+        NdsweepWarning,
+        stacklevel=3,
+    )
+    return n
+
+
 def _fill_and_check(out: pd.DataFrame, src: str, cart: Cart, default_sd: float | None) -> None:
-    """Inputs, required values, ramp rates, sds and preloads, row by row."""
-    bad = ~out["input"].isin(["step", "ramp"])
-    if bad.any():
-        i = _first(bad)
-        raise UserError(
-            f"{src}: row {i + 1}: unknown input '{out['input'][i]}' (use 'step' or 'ramp')"
-        )
-    for col in ("step_height_m", "torque_Nm"):
-        if out[col].isna().any():
-            raise UserError(f"{src}: row {_first(out[col].isna()) + 1}: '{col}' is empty")
+    """Ramp rates, sds and preloads, row by row."""
     if "ramp_rate_Nm_s" not in out:
         out["ramp_rate_Nm_s"] = np.nan
     ramp = out["input"] == "ramp"
@@ -110,19 +179,14 @@ def _fill_and_check(out: pd.DataFrame, src: str, cart: Cart, default_sd: float |
                 "(--sd, or sd=)"
             )
         out["torque_sd_Nm"] = out["torque_sd_Nm"].fillna(default_sd)
-    bad = ~(out["torque_sd_Nm"] > 0)
-    if bad.any():
-        i = _first(bad)
-        raise UserError(
-            f"{src}: row {i + 1}: 'torque_sd_Nm' must be positive, got {out['torque_sd_Nm'][i]:g}"
-        )
     if "preload_Nm" not in out:
         out["preload_Nm"] = np.nan
     out["preload_Nm"] = out["preload_Nm"].fillna(cart.preload)
+    auto = [f"{1e3 * h:.2f} mm {k}" for h, k in zip(out.step_height_m, out.input, strict=True)]
     if "label" not in out:
-        out["label"] = [
-            f"{1e3 * h:.2f} mm {k}" for h, k in zip(out.step_height_m, out.input, strict=True)
-        ]
+        out["label"] = auto
+    else:  # a blank label is the automatic one
+        out["label"] = [lab or a for lab, a in zip(out["label"], auto, strict=True)]
 
 
 def _row_carts(out: pd.DataFrame, src: str, cart: Cart) -> list[Cart]:
@@ -152,7 +216,9 @@ def read_measurements(
         default_sd: the torque sd [N m] of rows without `torque_sd_Nm`.
 
     **Returns:** a DataFrame with every column filled in (sd, preload, ramp rate: NaN on
-    step rows) and a `cart` column holding each row's Cart (the overrides applied).
+    step rows) and a `cart` column holding each row's Cart (the overrides applied);
+    `attrs["duplicate_rows"]` counts the exact duplicate rows (an `NdsweepWarning` names
+    them).
 
     **Raises:** `UserError` naming the file, row and column of the first problem.
 
@@ -167,6 +233,27 @@ def read_measurements(
     df = _read_table(path)
     _check_columns(df, src)
     out = _typed(df, src)
+    _check_rows(out, src)
+    duplicates = _warn_duplicates(out, src)
     _fill_and_check(out, src, cart, default_sd)
     out["cart"] = _row_carts(out, src, cart)
+    out.attrs["duplicate_rows"] = duplicates
+    out.attrs["warnings"] = _check_starts(out, src)
     return out
+
+
+def _check_starts(out: pd.DataFrame, src: str) -> list[str]:
+    """Every row's start (`ndsweep.model.plausibility`): UserError for an impossible one,
+    a warning (and its line) for each doubtful kind."""
+    from ..model.cart import to_groups
+    from ..model.plausibility import check_start
+
+    notes: dict[str, str] = {}
+    for i, (c, h) in enumerate(zip(out["cart"], out["step_height_m"], strict=True)):
+        for f in check_start(to_groups(c, float(h)).as_dict(), units=c.units):
+            if f.level == "impossible":
+                raise UserError(f"{src}: row {i + 1}: impossible starting state: {f.message}")
+            notes.setdefault(f.message.split(":")[0], f"row {i + 1}: {f.message}")
+    for line in notes.values():
+        warnings.warn(f"{src}: doubtful starting state, {line}", NdsweepWarning, stacklevel=3)
+    return list(notes.values())

@@ -73,15 +73,26 @@ class CalibrationReport:
         cart: the fitted cart (the free keys at their fitted values).
         fit: the fit (values, 1-sigma uncertainties, residuals, scores).
         rows: one dict per measured row: label, measured_Nm, sd_Nm, simulated_Nm, z.
+        duplicate_rows: how many rows are exact copies of another (each counted as a
+            measurement of its own).
+        warnings: the doubtful starting states of rows (`ndsweep.model.plausibility`).
     """
 
     cart: Cart
     fit: Fit
     rows: list[dict]
+    duplicate_rows: int = 0
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict:
         """The report as plain JSON-able data."""
-        return dict(fit=self.fit.as_dict(), rows=self.rows, cart=self.cart.to_dict())
+        return dict(
+            fit=self.fit.as_dict(),
+            rows=self.rows,
+            duplicate_rows=self.duplicate_rows,
+            warnings=self.warnings,
+            cart=self.cart.to_dict(),
+        )
 
     def write(self, path: str | Path, header: Sequence[str] = ()) -> None:
         """Write the fitted cart file (the fitted keys with their 1-sigma uncertainties as
@@ -110,6 +121,9 @@ class DiscoveryReport:
         baseline: the baseline fit, with where it disagrees (`disagreement`).
         candidates: one fit per candidate effect.
         rows: measured, baseline and augmented thresholds and z, row by row.
+        duplicate_rows: how many rows are exact copies of another (each counted as a
+            measurement of its own).
+        warnings: the doubtful starting states of rows (`ndsweep.model.plausibility`).
         baseline_fit, augmented_fit: the fits themselves (the augmented one is the named
             effect's, or the baseline).
         cart: the cart the fits started from.
@@ -126,6 +140,8 @@ class DiscoveryReport:
     baseline: dict
     candidates: list[dict]
     rows: list[dict]
+    duplicate_rows: int
+    warnings: list[str]
     baseline_fit: Fit = dataclasses.field(repr=False)
     augmented_fit: Fit = dataclasses.field(repr=False)
     cart: Cart = dataclasses.field(repr=False)
@@ -187,7 +203,13 @@ def calibrate(
         dict(label=r.label, measured_Nm=r.torque_Nm, sd_Nm=r.torque_sd_Nm, simulated_Nm=s, z=z)
         for r, s, z in zip(rows.itertuples(), f.simulated, f.z, strict=True)
     ]
-    return CalibrationReport(cart=cart.replace(**f.values), fit=f, rows=table)
+    return CalibrationReport(
+        cart=cart.replace(**f.values),
+        fit=f,
+        rows=table,
+        duplicate_rows=rows.attrs.get("duplicate_rows", 0),
+        warnings=rows.attrs.get("warnings", []),
+    )
 
 
 def discover(
@@ -252,6 +274,8 @@ def discover(
         baseline=dict(**base.as_dict(), disagreement=trends(rows, base.z)),
         candidates=[c.as_dict() for c in cands],
         rows=_row_table(rows, base, after),
+        duplicate_rows=rows.attrs.get("duplicate_rows", 0),
+        warnings=rows.attrs.get("warnings", []),
         baseline_fit=base,
         augmented_fit=after,
         cart=cart,

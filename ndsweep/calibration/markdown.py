@@ -22,6 +22,15 @@ def report_markdown(rep: dict, data_name: str) -> str:
         f"{rep['gap_before']:.2f} before, {rep['gap_after']:.2f} after; leave-one-condition-out: "
         f"{rep['gap_before_cv']:.2f} before, {rep['gap_after_cv']:.2f} after.",
         "",
+        *(
+            [
+                f"**{rep['duplicate_rows']} row(s) of the data are exact copies of another**; "
+                "each counts as a measurement of its own.",
+                "",
+            ]
+            if rep.get("duplicate_rows")
+            else []
+        ),
         "## Baseline",
         "",
         f"Calibrated: {_fmt_params(b)}; chi2 {b['chi2']:.2f} on {b['dof']} dof "

@@ -157,7 +157,7 @@ PLOT = schema("Plot", PLOT_SCHEMA, where="[plot]")
 TABLES = {
     "the study file": TOP_SCHEMA,
     "[base]": BASE_SCHEMA,
-    "[base.groups]": BASE_GROUPS_SCHEMA,
+    "[base.groups]": GROUP_SCHEMA,
     "[input]": INPUT_SCHEMA,
     "[solver]": SOLVER_SCHEMA,
     "[run]": RUN_SCHEMA,

@@ -141,6 +141,10 @@ class Study:
 
     def groups_at(self, points: dict[str, np.ndarray], n: int) -> Groups:
         """The batched groups of `n` grid points with these axis values (`points`)."""
+        return Groups(**self.group_columns(points, n))
+
+    def group_columns(self, points: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+        """`groups_at`'s values as numpy columns (group name -> n values)."""
         cols = {}
         for name in GROUP_NAMES:
             source = self.tied.get(name, name)
@@ -151,7 +155,31 @@ class Study:
             else:
                 cols[name] = np.full(n, self.base[name])
         cols["clamp_floor"] = np.full(n, self.base.get("clamp_floor", 0.0))
-        return Groups(**cols)
+        return cols
+
+    def check_start(self, block: int = 100_000) -> list[str]:
+        """The plausibility of every grid point's start (`ndsweep.model.plausibility`),
+        checked block by block: UserError for an impossible one; the doubtful ones'
+        warnings, one line each."""
+        from ..model.plausibility import Finding, check_start, describe
+
+        merged: dict[tuple[str, str], Finding] = {}
+        units = None if self.cart is None else self.cart.units
+        for a in range(0, self.n_points, block):
+            index = np.arange(a, min(a + block, self.n_points))
+            cols = self.group_columns(self.points(index), index.size)
+            for f in check_start(cols, dynamic=self.kind != "static", units=units):
+                kind = (f.level, f.message.split(":")[0].split("(")[0])
+                old = merged.get(kind)
+                merged[kind] = (
+                    f if old is None else dataclasses.replace(old, count=old.count + f.count)
+                )
+        findings = list(merged.values())
+        lines = describe(findings, self.n_points)
+        for f, line in zip(findings, lines, strict=True):
+            if f.level == "impossible":
+                raise UserError(f"{self.source}: impossible starting state: {line}")
+        return lines
 
 
 def _axis_values(name, spec, source):

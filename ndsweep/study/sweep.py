@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ from tqdm.auto import tqdm
 from ..engine.batch import ramp_thresholds, run_batch, step_thresholds
 from ..engine.integrate import FRICTION_FIELDS
 from ..engine.status import STATUS_NAMES
-from ..errors import UserError
+from ..errors import NdsweepWarning, UserError
 from ..model.groups import GROUP_NAMES
 from ..model.static import static_torque
 from .columns import add_dimensional_columns
@@ -196,6 +197,11 @@ def run_study(
             f"{study.max_points:.3g} ([run] max_points, default {DEFAULT_MAX_POINTS:.0e}); "
             "raise it, or pass --yes (yes=True) to run it anyway"
         )
+    notes = study.check_start()  # impossible starts are refused before anything runs
+    for line in notes:
+        warnings.warn(
+            f"{study.source}: doubtful starting state: {line}", NdsweepWarning, stacklevel=2
+        )
     jobs = _jobs(study)
     if out is None:
         frames: list[pd.DataFrame] = []
@@ -208,7 +214,7 @@ def run_study(
     store = SweepStore(out, fingerprint(study), [stop - start for _, start, stop in jobs])
     with store.open(resume, restart) as done:
         _compute(study, jobs, done, store.save, progress, on_chunk)
-        store.finish(_meta(study), lambda df: _with_si(study, df))
+        store.finish({**_meta(study), "warnings": notes}, lambda df: _with_si(study, df))
     return load(out) if load_result else None
 
 
