@@ -187,17 +187,37 @@ chunk_size = 1024
 """
 
 
-def memory(tmp, sizes):
+STATIC = """kind = "static"
+title = "memory benchmark, static"
+[base.groups]
+cx_b = 0.45
+[grid]
+h_r = {{linspace = [0.01, 0.99, {nh}]}}
+b_r = {{linspace = [2.5, 20.0, 1000]}}
+[run]
+chunk_size = 16384
+"""
+
+
+def memory(tmp, sizes, static_sizes):
+    """Peak RSS of `ndsweep run` (a child process each) against the grid's size: climb maps
+    (dynamic) and static studies; flat means the sweep holds a chunk, not the grid."""
     env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp / "cache")}
     out = []
-    for n in sizes:
-        f = tmp / f"climb_{n}.toml"
-        f.write_text(CLIMB.format(cart=ROOT / "studies" / "paper_cart.toml", nh=n // 250))
+    cases = [("climb_map", n, CLIMB, n // 250) for n in sizes]
+    cases += [("static", n, STATIC, n // 1000) for n in static_sizes]
+    for kind, n, text, nh in cases:
+        f = tmp / f"{kind}_{n}.toml"
+        f.write_text(text.format(cart=ROOT / "studies" / "paper_cart.toml", nh=nh))
         rss, wall = child_peak_rss_mb(
-            ["run", str(f), "--out", str(tmp / f"c{n}.parquet"), "--no-progress"], env
+            ["run", str(f), "--out", str(tmp / f"{kind}_{n}.parquet"), "--no-progress"], env
         )
-        out.append(dict(points=n, peak_rss_MB=rss, wall_seconds=wall, seconds_per_point=wall / n))
-        print(f"climb map {n} points: peak RSS {rss:.0f} MB, {wall:.0f} s")
+        out.append(
+            dict(
+                kind=kind, points=n, peak_rss_MB=rss, wall_seconds=wall, seconds_per_point=wall / n
+            )
+        )
+        print(f"{kind} {n} points: peak RSS {rss:.0f} MB, {wall:.0f} s")
     return out
 
 
@@ -274,7 +294,11 @@ def main():
             ),
             friction=friction_cost(2048 if not quick else 64),
             fig7=fig7_times(tmp),
-            memory=memory(tmp, [10_000, 100_000] if not quick else [2_500]),
+            memory=memory(
+                tmp,
+                [10_000, 100_000] if not quick else [2_500],
+                [100_000, 1_000_000] if not quick else [10_000],
+            ),
         )
     path = ROOT / "results" / "benchmarks.json"
     path.write_text(json.dumps(result, indent=2))
@@ -310,7 +334,7 @@ def main():
     print(f"no-slip friction model agrees with rolling on {agree:.1f} % of the climbed flags")
     for m in result["memory"]:
         print(
-            f"climb map, {m['points']} points: peak RSS {m['peak_rss_MB']:.0f} MB, "
+            f"{m['kind']}, {m['points']} points: peak RSS {m['peak_rss_MB']:.0f} MB, "
             f"{m['wall_seconds']:.0f} s"
         )
     print(f"wrote {path}")
