@@ -135,8 +135,8 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .model.inputs import TorqueInput as TorqueInput
     from .model.inputs import ramp_input as ramp_input
     from .model.inputs import step_input as step_input
-    from .model.static import rigid_min_friction as rigid_min_friction
     from .model.plausibility import check_start as check_start
+    from .model.static import rigid_min_friction as rigid_min_friction
     from .model.static import start_angle as start_angle
     from .model.static import static_torque as static_torque
     from .model.static import static_torque_along_climb as static_torque_along_climb
