@@ -247,6 +247,11 @@ def _add_fit_commands(sub: Any) -> None:
             p.add_argument("--out", required=True, help="output folder")
         else:
             p.add_argument("--out", required=True, help="output cart file (TOML)")
+        p.add_argument(
+            "--force",
+            action="store_true",
+            help="write --out even where it holds something ndsweep did not write",
+        )
 
 
 def _add_reference(sub: Any) -> None:
@@ -351,10 +356,27 @@ def _fit_table(fit: Any) -> str:
     )
 
 
+def _written_by_ndsweep(path: Path) -> bool | None:
+    """Whether an existing cart file was written by `ndsweep calibrate` or `discover`."""
+    if not path.exists():
+        return None
+    try:
+        with open(path, errors="replace") as f:
+            return "ndsweep" in f.readline()
+    except OSError:
+        return False
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from .calibration.discover import calibrate
     from .model.cart import load_cart
+    from .study.store import check_output
 
+    out = Path(args.out)
+    for given in (args.cart, args.data):
+        if out.exists() and out.resolve() == Path(given).resolve():
+            raise UserError(f"--out {out} is the input {given}; give another file")
+    check_output(out, _written_by_ndsweep(out), args.force, "a cart written by ndsweep")
     cart = load_cart(args.cart, parse_set_options(args.set))
     free = _keys(args.free, "--free")
     rep = calibrate(args.data, cart, free, sd=args.sd)
@@ -377,7 +399,9 @@ def cmd_discover(args: argparse.Namespace) -> int:
     from .calibration.discover import discover
     from .model.cart import load_cart
     from .model.effects import get_effect
+    from .study.store import check_output_folder
 
+    check_output_folder(Path(args.out), "report.json", args.force)
     cart = load_cart(args.cart, parse_set_options(args.set))
     free = _keys(args.free, "--free")
     effects = _keys(args.effects, "--effects") if args.effects else None
@@ -622,7 +646,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .study.store import check_output
 
     cart, p, solver, thresholds, rate = _design(args)
-    check_output(Path(args.out), _is_trajectory(Path(args.out)), args.force)
+    check_output(Path(args.out), _is_trajectory(Path(args.out)), args.force, "an ndsweep run")
     u = cart.units
     if args.input == "step":
         if args.torque is None:

@@ -320,3 +320,30 @@ def test_grid_size_limit(static_file, tmp_path, capsys):
     assert "max_points = 10" in capsys.readouterr().err
     assert _run(small, tmp_path / "s.parquet", "--yes") == 0
     assert len(pd.read_parquet(tmp_path / "s.parquet")) == 12
+
+
+def test_fit_outputs_checked_before_fitting(tmp_path, capsys):
+    """calibrate and discover refuse, before any fit, to overwrite their input, a file
+    ndsweep did not write, or a folder of other files (--force overrides the last two)."""
+    data = tmp_path / "d.csv"
+    data.write_text("step_height_m,input,torque_Nm,torque_sd_Nm\n0.008,step,2.7,0.05\n")
+    cart = tmp_path / "cart.toml"
+    shutil.copy(PAPER_CART, cart)
+    notes = tmp_path / "notes.toml"
+    notes.write_text("# my own cart\nmass = 3.0\n")
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "thesis.tex").write_text("...")
+    fit = ["calibrate", str(data), "--cart", str(cart), "--free", "k_vertical", "--out"]
+    cases = [
+        (fit + [str(cart)], "is the input"),
+        (fit + [str(notes)], "is not a cart written by ndsweep; --force"),
+        (fit + [str(folder)], "is a folder"),
+        (["discover", str(data), "--cart", str(cart), "--out", str(notes)], "is a file"),
+        (["discover", str(data), "--cart", str(cart), "--out", str(folder)], "--force writes"),
+    ]
+    for argv, needle in cases:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert one_line_error(err) and needle in err, (argv, err)
+    assert notes.read_text().startswith("# my own cart")

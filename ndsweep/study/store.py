@@ -286,15 +286,7 @@ def fingerprint_versions() -> dict:
     return {"versions": versions(), "source": source_digest()}
 
 
-def check_output(out: Path, is_previous: bool | None, force: bool, flag: str = "--force") -> None:
-    """Check an output path before anything is computed: its folder exists and is
-    writable, it is not a folder, and an existing file is overwritten only if it is a
-    previous result of the same work (`is_previous`, None when `out` does not exist or
-    cannot be told) or with `force`."""
-    out = Path(out)
-    parent = out.parent if str(out.parent) else Path(".")
-    if out.is_dir():
-        raise UserError(f"{out}: is a folder; give a file name, e.g. {out / 'result.parquet'}")
+def _writable_folder(out: Path, parent: Path) -> None:
     if not parent.is_dir():
         raise UserError(f"{out}: its folder {parent} does not exist")
     try:  # by trying: permissions, a read-only file system, root's exemptions
@@ -304,7 +296,35 @@ def check_output(out: Path, is_previous: bool | None, force: bool, flag: str = "
         raise UserError(
             f"{out}: its folder {parent} is not writable ({err.strerror or err})"
         ) from None
+
+
+def check_output(
+    out: Path, is_previous: bool | None, force: bool, what: str = "a previous result of this study"
+) -> None:
+    """Check an output file's path before anything is computed: its folder exists and is
+    writable, it is not a folder, and an existing file is overwritten only if it is
+    `what` (`is_previous`; None when `out` does not exist) or with `force`."""
+    out = Path(out)
+    if out.is_dir():
+        raise UserError(f"{out}: is a folder; give a file name, e.g. {out / 'result.parquet'}")
+    _writable_folder(out, out.parent if str(out.parent) else Path("."))
     if out.exists() and not is_previous and not force:
-        raise UserError(
-            f"{out}: exists and is not a previous result of this study; {flag} overwrites it"
-        )
+        raise UserError(f"{out}: exists and is not {what}; --force overwrites it")
+
+
+def check_output_folder(out: Path, marker: str, force: bool) -> None:
+    """Check an output folder before anything is computed: not a file, its parent exists
+    and is writable, and an existing folder holds a previous output (`marker` in it) or is
+    empty, unless `force`."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: is a file; --out names a folder here")
+    if out.is_dir():
+        _writable_folder(out, out)
+        if any(out.iterdir()) and not (out / marker).exists() and not force:
+            raise UserError(
+                f"{out}: is a folder with other files in it (no {marker}); --force writes "
+                "into it anyway"
+            )
+    else:
+        _writable_folder(out, out.parent if str(out.parent) else Path("."))
