@@ -274,11 +274,15 @@ def file_reference() -> str:
     notes = {
         "[base.groups]": "Without a cart. A required group may be a grid axis instead; a "
         "static study needs only h_r, b_r and cx_b. The same ranges hold for grid axes.",
+        "[grid]": "Every group is an axis too, with the ranges of [base.groups]; these are "
+        "the other axes. An axis is a list, {linspace = [a, b, n]} or {logspace = [a, b, n]} "
+        "(n an integer); the grid is their product, in file order, the last axis fastest (a "
+        "step_height axis is put last).",
         "[solver]": "All optional. `horizon_s` and `ramp_rate_Nm_s` need a cart.",
     }
     parts = ["#### Cart files (TOML, SI units)", "", reference_table(CART_SCHEMA), ""]
     for table, keys in TABLES.items():
-        header = "group" if table == "[base.groups]" else "key"
+        header = {"[base.groups]": "group", "[grid]": "axis"}.get(table, "key")
         note = [notes[table], ""] if table in notes else []
         parts += [f"#### Study files: {table}", "", *note, reference_table(keys, header), ""]
     parts += [
@@ -423,7 +427,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .study.spec import load_study
     from .study.sweep import run_study
 
-    study = load_study(args.study)
+    study = load_study(args.study, yes=args.yes)
     if args.out:
         out = Path(args.out)
     else:  # the default folder is made; a folder the user names must exist
@@ -441,9 +445,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     import pyarrow.parquet as pq
 
-    rows = pq.ParquetFile(out).metadata.num_rows
-    names = pq.read_schema(out).names
-    counts = _status_counts(pq.read_table(out, columns=["status"])) if "status" in names else {}
+    result = pq.ParquetFile(out)
+    rows = result.metadata.num_rows
+    counts: dict[str, int] = {}
+    if "status" in result.schema_arrow.names:  # row group by row group
+        for batch in result.iter_batches(columns=["status"]):
+            for k, v in batch.column(0).to_pandas().value_counts().items():
+                counts[k] = counts.get(k, 0) + int(v)
     print(f"wrote {out} ({rows} rows" + (f"; status {counts}" if counts else "") + ")")
     if args.plot:
         from .study.io import load
@@ -453,11 +461,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         plot_result(df, df.attrs["ndsweep"], args.plot)
         print(f"wrote {args.plot}")
     return 0
-
-
-def _status_counts(table: Any) -> dict[str, int]:
-    """How many rows have each status (a one-column Arrow table)."""
-    return table.column("status").to_pandas().value_counts().to_dict()
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -754,6 +757,11 @@ def main(argv: list[str] | None = None) -> int:
             raise
         where = f": {err.filename}" if err.filename else ""
         print(f"ndsweep: error: {err.strerror or err}{where}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        if debug:
+            raise
+        print("ndsweep: error: out of memory (a grid or a chunk too large?)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(

@@ -139,7 +139,8 @@ class Key:
             return self.range.annotation()
         if self.kind == "integer":
             lo = 1 if self.range == POSITIVE else int(self.range.lo)
-            return Annotated[int, Field(ge=lo)]
+            hi = None if self.range.hi == math.inf else int(self.range.hi)
+            return Annotated[int, Field(ge=lo, le=hi)]
         if self.kind == "flag":
             return bool
         if self.kind == "choice":

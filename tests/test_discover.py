@@ -32,7 +32,7 @@ def _calibrate(data, out):
     [
         ("step_height_m,input,torque_sd_Nm\n0.008,step,0.05\n", "missing column 'torque_Nm'"),
         (GOOD.replace("torque_sd_Nm", "torque_sd"), "unknown column 'torque_sd'"),
-        (GOOD.replace("2.7", "abc"), "'abc' is not a number"),
+        (GOOD.replace("2.7", "abc"), "not a finite number: 'abc' (row 1, column 'torque_Nm')"),
         (
             GOOD.replace("0.05", "-0.05"),
             "row 1, column 'torque_sd_Nm' = -0.05: expected a number > 0 [N m]",

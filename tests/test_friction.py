@@ -476,11 +476,8 @@ def test_bad_friction_axes_are_one_line(tmp_path, capsys, axis):
     assert main(["run", str(study), "--out", str(tmp_path / "o.parquet")]) == 2
     err = capsys.readouterr().err
     assert one_line_error(err), err
-    name = axis.split()[0]
-    group = {"mu": "mu_corner", "approach_speed": "v0_gb", "wheel_inertia": "Jw_mb2"}.get(
-        name, name
-    )
-    assert str(study) in err and group in err, err
+    name = axis.split()[0]  # named as written, SI axes and mu too
+    assert str(study) in err and f"'{name}'" in err, err
 
 
 def test_no_slip_limit_with_drive_friction(wheel_cart):

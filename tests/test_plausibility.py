@@ -95,3 +95,18 @@ def test_doubtful_start_runs_with_a_warning_in_the_metadata(tmp_path, capsys):
     meta = ndsweep.load(out).attrs["ndsweep"]
     assert len(meta["warnings"]) == 1 and "h_r = 0.95" in meta["warnings"][0]
     assert "(1 of 3 points; the first)" in meta["warnings"][0]
+
+
+def test_findings_merge_across_blocks(tmp_path):
+    """The grid is checked block by block; one check's findings merge into one line with
+    the total count, whatever the values in each block."""
+    f = tmp_path / "s.toml"
+    f.write_text(
+        f'kind = "min_torque"\n[base]\ncart = "{PAPER_CART}"\n[grid]\n'
+        "h_r = [0.92, 0.95, 0.97, 0.3]\nK = [100.0, 146.0, 200.0]\n"
+    )
+    study = ndsweep.load_study(f)
+    for block in (2, 5, 1000):
+        lines = study.check_start(block=block)
+        assert len(lines) == 1, lines
+        assert "h_r = 0.92 lies outside" in lines[0] and "(9 of 12 points" in lines[0], lines

@@ -37,6 +37,13 @@ K = [100, 200]
 """
 
 
+#: Four axes of 65536 points: 2 x 2^64 points, more than an int64 holds.
+HUGE = (
+    "\n".join(f"{g} = {{linspace = [0.1, 0.2, 65536]}}" for g in ("K", "K_v", "I_mb2", "cy_b"))
+    + "\nD = [1.0, 2.0]"
+)
+
+
 def _table(text: str, table: str, line: str) -> str:
     """The study text with `line` in `[table]` (made if missing; replacing the key's line)."""
     key = line.split("=")[0].strip()
@@ -70,7 +77,11 @@ def _table(text: str, table: str, line: str) -> str:
         ("solver", "tol = 1.5", "key 'tol' = 1.5: expected a number in (0, 1)"),
         ("solver", "bracket = 1", "key 'bracket' = 1: expected a number > 1"),
         ("solver", "clamp_floor = 1", "key 'clamp_floor' = 1: expected true or false"),
-        ("run", "chunk_size = 2.0", "[run] key 'chunk_size' = 2.0: expected a positive integer"),
+        (
+            "run",
+            "chunk_size = 2.0",
+            "[run] key 'chunk_size' = 2.0: expected an integer in [1, 1e+06]",
+        ),
         ("run", "max_points = 0", "key 'max_points' = 0: expected a positive integer"),
         ("plot", 'style = "pie"', "[plot] key 'style' = 'pie': expected one of 'curves', 'map'"),
         ("input", 'type = "pulse"', "[input] key 'type' = 'pulse': expected one of 'step'"),
@@ -97,6 +108,10 @@ def test_bad_study_value_is_one_line(tmp_path, table, line, needle):
         (lambda t: t.replace("K = [100, 200]", "K = [100, true]"), "True is not a finite number"),
         (lambda t: t.replace("K = [100, 200]", "h_r = [0.2, inf]"), "inf is not a finite number"),
         (lambda t: t.replace("[base.groups]", "base = 3\n[x]"), "key 'base' = 3: expected a table"),
+        (lambda t: t + '[input]\ntype = ["step", "step"]\n', "lists an input twice"),
+        (lambda t: t.replace("K = [100, 200]", HUGE), "the grid has 3.69e+19 points"),
+        (lambda t: t.replace("K = [100, 200]", "K = {linspace = [1, 2, 10000000000]}"), "1e+10"),
+        (lambda t: t + "[run]\nchunk_size = 2000000\n", "expected an integer in [1, 1e+06]"),
     ],
 )  # fmt: skip
 def test_bad_study_shapes_are_one_line(tmp_path, edit, needle):
@@ -145,13 +160,18 @@ DATA = "step_height_m,input,ramp_rate_Nm_s,torque_Nm,torque_sd_Nm\n"
 @pytest.mark.parametrize(
     "rows, needle",
     [
-        ("0.008,step,,2.7,nan\n", "row 1, column 'torque_sd_Nm': 'nan' is not a number"),
-        ("0.008,step,,NA,0.05\n", "row 1, column 'torque_Nm': 'NA' is not a number"),
-        ("0.008,step,,inf,0.05\n", "row 1, column 'torque_Nm': must be finite"),
+        ("0.008,step,,2.7,nan\n", "not a finite number: 'nan' (row 1, column 'torque_sd_Nm')"),
+        ("0.008,step,,NA,0.05\n", "not a finite number: 'NA' (row 1, column 'torque_Nm')"),
+        ("0.008,step,,inf,0.05\n", "not a finite number: 'inf' (row 1, column 'torque_Nm')"),
         ("0.008,step,,-2.7,0.05\n", "row 1, column 'torque_Nm' = -2.7: expected a number > 0"),
         ("0.008,step,,2.7,0.05\n0.016,pulse,,3.9,0.05\n", "row 2, column 'input' = 'pulse'"),
         ("0.008,step,,,0.05\n", "row 1, column 'torque_Nm' is blank (expected a number > 0"),
-        ("0.008,step,,2.7 Nm,0.05\n", "column 'torque_Nm': '2.7 Nm' is not a number"),
+        ("0.008,step,,2.7 Nm,0.05\n", "'2.7 Nm' (row 1, column 'torque_Nm')"),
+        (
+            "0.008,step,,x,0.05\n0.016,step,,3.9,y\nz,step,,3.9,0.05\n",
+            "'x' (row 1, column 'torque_Nm'), 'y' (row 2, column 'torque_sd_Nm'), "
+            "'z' (row 3, column 'step_height_m')",
+        ),
         ("0.008,,,2.7,0.05\n", "row 1, column 'input' is blank"),
     ],
 )
@@ -257,3 +277,65 @@ def test_readme_file_reference_is_the_schemas():
         assert f"| `{key}` | " in m.group(1) and f" | {unit} | " in m.group(1), key
     for key in DATA_SCHEMA:
         assert f"| `{key}` | " in m.group(1), key
+
+
+@pytest.mark.parametrize(
+    "axis, needle",
+    [
+        ("step_height = [0.01, 0.2]", "grid axis 'step_height' = 0.2 m is not below the wheel"),
+        ("step_height = [-0.01]", "grid axis 'step_height' = -0.01: expected a number > 0 [m]"),
+        ("approach_speed = [-1.0]", "'approach_speed' = -1: expected a number >= 0 [m/s]"),
+        ("wheel_inertia = [-1e-4]", "'wheel_inertia' = -0.0001: expected a number >= 0 [kg m^2]"),
+        ("mu = [0.0]", "grid axis 'mu' = 0: expected a number > 0 or inf"),
+    ],
+)
+def test_si_axes_are_checked_under_their_own_names(tmp_path, axis, needle):
+    f = tmp_path / "s.toml"
+    f.write_text(
+        f'kind = "min_torque"\n[base]\ncart = "{PAPER_CART}"\nstep_height = 0.016\n[grid]\n{axis}\n'
+    )
+    with pytest.raises(ndsweep.UserError) as err:
+        ndsweep.load_study(f)
+    assert needle in str(err.value), err.value
+
+
+def test_files_that_are_not_utf8_are_one_line(tmp_path, capsys):
+    for name, argv in (
+        ("s.toml", lambda f: ["run", str(f), "--out", str(tmp_path / "r.parquet")]),
+        ("c.toml", lambda f: ["torque", "--cart", str(f), "--step-height", "0.016"]),
+    ):
+        f = tmp_path / name
+        f.write_bytes(b"kind = \xff\xfe\n")
+        assert main(argv(f)) == 2
+        err = capsys.readouterr().err
+        assert one_line_error(err) and "not a text file in UTF-8" in err, err
+
+
+def test_comments_blanks_and_nan_in_data_files(tmp_path):
+    """A line starting with # is a comment, a # inside a cell is text; in Parquet a null is
+    blank but a NaN is not a number."""
+    import numpy as np
+    import pandas as pd
+
+    f = tmp_path / "d.csv"
+    f.write_text(
+        "# a campaign\nstep_height_m,input,torque_Nm,label,torque_sd_Nm\n"
+        "  # indented comment\n0.008,step,2.7,run #3,0.05\n"
+    )
+    rows = ndsweep.read_measurements(f, PAPER_CART, default_sd=0.2)
+    assert list(rows.label) == ["run #3"] and list(rows.torque_sd_Nm) == [0.05]
+    g = tmp_path / "d.parquet"
+    table = {"step_height_m": [0.008, 0.016], "input": ["step", "step"], "torque_Nm": [2.7, 3.9]}
+    pd.DataFrame({**table, "torque_sd_Nm": [0.05, None]}).to_parquet(g)
+    assert list(ndsweep.read_measurements(g, PAPER_CART, default_sd=0.2).torque_sd_Nm) == [
+        0.05,
+        0.2,
+    ]
+    pd.DataFrame({**table, "torque_sd_Nm": [0.05, np.nan]}).to_parquet(g)
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    nan = pa.table({**table, "torque_sd_Nm": pa.array([0.05, float("nan")], from_pandas=False)})
+    pq.write_table(nan, g)
+    with pytest.raises(ndsweep.UserError, match=r"'nan' \(row 2, column 'torque_sd_Nm'\)"):
+        ndsweep.read_measurements(g, PAPER_CART, default_sd=0.2)

@@ -128,12 +128,18 @@ def test_sigkill_at_random_points_resumes_to_the_uninterrupted_result(study_file
 
 
 def test_sigkill_at_a_random_time(study_file, full):
-    """A kill from outside at a random moment (maybe before the first chunk, maybe after
-    the result is written), then --resume, or a plain rerun when nothing was saved."""
+    """A kill from outside at a random moment after the first chunk is saved (the rest of
+    the run takes a fraction of a second: the kill may land in a chunk, in a part's write,
+    in the result's write, or after the end), then --resume."""
     out = study_file.parent / "r.parquet"
     argv = [sys.executable, "-m", "ndsweep.cli", "run", str(study_file), "--out", str(out)]
     proc = subprocess.Popen(argv + ["--no-progress"], env=ENV, cwd=ROOT, stderr=subprocess.PIPE)
-    time.sleep(random.Random(7).uniform(2.0, 8.0))
+    first = parts_dir(out) / "chunk_000000.parquet"
+    deadline = time.time() + 120
+    while not first.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    assert first.exists() or out.exists(), proc.stderr.read() if proc.poll() else "no part"
+    time.sleep(random.Random().uniform(0.0, 0.3))
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     with warnings.catch_warnings():  # a take-over of the killed run's lock, or not
@@ -162,6 +168,42 @@ def test_damaged_and_foreign_parts_are_recomputed(study_file, full, tmp_path):
     assert messages.count("cannot be read") == 2 and "holds chunk 0, not chunk 1" in messages
     assert done == [0, 1, 2], messages
     _same(df, full)
+
+
+def test_a_part_with_altered_values_is_not_taken(study_file, full, tmp_path):
+    """A part that reads back fine (valid Parquet, page checksums rewritten) but whose values
+    changed is caught by its values' checksum."""
+    import pyarrow as pa
+
+    out = tmp_path / "r.parquet"
+    study = load_study(study_file)
+    _interrupt_after(study, out, 0)
+    part = parts_dir(out) / "chunk_000000.parquet"
+    table = pq.read_table(part)
+    df = table.to_pandas()
+    df.loc[1, "t_top"] = df.loc[1, "t_top"] + 1e-9
+    altered = pa.Table.from_pandas(df, preserve_index=False).replace_schema_metadata(
+        table.schema.metadata
+    )
+    pq.write_table(altered, part, write_page_checksum=True)
+    done = []
+    with pytest.warns(ndsweep.NdsweepWarning, match="values do not match their checksum"):
+        resumed = run_study(study, out, resume=True, progress=False, on_chunk=done.append)
+    assert done == [0, 1, 2]
+    _same(resumed, full)
+
+
+def test_a_changed_runtime_refuses_resume(study_file, capsys):
+    """Parts computed under another precision or backend are not mixed in (here the
+    manifest says float32 on a GPU)."""
+    out = study_file.parent / "r.parquet"
+    _interrupt_after(load_study(study_file), out, 0)
+    manifest = parts_dir(out) / "manifest.json"
+    old = json.loads(manifest.read_text())
+    manifest.write_text(json.dumps({**old, "runtime": {**old["runtime"], "x64": False}}))
+    assert main(["run", str(study_file), "--out", str(out), "--resume", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "the runtime (precision, backend, failure mode) changed (x64: False -> True)" in err
 
 
 def test_a_part_of_another_run_is_not_taken(study_file, full, tmp_path):
@@ -347,3 +389,24 @@ def test_fit_outputs_checked_before_fitting(tmp_path, capsys):
         err = capsys.readouterr().err
         assert one_line_error(err) and needle in err, (argv, err)
     assert notes.read_text().startswith("# my own cart")
+
+
+@pytest.mark.parametrize("mask", [0o077, 0o002, 0o022])
+def test_results_honour_the_umask(static_file, tmp_path, mask):
+    """A real result and its parts get 0666 less the umask, whatever the umask."""
+    out = tmp_path / "r.parquet"
+    seen = []
+    old = os.umask(mask)
+    try:
+        run_study(
+            static_file,
+            out,
+            progress=False,
+            on_chunk=lambda i: seen.append(
+                parts_dir(out).joinpath(f"chunk_{i:06d}.parquet").stat()
+            ),
+        )
+    finally:
+        os.umask(old)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~mask
+    assert all(st.st_mode & 0o777 == 0o666 & ~mask for st in seen) and seen

@@ -10,6 +10,7 @@ cart-key columns (e.g. `mass`) that override the cart for that row.
 from __future__ import annotations
 
 import dataclasses
+import io
 import math
 import warnings
 from pathlib import Path
@@ -17,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 
 from ..errors import NdsweepWarning, UserError
 from ..model.cart import CART_KEYS, CART_SCHEMA, Cart, check_step_height, load_cart
@@ -63,17 +65,20 @@ _SEPARATORS = {";": "semicolons", "\t": "tabs", "|": "bars"}
 def _read_table(path: Path) -> pd.DataFrame:
     try:
         if path.suffix.lower() in (".parquet", ".pq"):
-            df = pd.read_parquet(path)
-        elif path.suffix.lower() == ".csv":
-            # only an empty cell is blank: "nan", "NA" or "null" are not numbers, not gaps
-            df = pd.read_csv(
-                path,
-                dtype=str,
-                skipinitialspace=True,
-                comment="#",
-                keep_default_na=False,
-                na_values=[""],
+            # a null is blank; a NaN stays a value (and is refused as not a number)
+            table = pq.read_table(path)
+            df = pd.DataFrame(
+                {
+                    c: pd.Series(table.column(c).to_pylist(), dtype=object)
+                    for c in table.column_names
+                }
             )
+        elif path.suffix.lower() == ".csv":
+            # Only an empty cell is blank: "nan", "NA" or "null" are not numbers, not gaps.
+            # A line starting with "#" is a comment; a "#" inside a cell is text.
+            lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+            text = "".join(line for line in lines if not line.lstrip().startswith("#"))
+            df = pd.read_csv(io.StringIO(text), dtype=str, skipinitialspace=True, na_filter=False)
         else:
             raise UserError(f"{path}: measured data must be .csv or .parquet")
     except FileNotFoundError:
@@ -109,21 +114,35 @@ def _check_columns(df: pd.DataFrame, src: str) -> None:
 
 
 def _typed(df: pd.DataFrame, src: str) -> pd.DataFrame:
-    """Text columns stripped, every other column a finite float or blank (NaN)."""
+    """Text columns stripped, every other column a finite float or blank (NaN); every
+    value that is not a finite number is named (up to five, and how many more)."""
     out = pd.DataFrame(index=range(len(df)))
+    bad: list[tuple[int, str]] = []
     for col in df.columns:
         if col in _TEXT:  # blank cells are ""
             out[col] = df[col].fillna("").astype(str).str.strip().to_numpy()
             continue
-        raw = df[col].to_numpy()
-        num = pd.to_numeric(pd.Series(raw), errors="coerce").to_numpy(dtype=float)
-        for i, (r, v) in enumerate(zip(raw, num, strict=True)):
-            blank = r is None or (isinstance(r, float) and math.isnan(r)) or str(r).strip() == ""
-            if math.isnan(v) and not blank:
-                raise UserError(f"{src}: row {i + 1}, column '{col}': '{r}' is not a number")
-            if math.isinf(v):
-                raise UserError(f"{src}: row {i + 1}, column '{col}': must be finite")
+        raw = df[col].to_numpy(dtype=object)
+        num = np.full(len(raw), np.nan)
+        for i, r in enumerate(raw):
+            blank = r is None or (isinstance(r, str) and r.strip() == "")
+            if blank:
+                continue
+            if isinstance(r, bool):
+                bad.append((i, f"{r!r} (row {i + 1}, column '{col}')"))
+                continue
+            try:
+                v = float(r)
+            except (TypeError, ValueError):
+                v = math.nan
+            if not math.isfinite(v):
+                bad.append((i, f"{str(r)!r} (row {i + 1}, column '{col}')"))
+            num[i] = v
         out[col] = num
+    if bad:
+        bad = sorted(bad, key=lambda b: b[0])  # row by row
+        more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+        raise UserError(f"{src}: not a finite number: {', '.join(b for _, b in bad[:5])}{more}")
     return out
 
 
@@ -253,7 +272,7 @@ def _check_starts(out: pd.DataFrame, src: str) -> list[str]:
         for f in check_start(to_groups(c, float(h)).as_dict(), units=c.units):
             if f.level == "impossible":
                 raise UserError(f"{src}: row {i + 1}: impossible starting state: {f.message}")
-            notes.setdefault(f.message.split(":")[0], f"row {i + 1}: {f.message}")
+            notes.setdefault(f.code, f"row {i + 1}: {f.message}")
     for line in notes.values():
         warnings.warn(f"{src}: doubtful starting state, {line}", NdsweepWarning, stacklevel=3)
     return list(notes.values())

@@ -224,9 +224,13 @@ def load_cart(path: str | Path, overrides: dict | None = None) -> Cart:
     """Read and validate a TOML cart file; `overrides` (key -> value) replace file values."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise UserError(f"cart file not found: {path}") from None
+    except UnicodeDecodeError as err:
+        raise UserError(
+            f"{path}: not a text file in UTF-8 ({err.reason} at byte {err.start})"
+        ) from None
     except tomllib.TOMLDecodeError as err:
         raise UserError(f"{path}: not valid TOML ({err})") from None
     data.update(overrides or {})

@@ -51,6 +51,7 @@ class Finding:
     level: str  # "impossible" or "doubtful"
     count: int
     message: str
+    code: str = ""  # which check: findings of one check on several blocks merge on it
 
 
 def floor_compression(h_r: Any, b_r: Any, cx_b: Any, K_v: Any) -> np.ndarray:
@@ -93,10 +94,10 @@ def check_start(
     g = {k: np.broadcast_to(v, shape).ravel() for k, v in g.items()}
     out: list[Finding] = []
 
-    def add(level: str, mask: np.ndarray, text: Any) -> None:
+    def add(level: str, mask: np.ndarray, text: Any, code: str) -> None:
         mask = np.asarray(mask, dtype=bool)
         if mask.any():
-            out.append(Finding(level, int(mask.sum()), text(_first(mask))))
+            out.append(Finding(level, int(mask.sum()), text(_first(mask)), f"{level}:{code}"))
 
     h_r, b_r, cx_b = g["h_r"], g["b_r"], g["cx_b"]
     s = np.sqrt(h_r * (2.0 - h_r))
@@ -115,6 +116,7 @@ def check_start(
             f"{'' if units is None else ', cm_behind = ' + si(cx_b[i], 'length', 'm')}): the "
             "rear wheel would lift and the cart tip forward"
         ),
+        "centre_of_mass",
     )
     # T_static / (m g r) = t_static b_r; above 1 the lever arms cannot balance the weight
     add(
@@ -124,6 +126,7 @@ def check_start(
             f"the static torque ({si(t_static[i], 'torque', 'N m')}) exceeds the "
             f"cart's weight times its wheel radius ({si(1.0 / b_r[i], 'torque', 'N m')})"
         ),
+        "static_torque",
     )
     if not dynamic:
         return _ordered(out)
@@ -153,11 +156,13 @@ def check_start(
             level,
             (sink >= bound) & (sink < low),
             lambda i: compression(i, sink[i], "on the floor", "K_v"),
+            "floor_compression",
         )
         add(
             level,
             (corner >= bound) & (corner < low),
             lambda i: compression(i, corner[i], "at the corner under the preload", "K"),
+            "corner_compression",
         )
     add(
         "impossible",
@@ -167,6 +172,7 @@ def check_start(
             f"static torque ({si(t_static[i], 'torque', 'N m')}): the cart would climb before "
             "the input starts; is the preload in N m?"
         ),
+        "preload",
     )
     for name, (lo, hi, why) in INTENDED.items():
         if name in g:
@@ -178,6 +184,7 @@ def check_start(
                     f"{name} = {_fmt(v[i])} lies "
                     f"outside [{lo:g}, {hi:g}], the range the model is meant for ({why})"
                 ),
+                f"range:{name}",
             )
     return _ordered(out)
 

@@ -20,7 +20,17 @@ METADATA_KEY = b"ndsweep"
 def versions() -> dict[str, str]:
     """Versions of the packages that produced a result."""
     out = {}
-    for name in ("ndsweep", "jax", "jaxlib", "diffrax", "equinox", "optimistix"):
+    for name in (
+        "ndsweep",
+        "jax",
+        "jaxlib",
+        "diffrax",
+        "equinox",
+        "optimistix",
+        "numpy",
+        "pandas",
+        "pyarrow",
+    ):
         try:
             out[name] = _md.version(name)
         except _md.PackageNotFoundError:

@@ -8,6 +8,7 @@ import dataclasses
 from typing import Any
 
 from ..engine.settings import SolverSettings, ThresholdSettings
+from ..model.cart import CART_SCHEMA
 from ..model.groups import GROUP_SCHEMA
 from ..schema import ANY, NON_NEGATIVE, POSITIVE, UNIT_INTERVAL, Key, Range, schema
 
@@ -115,10 +116,32 @@ SOLVER_SCHEMA: dict[str, Key] = {
     "clamp_floor": BASE_SCHEMA["clamp_floor"],
     **{f.name: _solver_key(f) for f in dataclasses.fields(SolverSettings)},
 }
+#: The grid axes besides the groups (which take `GROUP_SCHEMA`'s ranges): the torque axes
+#: of climb maps, the SI axes (with a cart) and the tied friction axis.
+GRID_SCHEMA = {
+    "T_mgb": Key("number", "climb maps: the step level T/(m g b)", "-", POSITIVE),
+    "T_ratio": Key("number", "climb maps: the step level over the static torque", "-", POSITIVE),
+    "step_height": Key("number", "with a cart: the step height (< r); becomes h_r", "m", POSITIVE),
+    "approach_speed": dataclasses.replace(
+        CART_SCHEMA["approach_speed"], meaning="with a cart: the approach speed; becomes v0_gb"
+    ),
+    "wheel_inertia": dataclasses.replace(
+        CART_SCHEMA["wheel_inertia"],
+        meaning="with a cart: the wheel's spin inertia; becomes Jw_mb2",
+    ),
+    "mu": Key(
+        "number",
+        "the friction coefficient at corner and floor together (inf: the no-slip model, with "
+        "a frictionless floor); stored as mu_corner",
+        "-",
+        Range(0.0, open_lo=True, inf=True),
+    ),
+}
 RUN_SCHEMA = {
     "chunk_size": Key(
         "integer",
         "grid points per compiled call and per saved part (memory stays flat in the grid size)",
+        range=Range(1, 1_000_000),
         default=DEFAULT_CHUNK_SIZE,
     ),
     "max_points": Key(
@@ -158,6 +181,7 @@ TABLES = {
     "the study file": TOP_SCHEMA,
     "[base]": BASE_SCHEMA,
     "[base.groups]": GROUP_SCHEMA,
+    "[grid]": {k: dataclasses.replace(key, default=None) for k, key in GRID_SCHEMA.items()},
     "[input]": INPUT_SCHEMA,
     "[solver]": SOLVER_SCHEMA,
     "[run]": RUN_SCHEMA,

@@ -41,11 +41,12 @@ from ..engine.settings import SolverSettings, ThresholdSettings
 from ..errors import UserError
 from ..model.cart import Cart, load_cart, to_groups
 from ..model.groups import GROUP_NAMES, GROUP_SCHEMA, OPTIONAL_GROUPS, Groups
-from ..schema import POSITIVE, Key, validate
+from ..schema import validate
 from .schemas import (
     BASE,
     BASE_GROUPS,
     DEFAULT_MAX_POINTS,
+    GRID_SCHEMA,
     INPUT,
     PLOT,
     RUN,
@@ -115,7 +116,7 @@ class Study:
     @property
     def n_points(self) -> int:
         """Grid points per input type."""
-        return int(np.prod([len(v) for v in self.axes.values()])) if self.axes else 1
+        return math.prod(len(v) for v in self.axes.values())  # exact: no int64 overflow
 
     @property
     def digest(self) -> str:
@@ -163,18 +164,17 @@ class Study:
         warnings, one line each."""
         from ..model.plausibility import Finding, check_start, describe
 
-        merged: dict[tuple[str, str], Finding] = {}
+        merged: dict[str, Finding] = {}
         units = None if self.cart is None else self.cart.units
         for a in range(0, self.n_points, block):
             index = np.arange(a, min(a + block, self.n_points))
             cols = self.group_columns(self.points(index), index.size)
             for f in check_start(cols, dynamic=self.kind != "static", units=units):
-                kind = (f.level, f.message.split(":")[0].split("(")[0])
-                old = merged.get(kind)
-                merged[kind] = (
+                old = merged.get(f.code)
+                merged[f.code] = (
                     f if old is None else dataclasses.replace(old, count=old.count + f.count)
                 )
-        findings = list(merged.values())
+        findings = sorted(merged.values(), key=lambda f: f.level != "impossible")
         lines = describe(findings, self.n_points)
         for f, line in zip(findings, lines, strict=True):
             if f.level == "impossible":
@@ -182,39 +182,48 @@ class Study:
         return lines
 
 
-def _axis_values(name, spec, source):
+def _axis_spec(name: str, spec: Any, source: str) -> tuple[str, list, int]:
+    """An axis's form ("list", "linspace" or "logspace"), its arguments and its length,
+    checked without building it."""
     where = f"{source}: grid axis '{name}'"
     if isinstance(spec, list):
         if not spec:
             raise UserError(f"{where} is empty")
-        vals = spec
-    elif isinstance(spec, dict):
-        if len(spec) != 1 or next(iter(spec)) not in ("linspace", "logspace"):
-            raise UserError(
-                f"{where}: expected a list, {{linspace = [a, b, n]}} or {{logspace = [a, b, n]}}"
-            )
-        ((how, args),) = spec.items()
-        if (
-            not isinstance(args, list)
-            or len(args) != 3
-            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args)
-            or not isinstance(args[2], int)
-        ):
-            raise UserError(
-                f"{where}: {how} needs [start, stop, count] (two numbers and an integer), "
-                f"got {args!r}"
-            )
-        n = int(args[2])
-        if n < 1:
-            raise UserError(f"{where} is empty ({how} count {n})")
-        if how == "linspace":
-            vals = np.linspace(args[0], args[1], n).tolist()
-        else:
-            if args[0] <= 0 or args[1] <= 0:
-                raise UserError(f"{where}: logspace bounds must be positive")
-            vals = np.geomspace(args[0], args[1], n).tolist()
+        return "list", spec, len(spec)
+    if not isinstance(spec, dict):
+        raise UserError(f"{where}: expected a list or a linspace/logspace table, got {spec!r}")
+    if len(spec) != 1 or next(iter(spec)) not in ("linspace", "logspace"):
+        raise UserError(
+            f"{where}: expected a list, {{linspace = [a, b, n]}} or {{logspace = [a, b, n]}}"
+        )
+    ((how, args),) = spec.items()
+    if (
+        not isinstance(args, list)
+        or len(args) != 3
+        or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args)
+        or not isinstance(args[2], int)
+    ):
+        raise UserError(
+            f"{where}: {how} needs [start, stop, count] (two numbers and an integer), got {args!r}"
+        )
+    if args[2] < 1:
+        raise UserError(f"{where} is empty ({how} count {args[2]})")
+    if not all(math.isfinite(a) for a in args[:2]):
+        raise UserError(f"{where}: {how} bounds must be finite, got {args[:2]!r}")
+    if how == "logspace" and (args[0] <= 0 or args[1] <= 0):
+        raise UserError(f"{where}: logspace bounds must be positive")
+    return how, args, args[2]
+
+
+def _axis_values(name: str, spec: Any, source: str) -> np.ndarray:
+    where = f"{source}: grid axis '{name}'"
+    how, args, n = _axis_spec(name, spec, source)
+    if how == "list":
+        vals = args
+    elif how == "linspace":
+        vals = np.linspace(args[0], args[1], n).tolist()
     else:
-        raise UserError(f"{where}: expected a list or a linspace/logspace table")
+        vals = np.geomspace(args[0], args[1], n).tolist()
     for v in vals:
         bad = isinstance(v, bool) or not isinstance(v, (int, float))
         if bad or not (math.isfinite(v) or (name in ("mu_corner", "mu") and v == math.inf)):
@@ -222,10 +231,20 @@ def _axis_values(name, spec, source):
     return np.asarray(vals, dtype=float)
 
 
+def check_size(n_points: int, max_points: int, source: str) -> None:
+    """Refuse a grid larger than `max_points` (UserError)."""
+    if n_points > max_points:
+        raise UserError(
+            f"{source}: the grid has {n_points:.3g} points, more than max_points = "
+            f"{max_points:.3g} ([run] max_points, default {DEFAULT_MAX_POINTS:.0e}); raise it, "
+            "or pass --yes (yes=True) to run it anyway"
+        )
+
+
 def check_group_values(name: str, values: object, source: str) -> None:
     """Raise UserError for group values outside the model's validity (`GROUP_SCHEMA`;
     the torque axes must be positive)."""
-    key = GROUP_SCHEMA.get(name) or Key("number", "a torque", range=POSITIVE)
+    key = GROUP_SCHEMA.get(name) or GRID_SCHEMA[name]
     v = np.asarray(values, dtype=float)
     bad = ~key.range.ok(v)
     if np.any(bad):
@@ -249,24 +268,45 @@ def check_friction_inertia(groups: dict, settings: SolverSettings, source: str) 
 
 def _read_toml(path: Path) -> tuple[str, dict]:
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise UserError(f"study file not found: {path}") from None
+    except UnicodeDecodeError as err:
+        raise UserError(
+            f"{path}: not a text file in UTF-8 ({err.reason} at byte {err.start})"
+        ) from None
     try:
         return text, tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise UserError(f"{path}: not valid TOML ({err})") from None
 
 
-def _parse_grid(grid_t: dict, source: str) -> dict[str, np.ndarray]:
-    """[grid]: the axes (a step_height axis, in metres, stays under its own name)."""
+def _parse_grid(
+    grid_t: dict, n_inputs: int, max_points: int | None, source: str
+) -> dict[str, np.ndarray]:
+    """[grid]: the axes (SI axes stay under their own names), the grid's size checked
+    against `max_points` (None: no limit) before any axis is built."""
     for name in grid_t:
         if name not in AXES and name not in SI_AXES and name not in TIED_AXES:
             raise UserError(
                 f"{source}: unknown grid axis '{name}' (known: {', '.join(AXES)}, "
                 f"{', '.join(SI_AXES)}, {', '.join(TIED_AXES)})"
             )
-    return {name: _axis_values(name, spec, source) for name, spec in grid_t.items()}
+    size = math.prod(_axis_spec(name, spec, source)[2] for name, spec in grid_t.items())
+    if max_points is not None:
+        check_size(size * n_inputs, max_points, source)
+    axes = {name: _axis_values(name, spec, source) for name, spec in grid_t.items()}
+    for name, values in axes.items():  # SI axes, under their own names, in SI units
+        if name in GRID_SCHEMA:
+            key = GRID_SCHEMA[name]
+            bad = ~key.range.ok(values)
+            if np.any(bad):
+                unit = f" [{key.unit}]" if key.unit != "-" else ""
+                raise UserError(
+                    f"{source}: grid axis '{name}' = {values[bad][0]:g}: expected a number "
+                    f"{key.range.text}{unit}"
+                )
+    return axes
 
 
 def _base_from_cart(
@@ -295,6 +335,12 @@ def _base_from_cart(
     if "step_height" in axes:  # metres, with a cart: an h_r axis
         if "h_r" in axes:
             raise UserError(f"{source}: grid has both step_height and h_r; give one")
+        high = axes["step_height"] >= cart.wheel_radius
+        if np.any(high):
+            raise UserError(
+                f"{source}: grid axis 'step_height' = {axes['step_height'][high][0]:g} m is not "
+                f"below the wheel radius ({cart.wheel_radius:g} m): the model holds for h < r"
+            )
         # as the last axis (whatever its place in the file), over the wheel radius
         axes["h_r"] = axes.pop("step_height") / cart.wheel_radius
     return base, cart, axes
@@ -341,6 +387,8 @@ def _parse_input(
 ) -> tuple[tuple[str, ...], float | None]:
     """[input]: the input types and the non-dimensional ramp rate (None without ramps)."""
     types = (input_t.type,) if isinstance(input_t.type, str) else tuple(input_t.type)
+    if len(set(types)) != len(types):
+        raise UserError(f"{source}: [input] type lists an input twice: {list(types)!r}")
     if kind == "climb_map" and "ramp" in types:
         raise UserError(f"{source}: a climb_map applies step inputs; use min_torque for ramps")
     if "ramp" not in types:
@@ -381,12 +429,14 @@ def _parse_plot(plot_t: Any, axes: dict, source: str) -> dict[str, str]:
     return plot
 
 
-def load_study(path: str | Path) -> Study:
+def load_study(path: str | Path, yes: bool = False) -> Study:
     """Read and validate a study file (TOML; see the README, "Study files"), table by
     table against its schema (`ndsweep.study.schemas`).
 
     **Arguments:**
         path: the study file; a cart it names is found relative to it.
+        yes: accept a grid larger than its `[run] max_points` (refused otherwise, before
+            any axis is built).
 
     **Returns:** a `Study`.
 
@@ -404,7 +454,10 @@ def load_study(path: str | Path) -> Study:
     top = validate(TOP, data, source)
     kind = top.kind
     base_t = validate(BASE, top.base or {}, source)
-    axes = _parse_grid(top.grid or {}, source)
+    input_t = validate(INPUT, top.input or {}, source)
+    run_t = validate(RUN, top.run or {}, source)
+    n_inputs = 1 if isinstance(input_t.type, str) else len(input_t.type)
+    axes = _parse_grid(top.grid or {}, n_inputs, None if yes else run_t.max_points, source)
     tied: dict[str, str] = {}
     for name, (lead, follower) in TIED_AXES.items():
         if name in axes:
@@ -419,7 +472,7 @@ def load_study(path: str | Path) -> Study:
     for follower in tied:
         base[follower] = float("nan")
     _check_axes(kind, base, axes, source)
-    types, rate = _parse_input(validate(INPUT, top.input or {}, source), kind, cart, source)
+    types, rate = _parse_input(input_t, kind, cart, source)
     solver_t = validate(SOLVER, top.solver or {}, source)
     settings, thresholds = _parse_solver(solver_t, cart, source)
     if base_t.clamp_floor or solver_t.clamp_floor:
@@ -432,7 +485,6 @@ def load_study(path: str | Path) -> Study:
         }
         settings = settings.for_groups(grid_groups)
         check_friction_inertia(grid_groups, settings, source)
-    run_t = validate(RUN, top.run or {}, source)
     return Study(
         kind=kind,
         title=top.title if top.title is not None else path.stem,

@@ -24,6 +24,7 @@ import datetime
 import hashlib
 import json
 import os
+import secrets
 import shutil
 import socket
 import tempfile
@@ -37,7 +38,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..atomic import atomic_write_bytes, atomic_write_text
+from ..atomic import atomic_write_bytes, atomic_write_text, fsync_dir
 from ..errors import NdsweepWarning, UserError
 from .io import METADATA_KEY, versions, write_parquet
 
@@ -76,6 +77,7 @@ def _describe_change(old: dict, new: dict) -> str | None:
         "study_sha256": "the study file",
         "cart": "the cart",
         "solver": "the solver settings",
+        "runtime": "the runtime (precision, backend, failure mode)",
         "versions": "the package versions",
         "source": "ndsweep's source code",
     }
@@ -247,6 +249,10 @@ class SweepStore:
             self._check_manifest(resume, restart)
             for tmp in self.dir.glob(".chunk_*.tmp"):  # a write cut short by a kill
                 tmp.unlink()
+            for tmp in self.out.parent.glob(f".{self.out.name}.*.tmp"):  # the result's
+                tmp.unlink(missing_ok=True)
+            for old in self.out.parent.glob(f".{self.dir.name}.done-*"):  # a finished run's
+                shutil.rmtree(old, ignore_errors=True)
             yield [self._verify(i) for i in range(len(self.rows))]
         finally:
             self.release()
@@ -254,8 +260,7 @@ class SweepStore:
     def finish(self, meta: dict, transform: Callable[[pd.DataFrame], pd.DataFrame]) -> None:
         """Write the result file from the saved chunks, one row group per chunk (so memory
         stays that of a chunk), each through `transform`; then remove the saved chunks.
-        The folder goes while the lock is still held: a run starting meanwhile is refused,
-        or finds no folder."""
+        The saved chunks go only once the result is on disk."""
         info = json.dumps({"versions": versions(), **meta}).encode()
 
         def write(tmp: str) -> None:
@@ -274,11 +279,16 @@ class SweepStore:
                 if writer is not None:
                     writer.close()
 
-        atomic_write_bytes(self.out, write)
-        shutil.rmtree(self.dir, ignore_errors=True)
+        atomic_write_bytes(self.out, write)  # durable before the parts go
+        # The folder is renamed away in one step, lock included, while the lock is held:
+        # a run starting now finds no folder (and makes its own), never half of this one.
+        done = self.dir.with_name(f".{self.dir.name}.done-{os.getpid()}-{secrets.token_hex(4)}")
+        os.rename(self.dir, done)
+        fsync_dir(done.parent)
         if self._lock is not None:
             self._lock.release()
             self._lock = None
+        shutil.rmtree(done, ignore_errors=True)
 
 
 def fingerprint_versions() -> dict:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -28,7 +29,7 @@ from ..model.groups import GROUP_NAMES
 from ..model.static import static_torque
 from .columns import add_dimensional_columns
 from .io import load, read_metadata
-from .spec import DEFAULT_MAX_POINTS, Study, load_study
+from .spec import Study, check_size, load_study
 from .store import SweepStore, check_output, fingerprint_versions
 
 _RUN_FIELDS = (
@@ -131,7 +132,22 @@ def fingerprint(study: Study) -> dict:
         "inputs": list(study.inputs),
         "cart": meta["cart"],
         "solver": meta["solver"],
+        "runtime": _runtime(),
         **fingerprint_versions(),
+    }
+
+
+def _runtime() -> dict:
+    """How this process computes: precision, backend, and what a failed lane gives."""
+    import jax
+
+    from ..config import configuration
+
+    applied = configuration() or {}
+    return {
+        "x64": bool(jax.config.read("jax_enable_x64")),
+        "backend": jax.default_backend(),
+        "on_error": os.environ.get("EQX_ON_ERROR", applied.get("on_error")),
     }
 
 
@@ -189,14 +205,9 @@ def run_study(
         >>> df.pivot_table(index="h_r", columns="K", values="min_torque_Nm")
     """
     if not isinstance(study, Study):
-        study = load_study(study)
-    total = study.n_points * len(study.inputs)
-    if total > study.max_points and not yes:
-        raise UserError(
-            f"{study.source}: the grid has {total:.3g} points, more than max_points = "
-            f"{study.max_points:.3g} ([run] max_points, default {DEFAULT_MAX_POINTS:.0e}); "
-            "raise it, or pass --yes (yes=True) to run it anyway"
-        )
+        study = load_study(study, yes=yes)
+    if not yes:
+        check_size(study.n_points * len(study.inputs), study.max_points, study.source)
     notes = study.check_start()  # impossible starts are refused before anything runs
     for line in notes:
         warnings.warn(
@@ -208,7 +219,9 @@ def run_study(
         _compute(
             study, jobs, [False] * len(jobs), lambda i, df: frames.append(df), progress, on_chunk
         )
-        return _with_si(study, pd.concat(frames, ignore_index=True))
+        df = _with_si(study, pd.concat(frames, ignore_index=True))
+        df.attrs["ndsweep"] = {**_meta(study), "warnings": notes}
+        return df
     out = Path(out)
     check_output(out, is_previous_result(out, study), force)
     store = SweepStore(out, fingerprint(study), [stop - start for _, start, stop in jobs])
