@@ -30,8 +30,14 @@ studies: $(STAMP)
 	$(VENV)/bin/ndsweep discover studies/data/table2.csv --cart studies/paper_cart.toml \
 		--set wheel_inertia=8e-4 --out results/discover_table2_slip
 
-# Speed and memory against a scipy baseline in the same run; writes results/benchmarks.json.
-bench: $(STAMP)
+# Speed and memory against a numba-compiled peer and a scipy baseline in the same run;
+# writes results/benchmarks.json.
+BENCH_STAMP := $(VENV)/.installed-bench
+$(BENCH_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[test,bench]'
+	touch $(BENCH_STAMP)
+
+bench: $(BENCH_STAMP)
 	$(PY) -m benchmarks.bench_sweep
 
 # Confusion matrix of `ndsweep discover` on synthetic campaigns; writes

@@ -2,7 +2,8 @@
 
 1. Throughput: trajectories per second of the vmapped engine at several batch sizes, against
    a scipy `solve_ivp` (RK45) loop over the same equations (tests/reference.py, SI units,
-   written separately in numpy), same tolerances, same events, same torques, in this run.
+   written separately in numpy), same tolerances, same events, same torques, in this run;
+   and against a numba-compiled DOPRI5 peer (benchmarks/numba_peer.py) on the same work.
 2. The fig7 study's wall time in a fresh process, cold (empty compilation cache) and warm.
 3. Peak memory (max RSS) of a 10^5-point climb map, against a 10^4-point one.
 
@@ -126,6 +127,97 @@ def throughput(batches, n_scipy):
         torque_range_Nm=[3.0, 6.0],
         step_height_m=h,
         horizon_s=horizon_s,
+        rows=rows,
+    )
+
+
+def numba_comparison(n, singles):
+    """ndsweep against the numba peer (benchmarks/numba_peer.py, adaptive DOPRI5, prange) on
+    the same work: the paper cart at 16 mm, n step torques from 3 to 6 N m, 3 s, rtol 1e-6,
+    atol 1e-9, energy stop off (the peer has none), the same start state, step cap and
+    events. Before any timing, both must agree on every climbed flag and on t_top to 1e-5
+    (relative); each side's error on t_top is measured against the peer at rtol 1e-10.
+    Then: the marginal time per trajectory of a batch of n (ndsweep: run_batch over both
+    cores; the peer on 2 threads and on 1), and of single runs (batch 1)."""
+    import numba
+
+    from benchmarks import numba_peer as nb
+    from ndsweep.model.equilibrium import equilibrium
+
+    cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
+    u = cart.units
+    p = ndsweep.to_groups(cart, 0.016)
+    horizon = u.to_nd(3.0, "time")
+    levels = u.to_nd(np.random.default_rng(2).uniform(3.0, 6.0, n), "torque")
+    settings = ndsweep.SolverSettings(rtol=RTOL, atol=ATOL, energy_stop=False)
+    q0, _ = equilibrium(p, float(p.efficiency * p.preload_mgb))
+    y0 = np.array([float(q0[0]), float(q0[1]), 0.0, 0.0])
+    d = p.as_dict()
+    dtmax = settings.dtmax_fraction * 2 * np.pi / np.sqrt(max(d["K"], d["K_v"]))
+
+    def peer(lv, rtol=RTOL, atol=ATOL):
+        return nb.run_many(
+            y0, nb.params(p), lv, horizon, rtol, atol, dtmax, settings.contact_hysteresis,
+            settings.event_tol, settings.max_steps, settings.max_switches,
+        )  # fmt: skip
+
+    def ours(lv):
+        batch = jax.tree.map(lambda x: np.full(lv.size, x), p)
+        return ndsweep.run_batch(batch, lv, np.full(lv.size, horizon), settings, block=lv.size)
+
+    climbed_p, top_p, steps_p = peer(levels)  # compiles
+    run = ours(levels)  # compiles
+    climbed_o, top_o = np.asarray(run.climbed), np.asarray(run.t_top)
+    agree = bool(np.all(climbed_o == climbed_p))
+    both = climbed_o & climbed_p
+    top_rel = float(np.max(np.abs(top_o[both] - top_p[both]) / top_p[both]))
+    if not agree or top_rel > 1e-5:
+        raise AssertionError(
+            f"ndsweep and the numba peer disagree: climbed equal {agree}, t_top {top_rel:.2e}"
+        )
+    _, top_ref, _ = peer(levels, rtol=1e-10, atol=1e-13)
+    err_o = float(np.max(np.abs(top_o[both] - top_ref[both]) / top_ref[both]))
+    err_p = float(np.max(np.abs(top_p[both] - top_ref[both]) / top_ref[both]))
+
+    def timed(fn, reps=3):
+        best = np.inf
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t0)
+        return best
+
+    rows = [dict(side="ndsweep (run_batch, both cores)", seconds_per_trajectory=timed(
+        lambda: ours(levels)) / n)]  # fmt: skip
+    for threads in (2, 1):
+        numba.set_num_threads(threads)
+        rows.append(
+            dict(
+                side=f"numba DOPRI5 peer, {threads} thread{'s' if threads > 1 else ''}",
+                seconds_per_trajectory=timed(lambda: peer(levels)) / n,
+            )
+        )
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    one = levels[:singles]
+    ours_single = timed(lambda: [ours(one[i : i + 1]) for i in range(singles)], 1) / singles
+    numba.set_num_threads(1)
+    peer_single = timed(lambda: [peer(one[i : i + 1]) for i in range(singles)], 1) / singles
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    rows += [
+        dict(side="ndsweep, batch of 1", seconds_per_trajectory=ours_single),
+        dict(side="numba peer, batch of 1, 1 thread", seconds_per_trajectory=peer_single),
+    ]
+    peer2 = rows[1]["seconds_per_trajectory"]
+    for r in rows:
+        r["vs_numba_2_threads"] = peer2 / r["seconds_per_trajectory"]
+        print(f"{r['side']:40s}: {r['seconds_per_trajectory'] * 1e3:8.4f} ms/trajectory")
+    return dict(
+        batch=n,
+        climbed_agree=agree,
+        climbed_fraction=float(np.mean(climbed_o)),
+        t_top_max_relative_difference=top_rel,
+        t_top_error_vs_rtol_1e10=dict(ndsweep=err_o, numba_peer=err_p),
+        mean_steps=dict(ndsweep=float(np.mean(run.steps)), numba_peer=float(np.mean(steps_p))),
         rows=rows,
     )
 
@@ -292,6 +384,7 @@ def main():
             throughput=throughput(
                 [1, 16, 256, 2048] if not quick else [1, 64], 24 if not quick else 6
             ),
+            numba_peer=numba_comparison(2048 if not quick else 64, 16 if not quick else 2),
             friction=friction_cost(2048 if not quick else 64),
             fig7=fig7_times(tmp),
             memory=memory(
@@ -317,6 +410,24 @@ def main():
     print(
         f"\nfig7 study: cold {result['fig7']['cold_seconds']:.1f} s, warm "
         f"{result['fig7']['warm_seconds']:.1f} s"
+    )
+    nbr = result["numba_peer"]
+    print(
+        f"\n| same work, batch {nbr['batch']}, energy stop off | ms / trajectory | "
+        "speed vs the numba peer on 2 threads |"
+    )
+    print("|---|---|---|")
+    for r in nbr["rows"]:
+        print(
+            f"| {r['side']} | {r['seconds_per_trajectory'] * 1e3:.4f} | "
+            f"{r['vs_numba_2_threads']:.2f}x |"
+        )
+    print(
+        f"climbed flags agree: {nbr['climbed_agree']}; t_top within "
+        f"{nbr['t_top_max_relative_difference']:.1e}; error vs rtol 1e-10: ndsweep "
+        f"{nbr['t_top_error_vs_rtol_1e10']['ndsweep']:.1e}, peer "
+        f"{nbr['t_top_error_vs_rtol_1e10']['numba_peer']:.1e}; steps per run: ndsweep "
+        f"{nbr['mean_steps']['ndsweep']:.0f}, peer {nbr['mean_steps']['numba_peer']:.0f}"
     )
     f = result["friction"]
     print(

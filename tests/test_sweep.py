@@ -244,7 +244,7 @@ K = [100, 200]
         (lambda t: t.replace("K = [100, 200]", "K = {linspace = [1, 2, 0]}"), "empty"),
         (
             lambda t: t.replace("K = [100, 200]", "h_r = [0.5, 1.2]"),
-            "h_r = 1.2: expected a number in (0, 1)",
+            "group 'h_r' = 1.2: expected a number in (0, 1)",
         ),
         (lambda t: t.replace('kind = "min_torque"', 'kind = "maximum"'), "'kind'"),
         (lambda t: "colour = 3\n" + t, "unknown key 'colour'"),
@@ -254,7 +254,7 @@ K = [100, 200]
         (lambda t: t.replace("K = [100, 200]", "T_mgb = [0.03]"), "climb_map"),
         (
             lambda t: t.replace("K = [100, 200]", "Jw_mb2 = [0.0, -1e-4]"),
-            "Jw_mb2 = -0.0001: expected a number >= 0",
+            "group 'Jw_mb2' = -0.0001: expected a number >= 0",
         ),
         (lambda t: "kind = [", "not valid TOML"),
     ],

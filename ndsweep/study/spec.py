@@ -248,9 +248,10 @@ def check_group_values(name: str, values: object, source: str) -> None:
     v = np.asarray(values, dtype=float)
     bad = ~key.range.ok(v)
     if np.any(bad):
+        what = "group" if name in GROUP_SCHEMA else "grid axis"
         raise UserError(
-            f"{source}: {name} = {v[bad].ravel()[0]:g}: expected a number {key.range.text} "
-            f"({key.meaning})"
+            f"{source}: {what} '{name}' = {v[bad].ravel()[0]:g}: expected a number "
+            f"{key.range.text} ({key.meaning})"
         )
 
 
