@@ -410,3 +410,32 @@ def test_results_honour_the_umask(static_file, tmp_path, mask):
         os.umask(old)
     assert out.stat().st_mode & 0o777 == 0o666 & ~mask
     assert all(st.st_mode & 0o777 == 0o666 & ~mask for st in seen) and seen
+
+
+def test_a_run_starting_while_another_finishes(static_file, tmp_path, monkeypatch):
+    """While a run writes its result and removes its parts, a second run on the same output
+    is refused (the lock is held to the end); once it has finished, the next run starts
+    clean, with nothing of the first left behind."""
+    import ndsweep.study.store as store_module
+
+    out = tmp_path / "r.parquet"
+    study = load_study(static_file)
+    seen = []
+    real_rename = os.rename
+
+    def rename(src, dst):  # the finishing run's last step: try a second run right here
+        second = SweepStore(out, fingerprint(study), [j[2] - j[1] for j in _jobs(study)])
+        with pytest.raises(ndsweep.UserError, match="a live run"):
+            with second.open(resume=False, restart=False):
+                pass
+        seen.append(src)
+        real_rename(src, dst)
+
+    monkeypatch.setattr(store_module.os, "rename", rename)
+    first = run_study(study, out, progress=False)
+    monkeypatch.undo()
+    assert seen == [parts_dir(out)]
+    assert not parts_dir(out).exists()
+    assert not list(tmp_path.glob(".r.parquet*"))  # no temporaries, no renamed folder left
+    again = run_study(study, out, progress=False)
+    pd.testing.assert_frame_equal(again, first)
