@@ -518,16 +518,11 @@ def _design(args):
 def _check_start(groups: Any, cart: Any, where: str) -> list[str]:
     """Refuse an impossible start (UserError); warn about a doubtful one (its lines)."""
     from .errors import NdsweepWarning
-    from .model.plausibility import check_start
+    from .model.plausibility import check_start, screen
 
-    notes = []
-    for f in check_start(groups.as_dict(), units=cart.units):
-        if f.level == "impossible":
-            raise UserError(f"{where}: impossible starting state: {f.message}")
-        warnings.warn(
-            f"{where}: doubtful starting state: {f.message}", NdsweepWarning, stacklevel=2
-        )
-        notes.append(f.message)
+    notes = screen(check_start(groups.as_dict(), units=cart.units), 1, where)
+    for line in notes:
+        warnings.warn(f"{where}: doubtful starting state: {line}", NdsweepWarning, stacklevel=2)
     return notes
 
 

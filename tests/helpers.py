@@ -10,6 +10,20 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PAPER_CART = ROOT / "studies" / "paper_cart.toml"
 H_LOW, H_HIGH = 0.00842, 0.016  # Table II step heights [m]
+#: A small climb map of the paper's cart (9 points, 3 chunks), `cart` to be filled in.
+CLIMB_STUDY = """
+kind = "climb_map"
+title = "test climb map"
+[base]
+cart = "{cart}"
+[grid]
+h_r = [0.1, 0.2, 0.3]
+T_ratio = [0.6, 0.95, 1.2]
+[solver]
+horizon_s = 3.0
+[run]
+chunk_size = 4
+"""
 
 #: The paper's cart (Table I), as cart keys.
 GOOD = dict(

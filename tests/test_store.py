@@ -27,21 +27,9 @@ from ndsweep.study.spec import load_study
 from ndsweep.study.store import SweepStore, parts_dir
 from ndsweep.study.sweep import _jobs, fingerprint, run_study
 
-from .helpers import PAPER_CART, ROOT, one_line_error
+from .helpers import CLIMB_STUDY, PAPER_CART, ROOT, one_line_error
 
-CLIMB = """
-kind = "climb_map"
-title = "fault suite"
-[base]
-cart = "cart.toml"
-[grid]
-h_r = [0.1, 0.2, 0.3]
-T_ratio = [0.6, 0.95, 1.2]
-[solver]
-horizon_s = 3.0
-[run]
-chunk_size = 4
-"""
+CLIMB = CLIMB_STUDY.format(cart="cart.toml")  # beside its own copy of the cart
 STATIC = """
 kind = "static"
 [base.groups]
@@ -91,6 +79,16 @@ def _same(df, full) -> None:
     pd.testing.assert_frame_equal(df.reset_index(drop=True), full)
 
 
+def _start_run(study_file, out, wait_for):
+    """`ndsweep run` in a child process, once the file `wait_for` exists (or it ended)."""
+    argv = [sys.executable, "-m", "ndsweep.cli", "run", str(study_file), "--out", str(out)]
+    proc = subprocess.Popen(argv + ["--no-progress"], env=ENV, cwd=ROOT, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while not wait_for.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    return proc
+
+
 def _driver(study_file, out, mode, k, resume=False) -> subprocess.CompletedProcess:
     argv = [sys.executable, "-m", "tests.fault_driver", str(study_file), str(out), mode, str(k)]
     return subprocess.run(
@@ -132,12 +130,8 @@ def test_sigkill_at_a_random_time(study_file, full):
     the run takes a fraction of a second: the kill may land in a chunk, in a part's write,
     in the result's write, or after the end), then --resume."""
     out = study_file.parent / "r.parquet"
-    argv = [sys.executable, "-m", "ndsweep.cli", "run", str(study_file), "--out", str(out)]
-    proc = subprocess.Popen(argv + ["--no-progress"], env=ENV, cwd=ROOT, stderr=subprocess.PIPE)
     first = parts_dir(out) / "chunk_000000.parquet"
-    deadline = time.time() + 120
-    while not first.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.005)
+    proc = _start_run(study_file, out, first)
     assert first.exists() or out.exists(), proc.stderr.read() if proc.poll() else "no part"
     time.sleep(random.Random().uniform(0.0, 0.3))
     proc.send_signal(signal.SIGKILL)
@@ -252,12 +246,8 @@ def test_edited_inputs_refuse_resume(study_file, full, capsys, edit, needle):
 
 def test_a_second_run_on_a_live_output_is_refused(study_file, full, capsys):
     out = study_file.parent / "r.parquet"
-    argv = [sys.executable, "-m", "ndsweep.cli", "run", str(study_file), "--out", str(out)]
-    proc = subprocess.Popen(argv + ["--no-progress"], env=ENV, cwd=ROOT, stderr=subprocess.PIPE)
     owner = parts_dir(out) / "owner.json"
-    deadline = time.time() + 120
-    while not owner.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
+    proc = _start_run(study_file, out, owner)
     try:
         pid = json.loads(owner.read_text())["pid"]
     except (OSError, ValueError):

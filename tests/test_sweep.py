@@ -14,27 +14,13 @@ from ndsweep.study.spec import load_study
 from ndsweep.study.store import parts_dir
 from ndsweep.study.sweep import run_study
 
-from .helpers import ROOT, assert_png, data_lines, one_line_error
-
-CLIMB = """
-kind = "climb_map"
-title = "test climb map"
-[base]
-cart = "{cart}"
-[grid]
-h_r = [0.1, 0.2, 0.3]
-T_ratio = [0.6, 0.95, 1.2]
-[solver]
-horizon_s = 3.0
-[run]
-chunk_size = 4
-"""
+from .helpers import CLIMB_STUDY, ROOT, assert_png, data_lines, one_line_error
 
 
 @pytest.fixture
 def climb_study(tmp_path):
     f = tmp_path / "climb.toml"
-    f.write_text(CLIMB.format(cart=ROOT / "studies" / "paper_cart.toml"))
+    f.write_text(CLIMB_STUDY.format(cart=ROOT / "studies" / "paper_cart.toml"))
     return f
 
 

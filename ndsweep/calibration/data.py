@@ -265,14 +265,13 @@ def _check_starts(out: pd.DataFrame, src: str) -> list[str]:
     """Every row's start (`ndsweep.model.plausibility`): UserError for an impossible one,
     a warning (and its line) for each doubtful kind."""
     from ..model.cart import to_groups
-    from ..model.plausibility import check_start
+    from ..model.plausibility import check_start, screen
 
     notes: dict[str, str] = {}
     for i, (c, h) in enumerate(zip(out["cart"], out["step_height_m"], strict=True)):
-        for f in check_start(to_groups(c, float(h)).as_dict(), units=c.units):
-            if f.level == "impossible":
-                raise UserError(f"{src}: row {i + 1}: impossible starting state: {f.message}")
-            notes.setdefault(f.code, f"row {i + 1}: {f.message}")
+        findings = check_start(to_groups(c, float(h)).as_dict(), units=c.units)
+        for f, line in zip(findings, screen(findings, 1, f"{src}: row {i + 1}"), strict=True):
+            notes.setdefault(f.code, f"row {i + 1}: {line}")
     for line in notes.values():
         warnings.warn(f"{src}: doubtful starting state, {line}", NdsweepWarning, stacklevel=3)
     return list(notes.values())

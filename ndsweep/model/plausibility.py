@@ -21,10 +21,12 @@ that a unit mistake shows as what it is ("mass 20640 kg? ...").
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 
+from ..errors import UserError
 from .units import Units
 
 #: A compression (of the radius) at which the model's geometry fails, and one past which
@@ -191,6 +193,26 @@ def check_start(
 
 def _ordered(findings: list[Finding]) -> list[Finding]:
     return sorted(findings, key=lambda f: f.level != "impossible")
+
+
+def merge(findings: Iterable[Finding]) -> list[Finding]:
+    """Findings of the same check (of several blocks of a grid) as one, their counts
+    added; impossible ones first."""
+    merged: dict[str, Finding] = {}
+    for f in findings:
+        old = merged.get(f.code)
+        merged[f.code] = f if old is None else dataclasses.replace(old, count=old.count + f.count)
+    return _ordered(list(merged.values()))
+
+
+def screen(findings: list[Finding], total: int, where: str) -> list[str]:
+    """Refuse an impossible start (UserError naming `where`); the lines of the doubtful
+    findings (`describe`), in order."""
+    lines = describe(findings, total)
+    for f, line in zip(findings, lines, strict=True):
+        if f.level == "impossible":
+            raise UserError(f"{where}: impossible starting state: {line}")
+    return lines
 
 
 def describe(findings: list[Finding], total: int) -> list[str]:

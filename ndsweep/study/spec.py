@@ -162,24 +162,17 @@ class Study:
         """The plausibility of every grid point's start (`ndsweep.model.plausibility`),
         checked block by block: UserError for an impossible one; the doubtful ones'
         warnings, one line each."""
-        from ..model.plausibility import Finding, check_start, describe
+        from ..model.plausibility import check_start, merge, screen
 
-        merged: dict[str, Finding] = {}
         units = None if self.cart is None else self.cart.units
-        for a in range(0, self.n_points, block):
-            index = np.arange(a, min(a + block, self.n_points))
-            cols = self.group_columns(self.points(index), index.size)
-            for f in check_start(cols, dynamic=self.kind != "static", units=units):
-                old = merged.get(f.code)
-                merged[f.code] = (
-                    f if old is None else dataclasses.replace(old, count=old.count + f.count)
-                )
-        findings = sorted(merged.values(), key=lambda f: f.level != "impossible")
-        lines = describe(findings, self.n_points)
-        for f, line in zip(findings, lines, strict=True):
-            if f.level == "impossible":
-                raise UserError(f"{self.source}: impossible starting state: {line}")
-        return lines
+
+        def blocks():
+            for a in range(0, self.n_points, block):
+                index = np.arange(a, min(a + block, self.n_points))
+                cols = self.group_columns(self.points(index), index.size)
+                yield from check_start(cols, dynamic=self.kind != "static", units=units)
+
+        return screen(merge(blocks()), self.n_points, self.source)
 
 
 def _axis_spec(name: str, spec: Any, source: str) -> tuple[str, list, int]:

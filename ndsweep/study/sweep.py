@@ -9,7 +9,6 @@ chunks it has.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 import warnings
 from collections.abc import Callable
@@ -123,13 +122,10 @@ def _jobs(study: Study) -> list[tuple[str, int, int]]:
 
 def fingerprint(study: Study) -> dict:
     """Every input a study's result depends on: the study text, the resolved cart, the
-    solver settings (and chunking), the grid's shape, the versions and ndsweep's source."""
-    meta = _meta(study)
+    solver settings (and chunking), the runtime, the versions and ndsweep's source."""
+    meta = _meta(study)  # the kind, grid and inputs follow from the study's text
     return {
-        "study_sha256": hashlib.sha256(study.text.encode()).hexdigest(),
-        "kind": study.kind,
-        "n_points": study.n_points,
-        "inputs": list(study.inputs),
+        "study_sha256": study.digest,
         "cart": meta["cart"],
         "solver": meta["solver"],
         "runtime": _runtime(),
@@ -213,6 +209,7 @@ def run_study(
         warnings.warn(
             f"{study.source}: doubtful starting state: {line}", NdsweepWarning, stacklevel=2
         )
+    meta = {**_meta(study), "warnings": notes}
     jobs = _jobs(study)
     if out is None:
         frames: list[pd.DataFrame] = []
@@ -220,14 +217,14 @@ def run_study(
             study, jobs, [False] * len(jobs), lambda i, df: frames.append(df), progress, on_chunk
         )
         df = _with_si(study, pd.concat(frames, ignore_index=True))
-        df.attrs["ndsweep"] = {**_meta(study), "warnings": notes}
+        df.attrs["ndsweep"] = meta
         return df
     out = Path(out)
     check_output(out, is_previous_result(out, study), force)
     store = SweepStore(out, fingerprint(study), [stop - start for _, start, stop in jobs])
     with store.open(resume, restart) as done:
         _compute(study, jobs, done, store.save, progress, on_chunk)
-        store.finish({**_meta(study), "warnings": notes}, lambda df: _with_si(study, df))
+        store.finish(meta, lambda df: _with_si(study, df))
     return load(out) if load_result else None
 
 
