@@ -49,15 +49,15 @@ _EXPORTS = {
     "DEFAULT_HORIZON": "engine.settings",
     "Status": "engine.status",
     "STATUS_NAMES": "engine.status",
-    "RunResult": "engine.integrate",
-    "Extremes": "engine.integrate",
+    "RunResult": "engine.results",
+    "Extremes": "engine.results",
     "simulate": "engine.integrate",
-    "simulate_jit": "engine.integrate",
-    "Threshold": "engine.thresholds",
+    "simulate_jit": "engine.jitted",
+    "Threshold": "engine.results",
     "min_climb_torque": "engine.thresholds",
-    "min_climb_torque_jit": "engine.thresholds",
+    "min_climb_torque_jit": "engine.jitted",
     "ramp_threshold": "engine.thresholds",
-    "ramp_threshold_jit": "engine.thresholds",
+    "ramp_threshold_jit": "engine.jitted",
     "step_thresholds": "engine.batch",
     "ramp_thresholds": "engine.batch",
     "run_batch": "engine.batch",
@@ -107,20 +107,20 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .engine.batch import run_batch as run_batch
     from .engine.batch import stack as stack
     from .engine.batch import step_thresholds as step_thresholds
-    from .engine.integrate import Extremes as Extremes
-    from .engine.integrate import RunResult as RunResult
     from .engine.integrate import simulate as simulate
-    from .engine.integrate import simulate_jit as simulate_jit
+    from .engine.jitted import min_climb_torque_jit as min_climb_torque_jit
+    from .engine.jitted import ramp_threshold_jit as ramp_threshold_jit
+    from .engine.jitted import simulate_jit as simulate_jit
+    from .engine.results import Extremes as Extremes
+    from .engine.results import RunResult as RunResult
+    from .engine.results import Threshold as Threshold
     from .engine.settings import DEFAULT_HORIZON as DEFAULT_HORIZON
     from .engine.settings import SolverSettings as SolverSettings
     from .engine.settings import ThresholdSettings as ThresholdSettings
     from .engine.status import STATUS_NAMES as STATUS_NAMES
     from .engine.status import Status as Status
-    from .engine.thresholds import Threshold as Threshold
     from .engine.thresholds import min_climb_torque as min_climb_torque
-    from .engine.thresholds import min_climb_torque_jit as min_climb_torque_jit
     from .engine.thresholds import ramp_threshold as ramp_threshold
-    from .engine.thresholds import ramp_threshold_jit as ramp_threshold_jit
     from .engine.trajectory import trajectory as trajectory
     from .engine.trajectory import trajectory_to_si as trajectory_to_si
     from .model.cart import CART_KEYS as CART_KEYS

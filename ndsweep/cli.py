@@ -16,7 +16,7 @@ import warnings
 from pathlib import Path
 from typing import Any, NoReturn
 
-from .engine.settings import DEFAULT_HORIZON, ThresholdSettings
+from .defaults import DEFAULT_HORIZON, DEFAULT_RTOL, DEFAULT_TOL
 from .errors import UserError
 
 
@@ -105,7 +105,12 @@ def _add_design_args(p):
         help="the wheel rolls into the corner at this speed [m/s] (default 0: it starts at "
         "rest against the corner)",
     )
-    p.add_argument("--rtol", type=_positive, default=1e-7, help="solver rtol (default 1e-7)")
+    p.add_argument(
+        "--rtol",
+        type=_positive,
+        default=DEFAULT_RTOL,
+        help=f"solver rtol (default {DEFAULT_RTOL:g})",
+    )
 
 
 def _add_torque(sub: Any) -> None:
@@ -120,9 +125,8 @@ def _add_torque(sub: Any) -> None:
     p.add_argument(
         "--tol",
         type=_positive,
-        default=ThresholdSettings().tol,
-        help="bisection tolerance, relative to the static torque "
-        f"(default {ThresholdSettings().tol:g})",
+        default=DEFAULT_TOL,
+        help=f"bisection tolerance, relative to the static torque (default {DEFAULT_TOL:g})",
     )
     p.add_argument(
         "--margin",
@@ -508,9 +512,7 @@ def _design(args):
             "the paper cart's wheel has about 8e-4 kg m^2: --set wheel_inertia=8e-4)"
         )
     horizon = None if args.horizon is None else cart.units.to_nd(args.horizon, "time")
-    thresholds = ThresholdSettings(
-        tol=getattr(args, "tol", ThresholdSettings().tol), horizon=horizon
-    )
+    thresholds = ThresholdSettings(tol=getattr(args, "tol", DEFAULT_TOL), horizon=horizon)
     rate = None if args.ramp_rate is None else cart.units.to_nd(args.ramp_rate, "torque_rate")
     return cart, groups, solver, thresholds, rate
 
@@ -527,10 +529,8 @@ def _check_start(groups: Any, cart: Any, where: str) -> list[str]:
 
 
 def cmd_torque(args: argparse.Namespace) -> int:
-    from .engine.integrate import simulate_jit
+    from .engine.jitted import ramp_threshold_jit, threshold_and_run
     from .engine.status import STATUS_NAMES
-    from .engine.thresholds import min_climb_torque_jit, ramp_threshold_jit
-    from .model.inputs import step_input
     from .model.static import rigid_min_friction, static_torque
 
     cart, p, solver, thresholds, rate = _design(args)
@@ -538,10 +538,10 @@ def cmd_torque(args: argparse.Namespace) -> int:
     t_static = u.to_si(float(static_torque(p.h_r, p.b_r, p.cx_b)), "torque")
     if args.input == "step":
         horizon = thresholds.step_horizon_for(p)
-        th = min_climb_torque_jit(p, settings=solver, thresholds=thresholds, horizon=horizon)
+        margin = u.to_nd(args.margin, "torque")
+        th, run = threshold_and_run(p, margin, solver, thresholds, horizon)
         t_min = u.to_si(float(th.torque), "torque")
         t_run = t_min + args.margin
-        run = simulate_jit(p, step_input(u.to_nd(t_run, "torque")), horizon, settings=solver)
     else:
         horizon = thresholds.ramp_horizon_for(p, rate)
         th = ramp_threshold_jit(p, rate, settings=solver, thresholds=thresholds, horizon=horizon)
@@ -741,7 +741,7 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in argv[:1]
     warnings.showwarning = _show_warning
     try:
-        args = build_parser().parse_args(argv)  # (importing the engine layer configured JAX)
+        args = build_parser().parse_args(argv)  # light: no JAX until a command needs it
         return _COMMANDS[args.command](args)
     except BrokenPipeError:  # the reader went away (e.g. `| head`): end quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
@@ -773,5 +773,18 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = _python_showwarning
 
 
+def entry() -> NoReturn:
+    """The `ndsweep` command: `main`, then an exit that skips the interpreter's teardown
+    (a quarter of a second of freeing JAX's and the modules' objects, for nothing: every
+    file ndsweep writes is written atomically and synced before `main` returns)."""
+    code = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can be said
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

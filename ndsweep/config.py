@@ -104,6 +104,9 @@ def configure(
     import jax
 
     jax.config.update("jax_enable_x64", x64)
+    # Constants stay in the program, as in JAX before 0.8: a stored program (jax.export)
+    # cannot take the ones JAX would otherwise hoist out as hidden arguments.
+    jax.config.update("jax_embedded_constants_max_bytes", 1 << 30)
     if cpu_devices is not None or "xla_force_host_platform_device_count" not in os.environ.get(
         "XLA_FLAGS", ""
     ):

@@ -15,10 +15,10 @@ import pytest
 from scipy.optimize import brentq
 
 import ndsweep
-from ndsweep.engine.integrate import advance, final_result, initial_state, simulate_jit
+from ndsweep.engine.integrate import advance, final_result, initial_state
+from ndsweep.engine.jitted import min_climb_torque_jit, ramp_threshold_jit, simulate_jit
 from ndsweep.engine.settings import SolverSettings
 from ndsweep.engine.status import STATUS_NAMES
-from ndsweep.engine.thresholds import min_climb_torque_jit, ramp_threshold_jit
 from ndsweep.engine.trajectory import trajectory
 from ndsweep.model import contact as fm
 from ndsweep.model.equilibrium import equilibrium

@@ -8,7 +8,7 @@ from .helpers import ROOT
 
 #: Each layer may import only from the layers after it in this order (and from itself).
 ORDER = ("cli", "calibration", "study", "engine", "model", "base")
-BASE = {"errors", "types", "config", "atomic", "schema", "__init__"}
+BASE = {"errors", "types", "config", "atomic", "schema", "provenance", "defaults", "__init__"}
 
 
 def _layer(module: str) -> str:

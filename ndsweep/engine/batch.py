@@ -14,7 +14,6 @@ design, in order.
 from __future__ import annotations
 
 import collections
-import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -25,10 +24,9 @@ import numpy as np
 from ..model.groups import Groups
 from ..model.inputs import TorqueInput
 from ..types import Batch
-from .integrate import RunResult
-from .pool import simulate_pool
+from .results import RunResult, Threshold
 from .settings import SolverSettings, ThresholdSettings
-from .thresholds import Threshold, min_climb_torque, ramp_threshold
+from .stored import StoredJit, clear
 
 #: How many times each job's block function has been traced, by job name.
 TRACE_COUNT: collections.Counter[str] = collections.Counter()
@@ -59,64 +57,131 @@ def pad(tree: Any, size: int) -> Any:
 
 
 def _sharded(batched: Callable) -> Callable:
-    """`batched` jitted, each device running its share of the lanes with its own loops (so
-    that a slow lane holds up only its own part of the block)."""
+    """`batched` with each device running its share of the lanes with its own loops (so
+    that a slow lane holds up only its own part of the block); the `StoredJit` that calls
+    it splits the block over the devices."""
     devices = jax.devices()
     if len(devices) == 1:
-        return jax.jit(batched)
+        return batched
     mesh = jax.sharding.Mesh(np.array(devices), ("lanes",))
     spec = jax.sharding.PartitionSpec("lanes")
-    return jax.jit(
-        jax.shard_map(batched, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    )
+    return jax.shard_map(batched, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
 
 
 # The block functions take the horizon as data, so that they compile once per solver and
-# search settings whatever the horizon.
-@functools.cache
-def _step_block(solver: SolverSettings, thresholds: ThresholdSettings) -> Callable:
-    def one(p, horizon):
+# search settings whatever the horizon. Each takes `valid`, which marks the block's padding
+# (the last entries of each device's share), so that the pools do not run it.
+# (Each imports the integrator only when it is traced: a process that loads stored block
+# functions never imports it.)
+def _step(
+    p: Groups,
+    horizon: Batch,
+    valid: Batch,
+    solver: SolverSettings,
+    thresholds: ThresholdSettings,
+    lanes: int,
+) -> Threshold:
+    from .pool import search_pool
+    from .thresholds import StepSearch
+
+    def pool(p, horizon, valid):
         TRACE_COUNT["step_thresholds"] += 1  # Python side effect: once per trace
+        search = StepSearch(solver, thresholds)
+        return search_pool(p, horizon, jnp.sum(valid), search, solver, lanes, max(1, lanes // 4))
+
+    return _sharded(pool)(p, horizon, valid)
+
+
+def _step_vmap(
+    p: Groups, horizon: Batch, valid: Batch, solver: SolverSettings, thresholds: ThresholdSettings
+) -> Threshold:
+    from .thresholds import min_climb_torque
+
+    def one(p, horizon):
+        TRACE_COUNT["step_thresholds_vmap"] += 1
         return min_climb_torque(p, solver, thresholds, horizon)
 
-    return _sharded(jax.vmap(one))
+    return _sharded(lambda p, horizon, valid: jax.vmap(one)(p, horizon))(p, horizon, valid)
 
 
-@functools.cache
-def _ramp_block(solver: SolverSettings, thresholds: ThresholdSettings) -> Callable:
-    def one(p, rate, horizon):
+def _ramp(
+    p: Groups,
+    rate: Batch,
+    horizon: Batch,
+    valid: Batch,
+    solver: SolverSettings,
+    thresholds: ThresholdSettings,
+    lanes: int,
+) -> Threshold:
+    # a ramp's threshold is read off one run: its runs go through the lane pool
+    from .pool import simulate_pool
+    from .thresholds import ramp_result
+
+    def pool(p, rate, horizon, valid):
         TRACE_COUNT["ramp_thresholds"] += 1
-        return ramp_threshold(p, rate, solver, thresholds, horizon)
+        ramps = TorqueInput(p.preload_mgb, rate, jnp.full_like(rate, jnp.inf))
+        runs = simulate_pool(p, ramps, horizon, solver, lanes, jnp.sum(valid))
+        return jax.vmap(lambda r: ramp_result(r, solver))(runs)
 
-    return _sharded(jax.vmap(one))
+    return _sharded(pool)(p, rate, horizon, valid)
 
 
-@functools.cache
-def _run_block(solver: SolverSettings, lanes: int) -> Callable:
+def _run(
+    p: Groups, level: Batch, horizon: Batch, valid: Batch, solver: SolverSettings, lanes: int
+) -> RunResult:
     # Single runs go through a lane pool, which refills a finished lane with the next run
     # instead of waiting for the slowest.
-    def pool(p, level, horizon):
+    from .pool import simulate_pool
+
+    def pool(p, level, horizon, valid):
         TRACE_COUNT["run_batch"] += 1
         levels = TorqueInput(level, jnp.zeros_like(level), jnp.full_like(level, jnp.inf))
-        return simulate_pool(p, levels, horizon, solver, lanes)
+        return simulate_pool(p, levels, horizon, solver, lanes, jnp.sum(valid))
 
-    return _sharded(pool)
+    return _sharded(pool)(p, level, horizon, valid)
+
+
+#: What the block functions import when they are traced.
+_NEEDS = ("ndsweep.engine.pool", "ndsweep.engine.thresholds")
+
+_JOBS = {
+    name: StoredJit(name, fn, sharded=True, needs=_NEEDS)
+    for name, fn in (
+        ("step_thresholds", _step),
+        ("step_thresholds_vmap", _step_vmap),
+        ("ramp_thresholds", _ramp),
+        ("run_batch", _run),
+    )
+}
+
+
+def _take(tree: Any, index: np.ndarray) -> Any:
+    return jax.tree.map(lambda x: np.asarray(x)[index], tree)
 
 
 def _slice(tree: Any, start: int, stop: int) -> Any:
     return jax.tree.map(lambda x: np.asarray(x)[start:stop], tree)
 
 
-def _blocks(fn: Callable, args: tuple, block: int) -> Any:
-    """`fn` over the batched `args` in blocks of `block` (rounded up to the devices),
-    padded; the results concatenated and cut back to the batch."""
+def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
+    """The `job` over the batched `args` in blocks of `block` (rounded up to the devices),
+    padded; the results concatenated and cut back to the batch.
+
+    A block is dealt to the devices like cards (device d gets entries d, d + D, ...), so
+    that a block's designs, which are neighbours on a grid and alike in cost, and its
+    padding are shared evenly."""
+    fn = _JOBS[job]
     n = batch_size(args)
-    block = -(-block // device_multiple()) * device_multiple()
+    devices = device_multiple()
+    block = -(-block // devices) * devices
+    deal = np.arange(block).reshape(-1, devices).T.ravel()
+    undeal = np.argsort(deal)
     outs = []
     for start in range(0, n, block):
         part = _slice(args, start, start + block)
-        out = jax.device_get(fn(*pad(part, block)))
-        outs.append(_slice(out, 0, batch_size(part)))
+        valid = np.arange(block) < batch_size(part)
+        out = fn(*_take(pad(part, block), deal), valid[deal], **static)
+        outs.append(_slice(_take(jax.device_get(out), undeal), 0, batch_size(part)))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
 
 
@@ -125,6 +190,8 @@ def step_thresholds(
     settings: SolverSettings = SolverSettings(),
     thresholds: ThresholdSettings = ThresholdSettings(),
     block: int = 16,
+    lanes: int = 16,
+    pool: bool = True,
 ) -> Threshold:
     """The minimum step torque of every design of the batched groups `p`.
 
@@ -132,6 +199,12 @@ def step_thresholds(
         p: batched groups (every leaf of shape (N,)).
         settings, thresholds: integrator and search settings.
         block: designs per compiled call (one compile per block size).
+        lanes: the search pool's vmapped lanes per device (`ndsweep.engine.pool.
+            search_pool`): each lane takes the next run of its design's search, or the
+            next design, as soon as its run ends.
+        pool: False runs one design per lane, each lane's search waiting for the block's
+            slowest run at every level (the engine before the pool; same results, bit for
+            bit, kept for comparison).
 
     **Returns:** a batched `Threshold` (numpy leaves of leading size N).
 
@@ -140,7 +213,14 @@ def step_thresholds(
         >>> step_thresholds(p).torque * cart.units.torque  # N m
     """
     horizon = np.asarray(thresholds.step_horizon_for(p))
-    return _blocks(_step_block(settings, thresholds.search()), (p, horizon), block)
+    search = thresholds.search()
+    if not pool:
+        return _blocks(
+            "step_thresholds_vmap", (p, horizon), block, solver=settings, thresholds=search
+        )
+    return _blocks(
+        "step_thresholds", (p, horizon), block, solver=settings, thresholds=search, lanes=lanes
+    )
 
 
 def ramp_thresholds(
@@ -149,12 +229,22 @@ def ramp_thresholds(
     settings: SolverSettings = SolverSettings(),
     thresholds: ThresholdSettings = ThresholdSettings(),
     block: int = 16,
+    lanes: int = 16,
 ) -> Threshold:
     """The ramp threshold of every design of `p`, each at its ramp rate `rate` (shape (N,),
-    over m g b per time unit). Arguments and returns as for `step_thresholds`."""
+    over m g b per time unit), from one run each, through the lane pool. Arguments and
+    returns as for `step_thresholds`."""
     rate = np.broadcast_to(np.asarray(rate, dtype=np.float64), (batch_size(p),))
     horizon = np.asarray(thresholds.ramp_horizon_for(p, rate))
-    return _blocks(_ramp_block(settings, thresholds.search()), (p, rate, horizon), block)
+    search = thresholds.search()
+    return _blocks(
+        "ramp_thresholds",
+        (p, rate, horizon),
+        block,
+        solver=settings,
+        thresholds=search,
+        lanes=lanes,
+    )
 
 
 def run_batch(
@@ -179,13 +269,13 @@ def run_batch(
     n = batch_size(p)
     level = np.broadcast_to(np.asarray(level, dtype=np.float64), (n,))
     horizon = np.broadcast_to(np.asarray(horizon, dtype=np.float64), (n,))
-    return _blocks(_run_block(settings, lanes), (p, level, horizon), block)
+    return _blocks("run_batch", (p, level, horizon), block, solver=settings, lanes=lanes)
 
 
 def clear_compiled(job: str | None = None) -> None:
-    """Forget the compiled block functions of `job` ("step_thresholds", "ramp_thresholds" or
-    "run_batch"; None: all), so that its next call traces again."""
-    jobs = {"step_thresholds": _step_block, "ramp_thresholds": _ramp_block, "run_batch": _run_block}
-    for name, cached in jobs.items():
+    """Forget the compiled block functions of `job` ("step_thresholds",
+    "step_thresholds_vmap", "ramp_thresholds" or "run_batch"; None: all), here and in the
+    store, so that its next call traces again."""
+    for name in _JOBS:
         if job is None or job == name:
-            cached.cache_clear()
+            clear(name)

@@ -9,6 +9,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from ..model.energy import energy, radial_spring_energy
@@ -16,7 +17,9 @@ from ..model.groups import Groups
 from ..model.inputs import TorqueInput
 from ..types import Contact, Coords, Scalar, State
 
-_BACKTRACK = 0.5 ** jnp.arange(6.0)
+# (numpy, not a jax array: a jax array made at import is a constant that a traced program
+# takes as a hoisted argument, which a stored program cannot)
+_BACKTRACK = 0.5 ** np.arange(6.0)
 
 
 def barrier(

@@ -13,8 +13,9 @@ if TYPE_CHECKING:  # this module stays light: the CLI reads its defaults before 
 
     from ..model.groups import Groups
 
-#: The default simulated time of a step input, non-dimensional (3 s on the paper's cart).
-DEFAULT_HORIZON = 13.6
+from ..defaults import DEFAULT_HORIZON, DEFAULT_RTOL, DEFAULT_TOL
+
+__all__ = ["DEFAULT_HORIZON", "SolverSettings", "ThresholdSettings"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +53,7 @@ class SolverSettings:
             design has any. (The rolling model always evaluates it.)
     """
 
-    rtol: float = 1e-7
+    rtol: float = DEFAULT_RTOL
     atol: float = 1e-9
     max_steps: int = 20_000
     chunk_steps: int = 16
@@ -109,7 +110,7 @@ class ThresholdSettings:
             `ramp_settle`.
     """
 
-    tol: float = 1e-4
+    tol: float = DEFAULT_TOL
     bracket: float = 1.5
     horizon: float | None = None
     step_horizon: float = DEFAULT_HORIZON

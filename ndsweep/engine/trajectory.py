@@ -22,7 +22,8 @@ from ..model.inputs import applied_torque
 from ..model.physics import accelerations, corner_forces, floor_force
 from ..model.units import Units
 from ..types import Scalar
-from .integrate import RunResult, advance, final_result, initial_state
+from .integrate import advance, final_result, initial_state
+from .results import RunResult
 from .settings import SolverSettings
 
 #: Non-dimensional trajectory columns and (kind of quantity, SI column name).

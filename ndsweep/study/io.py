@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from importlib import metadata as _md
 from pathlib import Path
 from typing import Any
 
@@ -13,29 +12,9 @@ import pyarrow.parquet as pq
 
 from ..atomic import atomic_write_bytes
 from ..errors import UserError
+from ..provenance import versions
 
 METADATA_KEY = b"ndsweep"
-
-
-def versions() -> dict[str, str]:
-    """Versions of the packages that produced a result."""
-    out = {}
-    for name in (
-        "ndsweep",
-        "jax",
-        "jaxlib",
-        "diffrax",
-        "equinox",
-        "optimistix",
-        "numpy",
-        "pandas",
-        "pyarrow",
-    ):
-        try:
-            out[name] = _md.version(name)
-        except _md.PackageNotFoundError:
-            out[name] = "unknown"
-    return out
 
 
 def write_parquet(df: pd.DataFrame, path: str | Path, meta: dict, **options: Any) -> None:

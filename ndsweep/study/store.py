@@ -40,7 +40,8 @@ import pyarrow.parquet as pq
 
 from ..atomic import atomic_write_bytes, atomic_write_text, fsync_dir
 from ..errors import NdsweepWarning, UserError
-from .io import METADATA_KEY, versions, write_parquet
+from ..provenance import source_digest, versions
+from .io import METADATA_KEY, write_parquet
 
 _LOCK, _OWNER, _MANIFEST = "lock", "owner.json", "manifest.json"
 FORMAT = 2  # of the store's files; a store of another format is not resumed
@@ -49,17 +50,6 @@ FORMAT = 2  # of the store's files; a store of another format is not resumed
 def parts_dir(out: Path) -> Path:
     """The folder of an unfinished run's saved chunks."""
     return out.with_name(out.name + ".parts")
-
-
-def source_digest() -> str:
-    """A hash of ndsweep's own source files: an edited installation is a different
-    version even when the version number did not change."""
-    root = Path(__file__).resolve().parent.parent
-    h = hashlib.sha256()
-    for f in sorted(root.rglob("*.py")):
-        h.update(f.relative_to(root).as_posix().encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()[:16]
 
 
 def frame_digest(df: pd.DataFrame) -> str:

@@ -21,7 +21,7 @@ import pyarrow as pa
 from tqdm.auto import tqdm
 
 from ..engine.batch import ramp_thresholds, run_batch, step_thresholds
-from ..engine.integrate import FRICTION_FIELDS
+from ..engine.results import FRICTION_FIELDS
 from ..engine.status import STATUS_NAMES
 from ..errors import NdsweepWarning, UserError
 from ..model.groups import GROUP_NAMES

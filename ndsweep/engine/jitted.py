@@ -1,0 +1,142 @@
+"""The jitted entry points of one design: `simulate_jit`, `min_climb_torque_jit` and
+`ramp_threshold_jit`.
+
+Each is a `StoredJit` (`ndsweep.engine.stored`): traced once per machine and key, then
+loaded. This module is light: the integrator (diffrax) is imported only when an entry
+point must be traced, so a warm `ndsweep torque` never imports it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from ..model.groups import Groups
+from ..types import Scalar
+from .results import RunResult, Threshold
+from .settings import SolverSettings, ThresholdSettings
+from .stored import StoredJit
+
+
+def _simulate(
+    p: Groups, torque_input: Callable, horizon: jax.Array, settings: SolverSettings
+) -> RunResult:
+    from .integrate import simulate
+
+    return simulate(p, torque_input, horizon, settings)
+
+
+def _min_climb_torque(
+    p: Groups, horizon: jax.Array, settings: SolverSettings, thresholds: ThresholdSettings
+) -> Threshold:
+    from .thresholds import min_climb_torque
+
+    return min_climb_torque(p, settings, thresholds, horizon)
+
+
+def _ramp_threshold(
+    p: Groups,
+    rate: jax.Array,
+    horizon: jax.Array,
+    settings: SolverSettings,
+    thresholds: ThresholdSettings,
+) -> Threshold:
+    from .thresholds import ramp_threshold
+
+    return ramp_threshold(p, rate, settings, thresholds, horizon)
+
+
+def _threshold_and_run(
+    p: Groups,
+    horizon: jax.Array,
+    margin: jax.Array,
+    settings: SolverSettings,
+    thresholds: ThresholdSettings,
+) -> tuple[Threshold, RunResult]:
+    from ..model.inputs import step_input
+    from .integrate import simulate
+    from .thresholds import min_climb_torque
+
+    th = min_climb_torque(p, settings, thresholds, horizon)
+    return th, simulate(p, step_input(th.torque + margin), horizon, settings)
+
+
+#: What the entry points import when they are traced.
+_NEEDS = ("ndsweep.engine.integrate", "ndsweep.engine.thresholds")
+
+_STORED = {
+    "simulate": StoredJit("simulate", _simulate, needs=_NEEDS),
+    "min_climb_torque": StoredJit("min_climb_torque", _min_climb_torque, needs=_NEEDS),
+    "ramp_threshold": StoredJit("ramp_threshold", _ramp_threshold, needs=_NEEDS),
+    "threshold_and_run": StoredJit("threshold_and_run", _threshold_and_run, needs=_NEEDS),
+}
+
+
+def simulate_jit(
+    p: Groups,
+    torque_input: Callable,
+    horizon: Scalar,
+    settings: SolverSettings = SolverSettings(),
+) -> RunResult:
+    """`ndsweep.engine.integrate.simulate`, jitted. The horizon goes in as a float64
+    array, so a Python float and an array share one compile."""
+    horizon = jnp.asarray(horizon, dtype=jnp.float64)
+    return _STORED["simulate"](p, torque_input, horizon, settings=settings)
+
+
+def min_climb_torque_jit(
+    p: Groups,
+    settings: SolverSettings = SolverSettings(),
+    thresholds: ThresholdSettings = ThresholdSettings(),
+    horizon: Scalar | None = None,
+) -> Threshold:
+    """`ndsweep.engine.thresholds.min_climb_torque`, jitted. The horizon (by default the
+    rule of `thresholds`) goes in as data, so one compile serves every horizon and every
+    design."""
+    if horizon is None:
+        horizon = thresholds.step_horizon_for(p)
+    search = thresholds.search()
+    return _STORED["min_climb_torque"](
+        p, jnp.asarray(horizon), settings=settings, thresholds=search
+    )
+
+
+def ramp_threshold_jit(
+    p: Groups,
+    rate: Scalar,
+    settings: SolverSettings = SolverSettings(),
+    thresholds: ThresholdSettings = ThresholdSettings(),
+    horizon: Scalar | None = None,
+) -> Threshold:
+    """`ndsweep.engine.thresholds.ramp_threshold`, jitted; the horizon goes in as data
+    (see `min_climb_torque_jit`)."""
+    if horizon is None:
+        horizon = thresholds.ramp_horizon_for(p, rate)
+    search = thresholds.search()
+    return _STORED["ramp_threshold"](
+        p, jnp.asarray(rate), jnp.asarray(horizon), settings=settings, thresholds=search
+    )
+
+
+def threshold_and_run(
+    p: Groups,
+    margin: Scalar,
+    settings: SolverSettings = SolverSettings(),
+    thresholds: ThresholdSettings = ThresholdSettings(),
+    horizon: Scalar | None = None,
+) -> tuple[Threshold, RunResult]:
+    """The minimum step torque of `p` and the run at that torque plus `margin` (over m g b;
+    NaN if none climbs), as one program: what `ndsweep torque` reports, with one stored
+    program to load instead of two."""
+    if horizon is None:
+        horizon = thresholds.step_horizon_for(p)
+    search = thresholds.search()
+    return _STORED["threshold_and_run"](
+        p,
+        jnp.asarray(horizon),
+        jnp.asarray(margin, dtype=jnp.float64),
+        settings=settings,
+        thresholds=search,
+    )

@@ -1,0 +1,244 @@
+"""Stored executables: the engine's compiled entry points are traced once per machine, not
+once per process.
+
+Tracing and lowering the integrator cost a small job most of its wall time: a warm
+`ndsweep torque` spent about 4 of its 4.5 s there before the compiled code even ran (JAX's
+persistent compilation cache skips only the compile after the trace). So each entry point
+(`StoredJit`) is exported with `jax.export` on its first call for a given key and the
+serialised module is written next to JAX's compilation cache; a later process loads it
+(about 50 ms), and JAX's compilation cache supplies its executable.
+
+The key of a stored module is everything that could change what it computes:
+- the entry point's name and its static arguments (the solver and search settings);
+- the structure, shapes and dtypes of its array arguments;
+- the devices a batch is split over, and the platform;
+- the runtime: x64, equinox's error mode, the versions of ndsweep and of the packages it
+  computes with, and a hash of ndsweep's source (an edited installation never loads a
+  module traced from other code).
+
+A file that cannot be read is deleted, with a warning, and the entry point traced again.
+Without a compilation cache (`ndsweep.configure(compile_cache=None)`, NDSWEEP_NO_CACHE)
+nothing is stored: each process traces, as with a plain `jax.jit`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import io
+import json
+import os
+import pickle
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from ..atomic import atomic_write_bytes
+from ..config import configuration
+from ..errors import NdsweepWarning
+from ..provenance import source_digest, versions
+
+FORMAT = 1  # of the stored files; another format is traced again
+SUFFIX = ".exported"
+
+# Entry point's call key -> a function of the flat array arguments, for this process.
+_loaded: dict[tuple, Callable[[list], Any]] = {}
+_source: list[str] = []  # ndsweep's source hash, computed once per process
+
+
+def store_dir() -> Path | None:
+    """The folder of stored modules (next to the compilation cache), or None when there is
+    no compilation cache, or the environment sets NDSWEEP_NO_STORE (every process then
+    traces, as before stored executables; the compilation cache still serves)."""
+    conf = configuration()
+    if conf is None or conf["compile_cache"] is None or os.environ.get("NDSWEEP_NO_STORE"):
+        return None
+    return Path(conf["compile_cache"]) / "ndsweep-exported"
+
+
+def runtime() -> dict:
+    """What every stored module depends on besides its own arguments."""
+    if not _source:
+        _source.append(source_digest())
+    return {
+        "format": FORMAT,
+        "versions": versions(),
+        "source": _source[0],
+        "x64": bool(jax.config.read("jax_enable_x64")),
+        "on_error": os.environ.get("EQX_ON_ERROR", "raise"),
+        "platform": jax.default_backend(),
+    }
+
+
+# Equinox marks an absent wrapper field with a sentinel that is compared by identity;
+# a pickled tree structure must come back with the sentinel itself, not a copy.
+_EQX_MISSING: Any
+try:
+    from equinox._module._flatten import MISSING as _EQX_MISSING
+except ImportError:  # another equinox: no such sentinel to keep
+    _EQX_MISSING = None
+
+
+class _TreePickler(pickle.Pickler):
+    def persistent_id(self, obj: Any) -> str | None:
+        return "eqx-missing" if _EQX_MISSING is not None and obj is _EQX_MISSING else None
+
+
+class _TreeUnpickler(pickle.Unpickler):
+    def persistent_load(self, pid: Any) -> Any:
+        if pid == "eqx-missing" and _EQX_MISSING is not None:
+            return _EQX_MISSING
+        raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
+
+
+def _dumps(obj: Any) -> bytes:
+    with io.BytesIO() as f:
+        _TreePickler(f, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+        return f.getvalue()
+
+
+def _loads(data: bytes) -> Any:
+    return _TreeUnpickler(io.BytesIO(data)).load()
+
+
+def _as_array(x: Any) -> Any:
+    return x if isinstance(x, jax.Array) else np.asarray(x)
+
+
+class StoredJit:
+    """`fn` jitted, and exported to the store on its first call for each key.
+
+    Called as `stored(*args, **static)`: `args` are pytrees of arrays (or numbers), `static`
+    the hashable arguments it specialises on. With `sharded`, every argument and result
+    has a leading batch axis, which is split over the process's devices (`fn` then runs
+    under `jax.shard_map`, see `ndsweep.engine.batch`).
+
+    `needs` names the modules `fn` imports lazily (so that loading a stored program does
+    not import them); they are imported before `fn` is traced, never during the trace,
+    where the arrays a module makes at import would become the trace's values."""
+
+    def __init__(
+        self, name: str, fn: Callable, *, sharded: bool = False, needs: tuple[str, ...] = ()
+    ):
+        self.name = name
+        self.fn = fn
+        self.sharded = sharded
+        self.needs = needs
+
+    def _shardings(self) -> dict:
+        devices = jax.devices()
+        if not self.sharded or len(devices) == 1:
+            return {}
+        mesh = jax.sharding.Mesh(np.array(devices), ("lanes",))
+        spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("lanes"))
+        return dict(in_shardings=spec, out_shardings=spec)
+
+    def _devices(self) -> int:
+        return len(jax.devices()) if self.sharded else 1
+
+    def _key(self, args: tuple, static: dict) -> tuple[tuple, Any, list]:
+        leaves, tree = jax.tree.flatten(args)
+        leaves = [_as_array(x) for x in leaves]
+        avals = tuple((np.shape(x), np.dtype(x.dtype).str) for x in leaves)
+        return (
+            (self.name, tuple(sorted(static.items())), tree, avals, self._devices()),
+            tree,
+            leaves,
+        )
+
+    def path_for(self, *args: Any, **static: Any) -> Path | None:
+        """The stored file of the program that a call with these arguments runs (None
+        without a store)."""
+        return self._file(self._key(args, static)[0])
+
+    def __call__(self, *args: Any, **static: Any) -> Any:
+        key, tree, leaves = self._key(args, static)
+        run = _loaded.get(key)
+        if run is None:
+            run = self._prepare(key, tree, leaves, static)
+            _loaded[key] = run
+        return run(leaves)
+
+    def _file(self, key: tuple) -> Path | None:
+        folder = store_dir()
+        if folder is None:
+            return None
+        name, static, tree, avals, devices = key
+        text = json.dumps(
+            [name, repr(static), str(tree), avals, devices, runtime()], sort_keys=True
+        )
+        return folder / f"{name}-{hashlib.sha256(text.encode()).hexdigest()[:32]}{SUFFIX}"
+
+    def _prepare(self, key: tuple, tree: Any, leaves: list, static: dict) -> Callable:
+        shardings = self._shardings()
+        path = self._file(key)
+        if path is not None and path.exists():
+            loaded = self._load(path)
+            if loaded is not None:
+                exported, out_tree = loaded
+                call = jax.jit(exported.call, **shardings)
+                return lambda xs: out_tree.unflatten(call(*xs))
+        for module in self.needs:
+            importlib.import_module(module)
+        out_trees: list = []
+
+        def flat(*xs: Any) -> list:
+            out = self.fn(*jax.tree.unflatten(tree, xs), **static)
+            out_leaves, out_tree = jax.tree.flatten(out)
+            out_trees.append(out_tree)
+            return out_leaves
+
+        jitted = jax.jit(flat, **shardings)
+        if path is None:  # no store: a plain jit, traced on its first call
+
+            def plain(xs: list) -> Any:
+                out = jitted(*xs)  # (the first call traces, which sets out_trees)
+                return out_trees[0].unflatten(out)
+
+            return plain
+        shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
+        exported = jax.export.export(jitted)(*shapes)
+        out_tree = out_trees[0]
+        data = _dumps({"format": FORMAT, "exported": bytes(exported.serialize()), "out": out_tree})
+        atomic_write_bytes(path, lambda tmp: Path(tmp).write_bytes(data))
+        # The process that stores a module runs it the way a later one will, so that both
+        # compile the same program and share the compilation cache's entry.
+        call = jax.jit(exported.call, **shardings)
+        return lambda xs: out_tree.unflatten(call(*xs))
+
+    def _load(self, path: Path) -> tuple | None:
+        try:
+            item = _loads(path.read_bytes())
+            if item.get("format") != FORMAT:
+                raise ValueError(f"format {item.get('format')}, expected {FORMAT}")
+            exported = jax.export.deserialize(bytearray(item["exported"]))
+            out_tree = item["out"]
+            if out_tree.num_leaves != len(exported.out_avals):
+                raise ValueError("its result structure does not match its module")
+        except FileNotFoundError:
+            return None
+        except Exception as e:
+            warnings.warn(
+                f"stored executable {path} is unreadable ({type(e).__name__}: {e}); "
+                "deleted, tracing again",
+                NdsweepWarning,
+                stacklevel=4,
+            )
+            path.unlink(missing_ok=True)
+            return None
+        return exported, out_tree
+
+
+def clear(name: str | None = None, stored: bool = True) -> None:
+    """Forget the entry point `name` (None: all) in this process, and with `stored` its
+    stored modules too, so that its next call traces again."""
+    for key in [k for k in _loaded if name is None or k[0] == name]:
+        del _loaded[key]
+    folder = store_dir()
+    if stored and folder is not None and folder.is_dir():
+        for f in folder.glob(f"{name or '*'}-*{SUFFIX}"):
+            f.unlink(missing_ok=True)

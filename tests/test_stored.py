@@ -1,0 +1,135 @@
+"""Stored executables (`ndsweep.engine.stored`): a second process loads what the first
+traced, and computes the same numbers; a damaged file is replaced; the key follows
+everything a program depends on; without a cache nothing is stored; and the command line
+answers --version without importing JAX."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+
+import ndsweep
+from ndsweep.engine import stored
+from ndsweep.engine.jitted import _STORED
+
+from .helpers import PAPER_CART, ROOT
+
+# One design's minimum torque in a fresh process; says whether the integrator was imported
+# (it is imported only to trace).
+_SCRIPT = f"""
+import json, sys, warnings
+import ndsweep
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    p = ndsweep.to_groups(ndsweep.load_cart({str(PAPER_CART)!r}), 0.016)
+    th = ndsweep.min_climb_torque_jit(p, ndsweep.SolverSettings(rtol=1e-6, atol=1e-8))
+print(json.dumps(dict(
+    torque=float(th.torque).hex(),
+    t_top=float(th.run.t_top).hex(),
+    steps=int(th.run.steps),
+    traced="diffrax" in sys.modules,
+    warnings=[str(w.message) for w in caught],
+)))
+"""
+
+
+def _run(cache, **env):
+    out = subprocess.run(
+        [sys.executable, "-c", _SCRIPT],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=ROOT,
+        env={**os.environ, "NDSWEEP_CACHE_DIR": str(cache), **env},
+    )
+    return json.loads(out.stdout)
+
+
+def _files(cache):
+    folder = cache / "ndsweep-exported"
+    return sorted(f.name for f in folder.glob("*.exported")) if folder.is_dir() else []
+
+
+def test_a_second_process_loads_what_the_first_traced(tmp_path):
+    cache = tmp_path / "cache"
+    plain = _run(cache, NDSWEEP_NO_CACHE="1")  # no cache: traced, nothing stored
+    assert plain["traced"] and _files(cache) == []
+    first = _run(cache)
+    assert first["traced"]
+    files = _files(cache)
+    assert len(files) == 1 and files[0].startswith("min_climb_torque-")
+    second = _run(cache)
+    assert not second["traced"] and not second["warnings"]  # loaded, not traced
+    assert _files(cache) == files
+    # the same numbers, to the last bit, whichever way the program came
+    for r in (first, second):
+        assert (r["torque"], r["t_top"], r["steps"]) == (
+            plain["torque"],
+            plain["t_top"],
+            plain["steps"],
+        )
+    assert float.fromhex(first["torque"]) > 0
+
+    # a damaged file: a warning, traced again, rewritten, the same numbers
+    path = cache / "ndsweep-exported" / files[0]
+    path.write_bytes(path.read_bytes()[:1000])
+    third = _run(cache)
+    assert third["traced"]
+    assert any("unreadable" in w and files[0] in w for w in third["warnings"])
+    assert third["torque"] == plain["torque"] and path.stat().st_size > 1000
+    assert not _run(cache)["traced"]
+
+
+def _key_file(**change):
+    """The stored file of `min_climb_torque_jit`'s program for the paper cart, with the
+    call changed by `change` (settings, shapes)."""
+    p = ndsweep.to_groups(ndsweep.load_cart(PAPER_CART), 0.016)
+    settings = change.get("settings", ndsweep.SolverSettings())
+    thresholds = ndsweep.ThresholdSettings().search()
+    if "shape" in change:
+        p = jax.tree.map(lambda x: jnp.full(change["shape"], x), p)
+    horizon = jnp.full(jnp.shape(p.h_r), 13.6)
+    return _STORED["min_climb_torque"].path_for(
+        p, horizon, settings=settings, thresholds=thresholds
+    )
+
+
+def test_the_key_follows_what_a_program_depends_on(monkeypatch):
+    base = _key_file()
+    assert base is not None and base.parent == stored.store_dir()
+    assert _key_file() == base  # deterministic
+    assert _key_file(settings=ndsweep.SolverSettings(rtol=1e-6)) != base
+    assert _key_file(settings=dataclasses.replace(ndsweep.SolverSettings(), max_steps=7)) != base
+    assert _key_file(shape=(3,)) != base
+    # an edited ndsweep, or other versions, never load programs traced from other code
+    monkeypatch.setattr(stored, "_source", ["edited"])
+    assert _key_file() != base
+    monkeypatch.undo()
+    monkeypatch.setattr(stored, "versions", lambda: {"jax": "0.0.1"})
+    assert _key_file() != base
+
+
+def test_without_a_cache_nothing_is_stored(monkeypatch):
+    monkeypatch.setattr(stored, "store_dir", lambda: None)
+    assert _key_file() is None
+
+
+def test_the_command_line_answers_without_jax():
+    code = (
+        "import sys\n"
+        "from ndsweep.cli import main\n"
+        "for argv in (['--version'], ['--help'], ['run', '--help']):\n"
+        "    try:\n"
+        "        main(argv)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "print('jax' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=False
+    )
+    assert out.stdout.strip().splitlines()[-1] == "False", out.stdout + out.stderr
