@@ -4,8 +4,13 @@
    a scipy `solve_ivp` (RK45) loop over the same equations (tests/reference.py, SI units,
    written separately in numpy), same tolerances, same events, same torques, in this run;
    and against a numba-compiled DOPRI5 peer (benchmarks/numba_peer.py) on the same work.
-2. The fig7 study's wall time in a fresh process, cold (empty compilation cache) and warm.
-3. Peak memory (max RSS) of a 10^5-point climb map, against a 10^4-point one.
+2. Start-up: `--version`, `torque` and the fig7 study in fresh processes, cold, warm, and
+   warm with every process tracing (no stored executables); a 16k-point climb map's warm
+   end-to-end time against the numba peer's computing time for the same map.
+3. Threshold searches in the lane pool against one design per lane (fig7, design_map, a
+   discover fit), on the same designs, after checking that both find the same thresholds.
+4. The friction model's cost against the rolling model's.
+5. Peak memory (max RSS) of a 10^5-point climb map, against a 10^4-point one.
 
 Writes results/benchmarks.json and prints a Markdown table.
 
@@ -216,9 +221,21 @@ def numba_comparison(n, singles):
         dict(side="ndsweep, batch of 1", seconds_per_trajectory=ours_single),
         dict(side="numba peer, batch of 1, 1 thread", seconds_per_trajectory=peer_single),
     ]
-    peer2 = rows[1]["seconds_per_trajectory"]
+    # small batches and the Python API's single run, per trajectory
+    for k in (4, 16):
+        ours(one[:k])  # compiles the batch of k
+        rows.append(dict(side=f"ndsweep, batch of {k}",
+                         seconds_per_trajectory=timed(lambda k=k: ours(one[:k])) / k))  # fmt: skip
+    inputs = [ndsweep.step_input(float(lv)) for lv in one]
+    jax.block_until_ready(ndsweep.simulate_jit(p, inputs[0], horizon, settings))
+    rows.append(dict(side="ndsweep simulate_jit (Python API), one run",
+                     seconds_per_trajectory=timed(lambda: [jax.block_until_ready(
+                         ndsweep.simulate_jit(p, x, horizon, settings)) for x in inputs], 1)
+                     / len(inputs)))  # fmt: skip
+    peer2, peer1 = rows[1]["seconds_per_trajectory"], peer_single
     for r in rows:
         r["vs_numba_2_threads"] = peer2 / r["seconds_per_trajectory"]
+        r["vs_numba_1_thread_single"] = peer1 / r["seconds_per_trajectory"]
         print(f"{r['side']:40s}: {r['seconds_per_trajectory'] * 1e3:8.4f} ms/trajectory")
     return dict(
         batch=n,
@@ -271,19 +288,163 @@ def child_peak_rss_mb(args, env):
     return int(out.stdout.strip().splitlines()[-1]) / 1024, time.perf_counter() - t0
 
 
-def fig7_times(tmp):
-    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp / "cache")}
-    args = [
-        "run",
-        str(ROOT / "studies" / "fig7.toml"),
-        "--out",
-        str(tmp / "fig7.parquet"),
-        "--no-progress",
-    ]
-    cold = run_cli(args, env)
-    warm = run_cli(args, env)
-    print(f"fig7: cold {cold:.1f} s, warm {warm:.1f} s")
-    return dict(cold_seconds=cold, warm_seconds=warm)
+def _median_wall(args, env, reps=3):
+    return float(np.median([run_cli(args, env) for _ in range(reps)]))
+
+
+def startup(tmp):
+    """What a user waits for at the command line, in fresh processes: `--version`; a
+    `torque` on the paper cart; the fig7 study. Each cold (empty caches), warm (the median
+    of 3), and warm without stored executables (NDSWEEP_NO_STORE=1: every process traces,
+    with the compilation cache still on: the engine before them)."""
+    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp / "startup-cache")}
+    no_store = {**env, "NDSWEEP_NO_STORE": "1"}
+    cart = str(ROOT / "studies" / "paper_cart.toml")
+    jobs = {
+        "version": ["--version"],
+        "torque": ["torque", "--cart", cart, "--step-height", "0.016"],
+        "fig7": ["run", str(ROOT / "studies" / "fig7.toml"), "--out", str(tmp / "f7.parquet"),
+                 "--no-progress", "--force"],
+    }  # fmt: skip
+    out = {}
+    for name, args in jobs.items():
+        cold = run_cli(args, env)
+        row = dict(cold_seconds=cold, warm_seconds=_median_wall(args, env))
+        if name != "version":
+            row["warm_without_stored_seconds"] = _median_wall(args, no_store)
+        out[name] = row
+        print(f"start-up, {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
+    return out
+
+
+def threshold_pool():
+    """Threshold searches in the lane pool against one design per lane (the engine before
+    the pool, `step_thresholds(pool=False)`), on the same designs in this run: the fig7 and
+    design_map studies' grids, and a discover fit (`calibrate` of k_vertical to Table II).
+    Both must find the same thresholds and statuses first. Seconds: the best of 3, warm."""
+    import functools
+
+    from ndsweep.calibration import predict
+    from ndsweep.engine.batch import step_thresholds
+
+    def best(fn, reps=3):
+        fn()  # compile / load
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    rows = []
+    for name in ("fig7", "design_map"):
+        st = ndsweep.load_study(ROOT / "studies" / f"{name}.toml")
+        index = np.arange(st.n_points)
+        p = st.groups_at(st.points(index), index.size)
+
+        def job(pool, st=st, p=p):
+            return step_thresholds(p, st.settings, st.thresholds, block=st.chunk_size, pool=pool)
+
+        a, b = job(True), job(False)
+        same = all(
+            np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True)
+            for f in ("torque", "lower", "status")
+        )
+        if not same:
+            raise AssertionError(f"{name}: the pool and the plain engine disagree")
+        rows.append(dict(job=f"{name} ({index.size} designs)", pool_seconds=best(lambda: job(True)),
+                         plain_seconds=best(lambda: job(False)), same_thresholds=same))  # fmt: skip
+    data, cart = ROOT / "studies" / "data" / "table2.csv", ROOT / "studies" / "paper_cart.toml"
+    plain = functools.partial(step_thresholds, pool=False)
+    fits = {}
+    for pool in (True, False):
+        original = predict.step_thresholds
+        predict.step_thresholds = step_thresholds if pool else plain
+        try:
+            fits[pool] = best(lambda: ndsweep.calibrate(data, cart, ["k_vertical"]), reps=1)
+            value = ndsweep.calibrate(data, cart, ["k_vertical"]).fit.values["k_vertical"]
+        finally:
+            predict.step_thresholds = original
+        fits[f"value_{pool}"] = value
+    rows.append(dict(job="discover fit (calibrate k_vertical to Table II)",
+                     pool_seconds=fits[True], plain_seconds=fits[False],
+                     same_thresholds=fits["value_True"] == fits["value_False"]))  # fmt: skip
+    for r in rows:
+        r["speedup"] = r["plain_seconds"] / r["pool_seconds"]
+        print(f"{r['job']:50s}: pool {r['pool_seconds']:.3f} s, one design per lane "
+              f"{r['plain_seconds']:.3f} s, {r['speedup']:.2f}x")  # fmt: skip
+    return rows
+
+
+MAP_16K = """kind = "climb_map"
+title = "16k-point climb map"
+[base]
+cart = "{cart}"
+[grid]
+h_r = {{linspace = [0.04, 0.44, 64]}}
+T_ratio = {{linspace = [0.5, 1.1, 256]}}
+[solver]
+horizon_s = 3.0
+[run]
+chunk_size = 4096
+"""
+
+
+def climb_map_16k(tmp):
+    """The warm end-to-end wall time of `ndsweep run` on a 16384-point climb map (the
+    study's defaults: rtol 1e-7, atol 1e-9, the energy stop on), against the numba peer's
+    computing time for the same 16384 runs (no energy stop: it has none; 2 threads, one
+    `run_many` per h/r), after checking that they agree on the climbed flags."""
+    import numba
+
+    from benchmarks import numba_peer as nb
+    from ndsweep.model.equilibrium import equilibrium
+    from ndsweep.model.static import static_torque
+
+    study = tmp / "map16k.toml"
+    study.write_text(MAP_16K.format(cart=ROOT / "studies" / "paper_cart.toml"))
+    out = tmp / "map16k.parquet"
+    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp / "map-cache")}
+    args = ["run", str(study), "--out", str(out), "--no-progress", "--force"]
+    run_cli(args, env)  # cold: compiles and stores
+    wall = _median_wall(args, env)
+    df = ndsweep.load(out)
+    st = ndsweep.load_study(study)
+    s = st.settings
+    horizon = float(st.thresholds.horizon)
+    cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
+
+    def peer():
+        climbed = []
+        for h_r in np.unique(df.h_r):
+            p = ndsweep.to_groups(cart, float(h_r) * cart.wheel_radius)
+            q0, _ = equilibrium(p, float(p.efficiency * p.preload_mgb))
+            y0 = np.array([float(q0[0]), float(q0[1]), 0.0, 0.0])
+            d = p.as_dict()
+            dtmax = s.dtmax_fraction * 2 * np.pi / np.sqrt(max(d["K"], d["K_v"]))
+            t_static = float(static_torque(p.h_r, p.b_r, p.cx_b))
+            levels = np.unique(df.T_ratio) * t_static
+            c, _, _ = nb.run_many(
+                y0, nb.params(p), levels, horizon, s.rtol, s.atol, dtmax, s.contact_hysteresis,
+                s.event_tol, s.max_steps, s.max_switches,
+            )  # fmt: skip
+            climbed.append(c)
+        return np.concatenate(climbed)
+
+    numba.set_num_threads(2)
+    ours = df.sort_values(["h_r", "T_ratio"]).climbed.to_numpy()
+    agree = float(np.mean(peer() == ours))
+    if agree < 0.99:
+        raise AssertionError(f"16k map: the peer agrees on only {100 * agree:.1f} % of the flags")
+    t0 = time.perf_counter()
+    peer()
+    peer_seconds = time.perf_counter() - t0
+    ratio = wall / peer_seconds
+    print(f"16k climb map: ndsweep warm end to end {wall:.2f} s, numba peer computing "
+          f"{peer_seconds:.2f} s ({ratio:.1f}x), flags agree {100 * agree:.2f} %")  # fmt: skip
+    return dict(points=len(df), ndsweep_warm_end_to_end_seconds=wall,
+                numba_peer_compute_seconds=peer_seconds, ratio=wall / peer_seconds,
+                climbed_agreement=agree)  # fmt: skip
 
 
 CLIMB = """kind = "climb_map"
@@ -407,7 +568,9 @@ def main():
             ),
             numba_peer=numba_comparison(2048 if not quick else 64, 16 if not quick else 2),
             friction=friction_cost(2048 if not quick else 64),
-            fig7=fig7_times(tmp),
+            startup=startup(tmp),
+            climb_map_16k=climb_map_16k(tmp) if not quick else None,
+            threshold_pool=threshold_pool(),
             memory=memory(
                 tmp,
                 [10_000, 100_000] if not quick else [2_500],
@@ -428,20 +591,34 @@ def main():
             f"{r['seconds_per_trajectory'] * 1e3:.3f} | "
             f"{r['trajectories_per_second']:.0f} | {r['speedup_vs_scipy']:.0f}x |"
         )
-    print(
-        f"\nfig7 study: cold {result['fig7']['cold_seconds']:.1f} s, warm "
-        f"{result['fig7']['warm_seconds']:.1f} s"
-    )
+    print("\n| command | cold | warm | warm, every process tracing |\n|---|---|---|---|")
+    for name, r in result["startup"].items():
+        without = r.get("warm_without_stored_seconds")
+        print(f"| {name} | {r['cold_seconds']:.2f} s | {r['warm_seconds']:.2f} s | "
+              + (f"{without:.2f} s |" if without is not None else "- |"))  # fmt: skip
+    print("\n| threshold job | lane pool | one design per lane | speed-up | same |")
+    print("|---|---|---|---|---|")
+    for r in result["threshold_pool"]:
+        print(f"| {r['job']} | {r['pool_seconds']:.3f} s | {r['plain_seconds']:.3f} s | "
+              f"{r['speedup']:.2f}x | {r['same_thresholds']} |")  # fmt: skip
     nbr = result["numba_peer"]
     print(
         f"\n| same work, batch {nbr['batch']}, energy stop off | ms / trajectory | "
-        "speed vs the numba peer on 2 threads |"
+        "speed vs the numba peer on 2 threads | vs the peer's single run, 1 thread |"
     )
-    print("|---|---|---|")
+    print("|---|---|---|---|")
     for r in nbr["rows"]:
         print(
             f"| {r['side']} | {r['seconds_per_trajectory'] * 1e3:.4f} | "
-            f"{r['vs_numba_2_threads']:.2f}x |"
+            f"{r['vs_numba_2_threads']:.2f}x | {r['vs_numba_1_thread_single']:.2f}x |"
+        )
+    m = result.get("climb_map_16k")
+    if m:
+        ours, theirs = m["ndsweep_warm_end_to_end_seconds"], m["numba_peer_compute_seconds"]
+        print(
+            f"\n16k-point climb map: ndsweep warm end to end {ours:.2f} s, numba peer "
+            f"computing {theirs:.2f} s ({m['ratio']:.1f}x); climbed flags agree on "
+            f"{100 * m['climbed_agreement']:.2f} %"
         )
     eo, ep = (
         nbr["t_top_error_vs_rtol_1e10"]["ndsweep"],

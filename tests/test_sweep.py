@@ -36,7 +36,9 @@ def fig7_small(tmp_path_factory):
     f = d / "fig7.toml"
     f.write_text(text)
     study = load_study(f)
-    # Blocks of 6 are this study's alone: its run must trace exactly once, for two chunks.
+    # Its run must trace exactly once, for two chunks (and not load a program stored by an
+    # earlier run of the suite).
+    clear_compiled("step_thresholds")
     before = TRACE_COUNT["step_thresholds"]
     df = run_study(study, d / "fig7.parquet", progress=False)
     return df, TRACE_COUNT["step_thresholds"] - before, d / "fig7.parquet"
@@ -79,6 +81,27 @@ def test_min_torque_study_traced_once(fig7_small):
     df, traces, _ = fig7_small
     assert len(df) == 12  # two chunks of 6
     assert traces == 1
+
+
+def test_a_study_of_step_and_ramp_inputs_keeps_every_row(tmp_path, cart):
+    # chunks of the two input types have different columns (a ramp's rate): the result
+    # file is their union, null where a chunk has no such column
+    text = (ROOT / "studies" / "table2.toml").read_text()
+    text = text.replace('cart = "paper_cart.toml"', f'cart = "{ROOT}/studies/paper_cart.toml"')
+    text = text.replace("chunk_size = 2", "chunk_size = 1")  # a chunk per row
+    f = tmp_path / "t2.toml"
+    f.write_text(text)
+    df = run_study(load_study(f), tmp_path / "t2.parquet", progress=False)
+    back = ndsweep.load(tmp_path / "t2.parquet")
+    assert list(back.input) == ["step", "step", "ramp", "ramp"] and len(df) == 4
+    assert back.ramp_rate_Nm_s.isna().tolist() == [True, True, False, False]
+    np.testing.assert_allclose(back.ramp_rate_Nm_s[2:], 1.0, rtol=1e-12)
+    # as in the paper's Table II, a step climbs with less torque than a slow ramp (the
+    # tire's stored energy helps it)
+    step = back[back.input == "step"].min_torque_Nm.to_numpy()
+    ramp = back[back.input == "ramp"].min_torque_Nm.to_numpy()
+    assert np.all(np.isfinite(step)) and np.all(ramp > step)
+    pd.testing.assert_frame_equal(df.reset_index(drop=True), back.reset_index(drop=True))
 
 
 def test_climb_map_matches_single_runs(climb_study, tmp_path, cart):

@@ -253,21 +253,25 @@ class SweepStore:
         The saved chunks go only once the result is on disk."""
         info = json.dumps({"versions": versions(), **meta}).encode()
 
+        def chunk(i: int) -> pa.Table:
+            df = transform(pq.read_table(self.part(i)).to_pandas())
+            return pa.Table.from_pandas(df, preserve_index=False)
+
+        # Chunks of different input types have different columns (a ramp's rate): the
+        # file's schema is their union, a column missing from a chunk is null there.
+        schema = _union_schema([chunk(i).schema for i in range(len(self.rows))])
+        schema = schema.with_metadata({**(schema.metadata or {}), METADATA_KEY: info})
+
         def write(tmp: str) -> None:
-            writer = None
-            try:
+            with pq.ParquetWriter(tmp, schema) as writer:
                 for i in range(len(self.rows)):
-                    df = transform(pq.read_table(self.part(i)).to_pandas())
-                    table = pa.Table.from_pandas(df, preserve_index=False)
-                    if writer is None:
-                        schema = table.schema.with_metadata(
-                            {**(table.schema.metadata or {}), METADATA_KEY: info}
-                        )
-                        writer = pq.ParquetWriter(tmp, schema)
-                    writer.write_table(table.cast(writer.schema))
-            finally:
-                if writer is not None:
-                    writer.close()
+                    table = chunk(i)
+                    columns = [
+                        table.column(f.name) if f.name in table.column_names
+                        else pa.nulls(table.num_rows, f.type)
+                        for f in schema
+                    ]  # fmt: skip
+                    writer.write_table(pa.Table.from_arrays(columns, schema=schema))
 
         atomic_write_bytes(self.out, write)  # durable before the parts go
         # The folder is renamed away in one step, lock included, while the lock is held:
@@ -279,6 +283,23 @@ class SweepStore:
             self._lock.release()
             self._lock = None
         shutil.rmtree(done, ignore_errors=True)
+
+
+def _union_schema(schemas: list[pa.Schema]) -> pa.Schema:
+    """The union of the chunks' schemas: the first chunk's columns in its order, and each
+    column first seen in a later chunk right after the column before it there (so a ramp's
+    rate stands where a ramp-only study has it)."""
+    fields = list(schemas[0])
+    for sch in schemas[1:]:
+        names = [f.name for f in fields]
+        for j, field in enumerate(sch):
+            if field.name in names:
+                continue
+            after = sch[j - 1].name if j > 0 else None
+            at = names.index(after) + 1 if after in names else len(names)
+            fields.insert(at, field)
+            names.insert(at, field.name)
+    return pa.unify_schemas([pa.schema(fields), *schemas])
 
 
 def fingerprint_versions() -> dict:
