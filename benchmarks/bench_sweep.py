@@ -408,6 +408,13 @@ def climb_map_16k(tmp):
     args = ["run", str(study), "--out", str(out), "--no-progress", "--force"]
     run_cli(args, env)  # cold: compiles and stores
     wall = _median_wall(args, env)
+    # like for like with the peer, which has no energy stop
+    study_off = tmp / "map16k_off.toml"
+    study_off.write_text(study.read_text().replace("[solver]", "[solver]\nenergy_stop = false"))
+    args_off = ["run", str(study_off), "--out", str(tmp / "off.parquet"), "--no-progress",
+                "--force"]  # fmt: skip
+    run_cli(args_off, env)
+    wall_off = _median_wall(args_off, env)
     df = ndsweep.load(out)
     st = ndsweep.load_study(study)
     s = st.settings
@@ -439,12 +446,17 @@ def climb_map_16k(tmp):
     t0 = time.perf_counter()
     peer()
     peer_seconds = time.perf_counter() - t0
+    off = ndsweep.load(tmp / "off.parquet").sort_values(["h_r", "T_ratio"]).climbed.to_numpy()
+    agree_off = float(np.mean(off == ours))
     ratio = wall / peer_seconds
-    print(f"16k climb map: ndsweep warm end to end {wall:.2f} s, numba peer computing "
-          f"{peer_seconds:.2f} s ({ratio:.1f}x), flags agree {100 * agree:.2f} %")  # fmt: skip
+    print(f"16k climb map: ndsweep warm end to end {wall:.2f} s (energy stop off "
+          f"{wall_off:.2f} s), numba peer computing {peer_seconds:.2f} s ({ratio:.2f}x), "
+          f"flags agree {100 * agree:.2f} % ({100 * agree_off:.2f} % without)")  # fmt: skip
     return dict(points=len(df), ndsweep_warm_end_to_end_seconds=wall,
-                numba_peer_compute_seconds=peer_seconds, ratio=wall / peer_seconds,
-                climbed_agreement=agree)  # fmt: skip
+                ndsweep_warm_end_to_end_energy_stop_off_seconds=wall_off,
+                numba_peer_compute_seconds=peer_seconds, ratio=ratio,
+                ratio_energy_stop_off=wall_off / peer_seconds,
+                climbed_agreement=agree, climbed_agreement_energy_stop_off=agree_off)  # fmt: skip
 
 
 CLIMB = """kind = "climb_map"
@@ -615,10 +627,11 @@ def main():
     m = result.get("climb_map_16k")
     if m:
         ours, theirs = m["ndsweep_warm_end_to_end_seconds"], m["numba_peer_compute_seconds"]
+        off = m["ndsweep_warm_end_to_end_energy_stop_off_seconds"]
         print(
-            f"\n16k-point climb map: ndsweep warm end to end {ours:.2f} s, numba peer "
-            f"computing {theirs:.2f} s ({m['ratio']:.1f}x); climbed flags agree on "
-            f"{100 * m['climbed_agreement']:.2f} %"
+            f"\n16k-point climb map: ndsweep warm end to end {ours:.2f} s ({off:.2f} s with "
+            f"the energy stop off), numba peer computing {theirs:.2f} s; climbed flags agree "
+            f"on {100 * m['climbed_agreement']:.2f} %"
         )
     eo, ep = (
         nbr["t_top_error_vs_rtol_1e10"]["ndsweep"],

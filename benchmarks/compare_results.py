@@ -14,7 +14,17 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
-STUDIES = ("fig2", "fig7", "table2", "design_map", "climb_map", "friction_map", "fig7_friction", "approach", "demo_run")
+STUDIES = (
+    "fig2",
+    "fig7",
+    "table2",
+    "design_map",
+    "climb_map",
+    "friction_map",
+    "fig7_friction",
+    "approach",
+    "demo_run",
+)
 
 
 def _column(name: str, a: pd.Series, b: pd.Series) -> str | None:

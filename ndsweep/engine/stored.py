@@ -204,7 +204,15 @@ class StoredJit:
         exported = jax.export.export(jitted)(*shapes)
         out_tree = out_trees[0]
         data = _dumps({"format": FORMAT, "exported": bytes(exported.serialize()), "out": out_tree})
-        atomic_write_bytes(path, lambda tmp: Path(tmp).write_bytes(data))
+        try:
+            atomic_write_bytes(path, lambda tmp: Path(tmp).write_bytes(data))
+        except OSError as e:  # a read-only or full cache: this process still runs it
+            warnings.warn(
+                f"cannot store the executable {path} ({e.strerror or e}); the next process "
+                "will trace it again",
+                NdsweepWarning,
+                stacklevel=4,
+            )
         # The process that stores a module runs it the way a later one will, so that both
         # compile the same program and share the compilation cache's entry.
         call = jax.jit(exported.call, **shardings)
