@@ -421,18 +421,25 @@ def climb_map_16k(tmp):
     horizon = float(st.thresholds.horizon)
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
 
+    # the peer's inputs per design (its start state is ndsweep's equilibrium, as above),
+    # made before the timing: the timed part is the peer's integration only
+    designs = []
+    for h_r in np.unique(df.h_r):
+        p = ndsweep.to_groups(cart, float(h_r) * cart.wheel_radius)
+        q0, _ = equilibrium(p, float(p.efficiency * p.preload_mgb))
+        d = p.as_dict()
+        designs.append((
+            np.array([float(q0[0]), float(q0[1]), 0.0, 0.0]),
+            nb.params(p),
+            np.unique(df.T_ratio) * float(static_torque(p.h_r, p.b_r, p.cx_b)),
+            s.dtmax_fraction * 2 * np.pi / np.sqrt(max(d["K"], d["K_v"])),
+        ))  # fmt: skip
+
     def peer():
         climbed = []
-        for h_r in np.unique(df.h_r):
-            p = ndsweep.to_groups(cart, float(h_r) * cart.wheel_radius)
-            q0, _ = equilibrium(p, float(p.efficiency * p.preload_mgb))
-            y0 = np.array([float(q0[0]), float(q0[1]), 0.0, 0.0])
-            d = p.as_dict()
-            dtmax = s.dtmax_fraction * 2 * np.pi / np.sqrt(max(d["K"], d["K_v"]))
-            t_static = float(static_torque(p.h_r, p.b_r, p.cx_b))
-            levels = np.unique(df.T_ratio) * t_static
+        for y0, params, levels, dtmax in designs:
             c, _, _ = nb.run_many(
-                y0, nb.params(p), levels, horizon, s.rtol, s.atol, dtmax, s.contact_hysteresis,
+                y0, params, levels, horizon, s.rtol, s.atol, dtmax, s.contact_hysteresis,
                 s.event_tol, s.max_steps, s.max_switches,
             )  # fmt: skip
             climbed.append(c)

@@ -11,6 +11,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import pytest
 
 import ndsweep
 from ndsweep.engine import stored
@@ -133,3 +134,36 @@ def test_the_command_line_answers_without_jax():
         [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=False
     )
     assert out.stdout.strip().splitlines()[-1] == "False", out.stdout + out.stderr
+
+
+def _tiny(monkeypatch, tmp_path):
+    """A small StoredJit with its store in tmp_path (cheap to trace and compile)."""
+    monkeypatch.setattr(stored, "store_dir", lambda: tmp_path)
+    stored.clear("tiny_test", stored=False)
+    return stored.StoredJit("tiny_test", lambda x, power: {"y": x**power, "n": x.size})
+
+
+def test_a_stored_program_round_trips_with_its_result_structure(monkeypatch, tmp_path):
+    f = _tiny(monkeypatch, tmp_path)
+    x = jnp.arange(4.0)
+    first = f(x, power=3)
+    assert sorted(p.name for p in tmp_path.iterdir())[0].startswith("tiny_test-")
+    stored.clear("tiny_test", stored=False)  # forget it in this process: load it back
+    again = f(x, power=3)
+    assert set(again) == {"y", "n"}
+    assert jnp.array_equal(again["y"], x**3) and int(again["n"]) == 4
+    assert jnp.array_equal(first["y"], again["y"])
+    assert f.path_for(x, power=2) != f.path_for(x, power=3)
+
+
+def test_a_cache_that_cannot_be_written_warns_and_runs_on(monkeypatch, tmp_path):
+    f = _tiny(monkeypatch, tmp_path)
+
+    def refuse(path, write):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(stored, "atomic_write_bytes", refuse)
+    with pytest.warns(ndsweep.NdsweepWarning, match="cannot store the executable"):
+        out = f(jnp.arange(3.0), power=2)
+    assert jnp.array_equal(out["y"], jnp.arange(3.0) ** 2)
+    assert list(tmp_path.iterdir()) == []

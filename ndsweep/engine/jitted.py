@@ -57,10 +57,24 @@ def _threshold_and_run(
 ) -> tuple[Threshold, RunResult]:
     from ..model.inputs import step_input
     from .integrate import simulate
-    from .thresholds import min_climb_torque
+    from .results import empty_result
+    from .thresholds import StepSearch
 
-    th = min_climb_torque(p, settings, thresholds, horizon)
-    return th, simulate(p, step_input(th.torque + margin), horizon, settings)
+    # One loop of runs, one traced integrator: the search's runs, then the run at the
+    # threshold plus the margin (a program half the size loads faster).
+    search = StepSearch(settings, thresholds)
+
+    def next_run(carry):
+        s, extra, _ = carry
+        done = search.done(s)
+        level = jnp.where(done, search.result(s).torque + margin, search.level(s))
+        r = simulate(p, step_input(level), horizon, settings)
+        s = jax.tree.map(lambda a, b: jnp.where(done, a, b), s, search.update(s, r))
+        return s, jax.tree.map(lambda a, b: jnp.where(done, a, b), r, extra), done
+
+    start = (search.start(p), empty_result(), jnp.array(False))
+    s, extra, _ = jax.lax.while_loop(lambda c: ~c[2], next_run, start)
+    return search.result(s), extra
 
 
 #: What the entry points import when they are traced.
