@@ -778,11 +778,17 @@ def entry() -> NoReturn:
     (a quarter of a second of freeing JAX's and the modules' objects, for nothing: every
     file ndsweep writes is written atomically and synced before `main` returns)."""
     code = main()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # a closed pipe: nothing more can be said
-            pass
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:  # the reader went away: nothing more to say
+        pass
+    except OSError as err:  # a full disk under a redirected output: say so, fail
+        print(f"ndsweep: error: cannot write the output: {err.strerror or err}", file=sys.stderr)
+        code = code or 2
+    try:
+        sys.stderr.flush()
+    except OSError:
+        pass
     os._exit(code)
 
 

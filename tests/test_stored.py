@@ -167,3 +167,31 @@ def test_a_cache_that_cannot_be_written_warns_and_runs_on(monkeypatch, tmp_path)
         out = f(jnp.arange(3.0), power=2)
     assert jnp.array_equal(out["y"], jnp.arange(3.0) ** 2)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_users_own_input_type_is_never_stored():
+    import equinox as eqx
+
+    class MyInput(eqx.Module):  # its code is not in ndsweep's source hash
+        level: jax.Array
+
+        def __call__(self, t):
+            return self.level
+
+    p = ndsweep.to_groups(ndsweep.load_cart(PAPER_CART), 0.016)
+    f = _STORED["simulate"]
+    ours = f.path_for(
+        p, ndsweep.step_input(0.05), jnp.asarray(13.6), settings=ndsweep.SolverSettings()
+    )
+    assert ours is not None
+    theirs = f.path_for(
+        p, MyInput(jnp.asarray(0.05)), jnp.asarray(13.6), settings=ndsweep.SolverSettings()
+    )
+    assert theirs is None
+
+
+def test_debugging_checks_are_never_stored(monkeypatch):
+    # equinox's checks as host callbacks cannot be exported: such programs are traced
+    assert stored.store_dir() is not None
+    monkeypatch.setenv("EQX_ON_ERROR", "raise")
+    assert stored.store_dir() is None

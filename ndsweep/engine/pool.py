@@ -81,7 +81,9 @@ def simulate_pool(
         return _Pool(state, task, active, results, queued + jnp.sum(finished))
 
     active = first < n_valid
-    carry = _Pool(take(init, first), first, active, results, jnp.minimum(lanes, n_valid))
+    state0 = take(init, first)
+    state0 = dataclasses.replace(state0, done=state0.done | ~active)  # padding never runs
+    carry = _Pool(state0, first, active, results, jnp.minimum(lanes, n_valid))
     return jax.lax.while_loop(more, round_, carry).results
 
 
@@ -117,8 +119,10 @@ def search_pool(
     for at most `starts` lanes per round of the pool, and only in rounds where a lane is
     waiting for one, so that it costs what the runs need, not a start per lane per round.
 
-    Results are those of `search` run by run (`ndsweep.engine.thresholds.min_climb_torque`),
-    design by design, bit for bit.
+    The thresholds, brackets and statuses are those of `search` run by run
+    (`ndsweep.engine.thresholds.min_climb_torque`), design by design, bit for bit; the runs
+    agree to round-off (a lane of a vectorised program rounds differently from a lone
+    design).
     """
     n = jax.tree.leaves(p)[0].shape[0]
     lanes = min(lanes, n)
@@ -173,8 +177,10 @@ def search_pool(
         pending = pending | (ended & ~finished) | refill  # (lanes still waiting wait on)
         return _SearchPool(run, s, task, active, pending, results, queued + jnp.sum(finished))
 
-    run0 = starts_of(take(p, first), search0)
-    run0 = dataclasses.replace(run0, done=jnp.ones(lanes, bool))  # every lane starts waiting
+    # every lane starts waiting for its first run: a placeholder state until then
+    shapes = jax.eval_shape(starts_of, take(p, first), search0)
+    run0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    run0 = dataclasses.replace(run0, done=jnp.ones(lanes, bool))
     active = first < n_valid
     carry = _SearchPool(run0, search0, first, active, active, results, jnp.minimum(lanes, n_valid))
     return jax.lax.while_loop(lambda c: jnp.any(c.active), round_, carry).results

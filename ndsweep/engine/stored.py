@@ -16,7 +16,9 @@ The key of a stored module is everything that could change what it computes:
   computes with, and a hash of ndsweep's source (an edited installation never loads a
   module traced from other code).
 
-A file that cannot be read is deleted, with a warning, and the entry point traced again.
+A program whose arguments hold a type from outside ndsweep (a user's own torque input) is
+never stored: its code is not in the source hash. A file that cannot be read is deleted,
+with a warning, and the entry point traced again.
 Without a compilation cache (`ndsweep.configure(compile_cache=None)`, NDSWEEP_NO_CACHE)
 nothing is stored: each process traces, as with a plain `jax.jit`.
 """
@@ -52,10 +54,14 @@ _source: list[str] = []  # ndsweep's source hash, computed once per process
 
 def store_dir() -> Path | None:
     """The folder of stored modules (next to the compilation cache), or None when there is
-    no compilation cache, or the environment sets NDSWEEP_NO_STORE (every process then
-    traces, as before stored executables; the compilation cache still serves)."""
+    no compilation cache, when the environment sets NDSWEEP_NO_STORE (every process then
+    traces, as before stored executables; the compilation cache still serves), or when
+    equinox's checks are host callbacks (EQX_ON_ERROR=raise or breakpoint, for debugging),
+    which an exported program cannot hold."""
     conf = configuration()
     if conf is None or conf["compile_cache"] is None or os.environ.get("NDSWEEP_NO_STORE"):
+        return None
+    if os.environ.get("EQX_ON_ERROR", "raise") not in ("nan", "off"):
         return None
     return Path(conf["compile_cache"]) / "ndsweep-exported"
 
@@ -105,6 +111,24 @@ def _loads(data: bytes) -> Any:
     return _TreeUnpickler(io.BytesIO(data)).load()
 
 
+def _node_types(tree: Any) -> list[type]:
+    data = tree.node_data()
+    found = [] if data is None else [data[0]]
+    for child in tree.children():
+        found += _node_types(child)
+    return found
+
+
+def _storable(tree: Any) -> bool:
+    """Whether every node of the arguments' structure is a container or one of ndsweep's
+    own types: a user's type (a torque input of their own) carries code that ndsweep's
+    source hash does not cover, so its programs are traced in each process, never stored."""
+    return all(
+        t in (tuple, list, dict, type(None)) or t.__module__.startswith("ndsweep.")
+        for t in _node_types(tree)
+    )
+
+
 def _as_array(x: Any) -> Any:
     return x if isinstance(x, jax.Array) else np.asarray(x)
 
@@ -138,12 +162,12 @@ class StoredJit:
         return dict(in_shardings=spec, out_shardings=spec)
 
     def _devices(self) -> int:
-        return len(jax.devices()) if self.sharded else 1
+        return jax.device_count() if self.sharded else 1
 
     def _key(self, args: tuple, static: dict) -> tuple[tuple, Any, list]:
         leaves, tree = jax.tree.flatten(args)
         leaves = [_as_array(x) for x in leaves]
-        avals = tuple((np.shape(x), np.dtype(x.dtype).str) for x in leaves)
+        avals = tuple((x.shape, x.dtype.str) for x in leaves)
         return (
             (self.name, tuple(sorted(static.items())), tree, avals, self._devices()),
             tree,
@@ -165,11 +189,12 @@ class StoredJit:
 
     def _file(self, key: tuple) -> Path | None:
         folder = store_dir()
-        if folder is None:
-            return None
         name, static, tree, avals, devices = key
+        if folder is None or not _storable(tree):
+            return None
+        types = [f"{t.__module__}.{t.__qualname__}" for t in _node_types(tree)]
         text = json.dumps(
-            [name, repr(static), str(tree), avals, devices, runtime()], sort_keys=True
+            [name, repr(static), str(tree), types, avals, devices, runtime()], sort_keys=True
         )
         return folder / f"{name}-{hashlib.sha256(text.encode()).hexdigest()[:32]}{SUFFIX}"
 
@@ -194,14 +219,18 @@ class StoredJit:
 
         jitted = jax.jit(flat, **shardings)
         if path is None:  # no store: a plain jit, traced on its first call
-
-            def plain(xs: list) -> Any:
-                out = jitted(*xs)  # (the first call traces, which sets out_trees)
-                return out_trees[0].unflatten(out)
-
-            return plain
+            return lambda xs: _plain_call(jitted, out_trees, xs)
         shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
-        exported = jax.export.export(jitted)(*shapes)
+        try:
+            exported = jax.export.export(jitted)(*shapes)
+        except NotImplementedError as e:  # e.g. a host callback: it runs here unstored
+            warnings.warn(
+                f"cannot store the executable {self.name} ({e}); traced in this process only",
+                NdsweepWarning,
+                stacklevel=4,
+            )
+            out_trees.clear()
+            return lambda xs: _plain_call(jitted, out_trees, xs)
         out_tree = out_trees[0]
         data = _dumps({"format": FORMAT, "exported": bytes(exported.serialize()), "out": out_tree})
         try:
@@ -229,6 +258,8 @@ class StoredJit:
                 raise ValueError("its result structure does not match its module")
         except FileNotFoundError:
             return None
+        except MemoryError:
+            raise
         except Exception as e:
             warnings.warn(
                 f"stored executable {path} is unreadable ({type(e).__name__}: {e}); "
@@ -236,9 +267,17 @@ class StoredJit:
                 NdsweepWarning,
                 stacklevel=4,
             )
-            path.unlink(missing_ok=True)
+            try:
+                path.unlink(missing_ok=True)
+            except OSError:  # a read-only cache: it stays, and is traced past each time
+                pass
             return None
         return exported, out_tree
+
+
+def _plain_call(jitted: Callable, out_trees: list, xs: list) -> Any:
+    out = jitted(*xs)  # (the first call traces, which sets out_trees)
+    return out_trees[0].unflatten(out)
 
 
 def clear(name: str | None = None, stored: bool = True) -> None:

@@ -271,7 +271,8 @@ class SweepStore:
                         else pa.nulls(table.num_rows, f.type)
                         for f in schema
                     ]  # fmt: skip
-                    writer.write_table(pa.Table.from_arrays(columns, schema=schema))
+                    names = [f.name for f in schema]
+                    writer.write_table(pa.Table.from_arrays(columns, names=names).cast(schema))
 
         atomic_write_bytes(self.out, write)  # durable before the parts go
         # The folder is renamed away in one step, lock included, while the lock is held:
@@ -299,7 +300,7 @@ def _union_schema(schemas: list[pa.Schema]) -> pa.Schema:
             at = names.index(after) + 1 if after in names else len(names)
             fields.insert(at, field)
             names.insert(at, field.name)
-    return pa.unify_schemas([pa.schema(fields), *schemas])
+    return pa.unify_schemas([pa.schema(fields), *schemas], promote_options="permissive")
 
 
 def fingerprint_versions() -> dict:
