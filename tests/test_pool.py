@@ -49,8 +49,10 @@ def _assert_same_thresholds(pooled, singles):
         assert pooled.status[i] == int(one.status), i
         assert pooled.run.climbed[i] == bool(one.run.climbed), i
         # the runs themselves agree to round-off: a vmapped lane and a lone design round
-        # differently (vector width), which the event times carry to ~1e-8 of t_top
-        np.testing.assert_allclose(pooled.run.t_top[i], float(one.run.t_top), rtol=1e-7)
+        # differently (vector width), which the event times carry to t_top (~1e-8; up to
+        # ~3e-6 through the friction model's stick/slip switches); a run at another level
+        # would differ by far more
+        np.testing.assert_allclose(pooled.run.t_top[i], float(one.run.t_top), rtol=1e-5)
 
 
 def test_pool_finds_each_designs_own_threshold(rolling):
@@ -79,10 +81,11 @@ def test_friction_pool_finds_each_designs_own_threshold():
         PAPER_CART, {"corner_friction": 0.8, "floor_friction": 0.8, "wheel_inertia": 8e-4}
     )
     p = _designs(cart, [0.008, 0.016, 0.03])
-    solver = SOLVER.for_groups(p)
-    assert solver.friction
-    pooled = step_thresholds(p, solver, SEARCH, block=4, lanes=1)
-    _assert_same_thresholds(pooled, _one_by_one(p, solver, SEARCH))
+    # test_friction's settings: its compiled single-design search serves here too
+    solver = ndsweep.SolverSettings(contact="friction", energy_stop=False)
+    search = ndsweep.ThresholdSettings()
+    pooled = step_thresholds(p, solver, search, block=4, lanes=1)
+    _assert_same_thresholds(pooled, _one_by_one(p, solver, search))
 
 
 def test_ramp_thresholds_through_the_pool(cart):

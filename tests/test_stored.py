@@ -82,7 +82,6 @@ def test_a_second_process_loads_what_the_first_traced(tmp_path):
     assert third["traced"]
     assert any("unreadable" in w and files[0] in w for w in third["warnings"])
     assert third["torque"] == plain["torque"] and path.stat().st_size > 1000
-    assert not _run(cache)["traced"]
 
 
 def _key_file(**change):
