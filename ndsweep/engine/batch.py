@@ -52,8 +52,7 @@ def pad(tree: Any, size: int) -> Any:
     n = batch_size(tree)
     if n > size:
         raise ValueError(f"a batch of {n} does not fit a block of {size}")
-    index = np.minimum(np.arange(size), n - 1)
-    return jax.tree.map(lambda x: np.asarray(x)[index], tree)
+    return _take(tree, np.minimum(np.arange(size), n - 1))
 
 
 def _sharded(batched: Callable) -> Callable:

@@ -58,7 +58,7 @@ def _threshold_and_run(
     from ..model.inputs import step_input
     from .integrate import simulate
     from .results import empty_result
-    from .thresholds import StepSearch
+    from .thresholds import StepSearch, pick
 
     # One loop of runs, one traced integrator: the search's runs, then the run at the
     # threshold plus the margin (a program half the size loads faster).
@@ -69,8 +69,7 @@ def _threshold_and_run(
         done = search.done(s)
         level = jnp.where(done, search.result(s).torque + margin, search.level(s))
         r = simulate(p, step_input(level), horizon, settings)
-        s = jax.tree.map(lambda a, b: jnp.where(done, a, b), s, search.update(s, r))
-        return s, jax.tree.map(lambda a, b: jnp.where(done, a, b), r, extra), done
+        return pick(done, s, search.update(s, r)), pick(done, r, extra), done
 
     start = (search.start(p), empty_result(), jnp.array(False))
     s, extra, _ = jax.lax.while_loop(lambda c: ~c[2], next_run, start)

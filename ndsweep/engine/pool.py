@@ -18,6 +18,23 @@ from .results import RunResult, empty_result
 from .settings import SolverSettings
 
 
+def _take(tree: Any, idx: jax.Array) -> Any:
+    """The entries `idx` of every leaf of a batched pytree."""
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _put(tree: Any, idx: jax.Array, values: Any) -> Any:
+    """`tree` with its entries `idx` set to `values` (an index past the end is dropped)."""
+    return jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), tree, values)
+
+
+def _where(mask: jax.Array, a: Any, b: Any) -> Any:
+    """Per lane (the leading axis), `a` where `mask`, else `b`."""
+    return jax.tree.map(
+        lambda x, y: jnp.where(mask.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), a, b
+    )
+
+
 class _Pool(NamedTuple):
     """The pool's loop carry."""
 
@@ -49,9 +66,6 @@ def simulate_pool(
     init = jax.vmap(lambda p, ti: initial_state(p, ti, settings))(p, torque_input)
     results = jax.vmap(lambda _: empty_result())(jnp.arange(n))
 
-    def take(tree, idx):
-        return jax.tree.map(lambda x: x[idx], tree)
-
     advance_all = jax.vmap(lambda s, p, ti, h: advance(s, p, ti, h, settings, False)[0])
     first = jnp.arange(lanes)
 
@@ -60,28 +74,21 @@ def simulate_pool(
 
     def round_(carry: _Pool) -> _Pool:
         state, task, active, results, queued = carry
-        state = advance_all(state, take(p, task), take(torque_input, task), horizon[task])
+        state = advance_all(state, _take(p, task), _take(torque_input, task), horizon[task])
         finished = active & state.done
-        results = jax.tree.map(
-            lambda r, x: r.at[jnp.where(finished, task, n)].set(x, mode="drop"),
-            results,
-            jax.vmap(final_result)(state, take(p, task)),
+        results = _put(
+            results, jnp.where(finished, task, n), jax.vmap(final_result)(state, _take(p, task))
         )
         # Each finished lane takes the next queued run, in lane order.
         new_task = queued + jnp.cumsum(finished) - 1
         refill = finished & (new_task < n_valid)
         task = jnp.where(refill, new_task, task)
-        fresh = take(init, jnp.minimum(new_task, n - 1))
-        state = jax.tree.map(
-            lambda a, b: jnp.where(refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-            fresh,
-            state,
-        )
+        state = _where(refill, _take(init, jnp.minimum(new_task, n - 1)), state)
         active = jnp.where(finished, refill, active)
         return _Pool(state, task, active, results, queued + jnp.sum(finished))
 
     active = first < n_valid
-    state0 = take(init, first)
+    state0 = _take(init, first)
     state0 = dataclasses.replace(state0, done=state0.done | ~active)  # padding never runs
     carry = _Pool(state0, first, active, results, jnp.minimum(lanes, n_valid))
     return jax.lax.while_loop(more, round_, carry).results
@@ -128,17 +135,6 @@ def search_pool(
     lanes = min(lanes, n)
     starts = min(starts, lanes)
 
-    def take(tree, idx):
-        return jax.tree.map(lambda x: x[idx], tree)
-
-    def put(tree, idx, values):
-        return jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), tree, values)
-
-    def where(mask, a, b):
-        return jax.tree.map(
-            lambda x, y: jnp.where(mask.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), a, b
-        )
-
     def run_input(s):
         return step_input(search.level(s))
 
@@ -148,37 +144,37 @@ def search_pool(
     starts_of = jax.vmap(initial)
     advance_all = jax.vmap(lambda r, p, s, h: advance(r, p, run_input(s), h, settings, False)[0])
     first = jnp.arange(lanes)
-    search0 = jax.vmap(search.start)(take(p, first))
-    results = jax.vmap(lambda i: search.result(search.start(take(p, i))))(jnp.arange(n))
+    search0 = jax.vmap(search.start)(_take(p, first))
+    results = jax.vmap(lambda i: search.result(search.start(_take(p, i))))(jnp.arange(n))
 
     def start_runs(carry: _SearchPool) -> _SearchPool:
         # the first `starts` waiting lanes start their runs (the others wait a round)
         idx = jnp.nonzero(carry.pending, size=starts, fill_value=lanes)[0]
         safe = jnp.minimum(idx, lanes - 1)
-        fresh = starts_of(take(p, carry.task[safe]), take(carry.search, safe))
-        run = put(carry.run, idx, fresh)
+        fresh = starts_of(_take(p, carry.task[safe]), _take(carry.search, safe))
+        run = _put(carry.run, idx, fresh)
         return carry._replace(run=run, pending=carry.pending.at[idx].set(False, mode="drop"))
 
     def round_(carry: _SearchPool) -> _SearchPool:
         carry = jax.lax.cond(jnp.any(carry.pending), start_runs, lambda c: c, carry)
         run, s, task, active, pending, results, queued = carry
-        pt = take(p, task)
+        pt = _take(p, task)
         run = advance_all(run, pt, s, horizon[task])
         ended = active & ~pending & run.done
-        s = where(ended, jax.vmap(search.update)(s, jax.vmap(final_result)(run, pt)), s)
+        s = _where(ended, jax.vmap(search.update)(s, jax.vmap(final_result)(run, pt)), s)
         finished = ended & jax.vmap(search.done)(s)
-        results = put(results, jnp.where(finished, task, n), jax.vmap(search.result)(s))
+        results = _put(results, jnp.where(finished, task, n), jax.vmap(search.result)(s))
         # Each finished lane takes the next queued design, in lane order.
         new_task = queued + jnp.cumsum(finished) - 1
         refill = finished & (new_task < n_valid)
         task = jnp.where(refill, new_task, task)
-        s = where(refill, jax.vmap(search.start)(take(p, jnp.minimum(task, n - 1))), s)
+        s = _where(refill, jax.vmap(search.start)(_take(p, jnp.minimum(task, n - 1))), s)
         active = jnp.where(finished, refill, active)
         pending = pending | (ended & ~finished) | refill  # (lanes still waiting wait on)
         return _SearchPool(run, s, task, active, pending, results, queued + jnp.sum(finished))
 
     # every lane starts waiting for its first run: a placeholder state until then
-    shapes = jax.eval_shape(starts_of, take(p, first), search0)
+    shapes = jax.eval_shape(starts_of, _take(p, first), search0)
     run0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
     run0 = dataclasses.replace(run0, done=jnp.ones(lanes, bool))
     active = first < n_valid

@@ -9,6 +9,7 @@ horizon of every run follows `ThresholdSettings`.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -59,6 +60,11 @@ def min_climb_torque(
 
     s = jax.lax.while_loop(lambda s: ~search.done(s), next_run, search.start(p))
     return search.result(s)
+
+
+def pick(cond: jax.Array, a: Any, b: Any) -> Any:
+    """`a` where the (scalar) `cond`, else `b`, leaf by leaf of two equal pytrees."""
+    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
 
 
 class SearchState(eqx.Module):
@@ -145,7 +151,6 @@ class StepSearch:
     def update(self, s: SearchState, r: RunResult) -> SearchState:
         """The search after the run `r` at `level(s)`."""
         m = self.level(s)
-        pick = lambda c, a, b: jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
         if not self.friction:
             first, up = s.k == 0, r.climbed
             return SearchState(
@@ -185,7 +190,7 @@ class StepSearch:
         """The search's `Threshold` (once `done`)."""
         if self.friction:
             status = jnp.where(s.found, s.best.status, _not_climbed_status(s.top_run))
-            run = jax.tree.map(lambda a, b: jnp.where(s.found, a, b), s.best, s.top_run)
+            run = pick(s.found, s.best, s.top_run)
         else:
             # not found: say why (e.g. no equilibrium), or that the bracket's top did not
             # climb (`best` is then the top's run)
