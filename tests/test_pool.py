@@ -96,3 +96,11 @@ def test_ramp_thresholds_through_the_pool(cart):
         one = ndsweep.ramp_threshold_jit(_design(p, i), rate[i], SOLVER, SEARCH)
         assert np.array_equal(pooled.torque[i], np.asarray(one.torque), equal_nan=True)
         assert pooled.status[i] == int(one.status)
+
+
+@pytest.mark.parametrize("bad", [dict(lanes=0), dict(lanes=2.5), dict(block=0), dict(lanes=True)])
+def test_bad_lanes_or_block_are_refused(cart, bad):
+    p = _designs(cart, [0.008])
+    name = next(iter(bad))
+    with pytest.raises(ValueError, match=f"{name} must be a positive integer"):
+        step_thresholds(p, SOLVER, SEARCH, **bad)

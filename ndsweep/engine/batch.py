@@ -169,6 +169,9 @@ def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
     A block is dealt to the devices like cards (device d gets entries d, d + D, ...), so
     that a block's designs, which are neighbours on a grid and alike in cost, and its
     padding are shared evenly."""
+    for name, value in (("block", block), *((k, static[k]) for k in ("lanes",) if k in static)):
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
     fn = _JOBS[job]
     n = batch_size(args)
     devices = device_multiple()
