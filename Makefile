@@ -30,8 +30,8 @@ studies: $(STAMP)
 	$(VENV)/bin/ndsweep discover studies/data/table2.csv --cart studies/paper_cart.toml \
 		--set wheel_inertia=8e-4 --out results/discover_table2_slip
 
-# Speed and memory against a numba-compiled peer and a scipy baseline in the same run;
-# writes results/benchmarks.json.
+# Speed and memory against a numba-compiled peer and a scipy baseline in the same run,
+# then one process against a 2-worker Dask LocalCluster; writes results/benchmarks.json.
 BENCH_STAMP := $(VENV)/.installed-bench
 $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet -e '.[test,bench]'
@@ -39,6 +39,7 @@ $(BENCH_STAMP): $(STAMP)
 
 bench: $(BENCH_STAMP)
 	$(PY) -m benchmarks.bench_sweep
+	$(PY) -m benchmarks.bench_scale
 
 # Confusion matrix of `ndsweep discover` on synthetic campaigns; writes
 # results/discover_confusion.json (about 40 s per campaign).

@@ -68,6 +68,8 @@ _EXPORTS = {
     "Study": "study.spec",
     "load_study": "study.spec",
     "run_study": "study.sweep",
+    "DaskExecutor": "study.executors",
+    "LocalExecutor": "study.executors",
     "load": "study.io",
     "read_metadata": "study.io",
     "plot_result": "study.plot",
@@ -141,6 +143,8 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .model.static import static_torque as static_torque
     from .model.static import static_torque_along_climb as static_torque_along_climb
     from .model.units import Units as Units
+    from .study.executors import DaskExecutor as DaskExecutor
+    from .study.executors import LocalExecutor as LocalExecutor
     from .study.io import load as load
     from .study.io import read_metadata as read_metadata
     from .study.plot import plot_result as plot_result

@@ -35,6 +35,16 @@ def _positive(text):
     return v
 
 
+def _count(text):
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive whole number")
+    return value
+
+
 def _number(text):
     try:
         v = float(text)
@@ -193,6 +203,38 @@ def _add_run_and_plot(sub: Any) -> None:
         action="store_true",
         help="run a grid larger than the study's [run] max_points (default 1e7 points)",
     )
+    p.add_argument(
+        "--devices",
+        type=_count,
+        help="JAX devices a chunk is split over (default all: one per CPU core, or the "
+        "GPUs); with --executor dask, each local worker's",
+    )
+    scale = p.add_argument_group("scale-out on Dask (pip install 'ndsweep[dask]')")
+    scale.add_argument(
+        "--executor",
+        choices=("local", "dask"),
+        default="local",
+        help="compute the chunks in this process (local, the default) or as Dask tasks",
+    )
+    where = scale.add_mutually_exclusive_group()
+    where.add_argument(
+        "--scheduler", help="address of a running Dask scheduler (tcp://HOST:PORT, tls://...)"
+    )
+    where.add_argument(
+        "--workers",
+        type=_count,
+        help="worker processes of the local Dask cluster started when no --scheduler is "
+        "given (default: one per core)",
+    )
+    scale.add_argument(
+        "--timeout",
+        type=_positive,
+        default=20.0,
+        help="seconds to wait for the scheduler and a first worker (default 20)",
+    )
+    scale.add_argument("--tls-ca-file", help="TLS: the scheduler's CA certificate (PEM)")
+    scale.add_argument("--tls-cert", help="TLS: this client's certificate (PEM)")
+    scale.add_argument("--tls-key", help="TLS: this client's private key (PEM)")
 
     p = sub.add_parser(
         "plot",
@@ -427,16 +469,72 @@ def cmd_discover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _security(args: argparse.Namespace) -> Any:
+    """Dask's TLS settings from the CLI's options (None: Dask's own configuration)."""
+    files = {
+        "--tls-ca-file": args.tls_ca_file,
+        "--tls-cert": args.tls_cert,
+        "--tls-key": args.tls_key,
+    }
+    given = {k: v for k, v in files.items() if v}
+    if not given:
+        return None
+    if args.executor != "dask" or not args.scheduler:
+        raise UserError(f"{next(iter(given))} goes with --executor dask --scheduler tls://...")
+    for flag, path in given.items():
+        if not Path(path).is_file():
+            raise UserError(f"{flag} {path}: no such file")
+    try:
+        from distributed.security import Security
+    except ImportError:
+        from .study.executors import DASK_EXTRA
+
+        raise UserError(f"--executor dask needs Dask: {DASK_EXTRA}") from None
+    return Security(
+        tls_ca_file=args.tls_ca_file,
+        tls_client_cert=args.tls_cert,
+        tls_client_key=args.tls_key,
+        require_encryption=True,
+    )
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.executor == "local" and (args.scheduler or args.workers):
+        raise UserError("--scheduler and --workers go with --executor dask")
+    security = _security(args)
+    if args.executor == "dask":  # its errors are reported here in one line each
+        import logging
+
+        logging.getLogger("distributed").setLevel(logging.CRITICAL)
+    if args.devices is not None and args.executor == "local":
+        from .config import ensure_configured
+
+        ensure_configured(devices=args.devices)  # before JAX starts
+    from .study.executors import make_executor
+    from .study.io import result_files
     from .study.spec import load_study
-    from .study.sweep import run_study
+    from .study.sweep import is_dataset_path, run_study
 
     study = load_study(args.study, yes=args.yes)
+    if args.devices is not None and args.executor == "local":
+        from .config import sweep_devices
+
+        sweep_devices()  # fewer devices than asked for: refused before anything runs
+    executor = make_executor(
+        args.executor,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        devices=args.devices if args.executor == "dask" else None,
+        security=security,
+        timeout=args.timeout,
+    )
     if args.out:
         out = Path(args.out)
+        dataset = is_dataset_path(args.out)
     else:  # the default folder is made; a folder the user names must exist
         out = Path("results") / (Path(args.study).stem + ".parquet")
         out.parent.mkdir(exist_ok=True)
+        dataset = False
     run_study(
         study,
         out,
@@ -446,17 +544,22 @@ def cmd_run(args: argparse.Namespace) -> int:
         force=args.force,
         yes=args.yes,
         load_result=False,  # the result is not held in memory unless it is plotted
+        executor=executor,
+        dataset=dataset,
     )
     import pyarrow.parquet as pq
 
-    result = pq.ParquetFile(out)
-    rows = result.metadata.num_rows
+    rows = 0
     counts: dict[str, int] = {}
-    if "status" in result.schema_arrow.names:  # row group by row group
-        for batch in result.iter_batches(columns=["status"]):
-            for k, v in batch.column(0).to_pandas().value_counts().items():
-                counts[k] = counts.get(k, 0) + int(v)
-    print(f"wrote {out} ({rows} rows" + (f"; status {counts}" if counts else "") + ")")
+    for path in result_files(out):
+        result = pq.ParquetFile(path)
+        rows += result.metadata.num_rows
+        if "status" in result.schema_arrow.names:  # row group by row group
+            for batch in result.iter_batches(columns=["status"]):
+                for k, v in batch.column(0).to_pandas().value_counts().items():
+                    counts[k] = counts.get(k, 0) + int(v)
+    what = "dataset folder " if dataset else ""
+    print(f"wrote {what}{out} ({rows} rows" + (f"; status {counts}" if counts else "") + ")")
     if args.plot:
         from .study.io import load
         from .study.plot import plot_result

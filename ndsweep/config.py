@@ -75,6 +75,7 @@ def configure(
     cpu_devices: int | None = None,
     compile_cache: str | Path | None = DEFAULT_CACHE,
     on_error: Literal["nan", "raise", "off", "breakpoint"] = "nan",
+    devices: int | None = None,
 ) -> None:
     """Configure JAX and equinox for ndsweep, for the whole process.
 
@@ -91,6 +92,10 @@ def configure(
             lane a NaN row with a status (failure is data) and keeps host callbacks out of
             the executables, so they can be cached. Takes effect only before equinox is
             imported.
+        devices: how many of the process's devices (of JAX's default backend: the CPU
+            devices, or the GPUs) a sweep's blocks are split over; default all. On CPU it
+            also sets `cpu_devices` unless that is given. Results are the same, bit for
+            bit, whatever the number.
 
     A setting that can no longer take effect gives one warning. Calling `configure` again
     applies the new settings where they still can.
@@ -100,6 +105,10 @@ def configure(
         >>> ndsweep.configure(cpu_devices=4, compile_cache=None)
     """
     global _applied
+    if devices is not None and not (
+        isinstance(devices, int) and not isinstance(devices, bool) and devices >= 1
+    ):
+        raise ValueError(f"devices must be a positive integer, got {devices!r}")
     _set_on_error(on_error)
     import jax
 
@@ -107,10 +116,9 @@ def configure(
     # Constants stay in the program, as in JAX before 0.8: a stored program (jax.export)
     # cannot take the ones JAX would otherwise hoist out as hidden arguments.
     jax.config.update("jax_embedded_constants_max_bytes", 1 << 30)
-    if cpu_devices is not None or "xla_force_host_platform_device_count" not in os.environ.get(
-        "XLA_FLAGS", ""
-    ):
-        _set_cpu_devices(jax, cpu_devices or os.cpu_count() or 1)
+    forced = "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+    if cpu_devices is not None or devices is not None or not forced:
+        _set_cpu_devices(jax, cpu_devices or devices or os.cpu_count() or 1)
     path = _cache_dir(compile_cache)
     if path is not None:
         jax.config.update("jax_compilation_cache_dir", path)
@@ -121,15 +129,56 @@ def configure(
 
         jax.config.update("jax_compilation_cache_dir", None)
         compilation_cache.reset_cache()  # the cache it had opened is closed
-    _applied = dict(x64=x64, cpu_devices=cpu_devices, compile_cache=path, on_error=on_error)
+    _applied = dict(
+        x64=x64, cpu_devices=cpu_devices, compile_cache=path, on_error=on_error, devices=devices
+    )
 
 
-def ensure_configured() -> None:
+def ensure_configured(devices: int | None = None) -> None:
     """Apply `configure()`'s defaults unless the process has been configured already (an
-    EQX_ON_ERROR set in the environment, e.g. `raise` for debugging, is kept)."""
+    EQX_ON_ERROR set in the environment, e.g. `raise` for debugging, is kept, and so is
+    NDSWEEP_DEVICES, the devices a sweep uses); `devices` (the CLI's --devices) is applied
+    in either case."""
     if _applied is None:
         mode = os.environ.get("EQX_ON_ERROR", "nan")
-        configure(on_error=mode if mode in _ON_ERROR else "nan")  # type: ignore[arg-type]
+        configure(
+            on_error=mode if mode in _ON_ERROR else "nan",  # type: ignore[arg-type]
+            devices=devices or _env_devices(),
+        )
+    elif devices is not None and devices != _applied.get("devices"):
+        configure(**{**_applied, "devices": devices})
+
+
+def _env_devices() -> int | None:
+    """NDSWEEP_DEVICES, the devices a sweep uses (how a Dask worker is told)."""
+    text = os.environ.get("NDSWEEP_DEVICES", "").strip()
+    if not text:
+        return None
+    if not text.isdigit() or int(text) < 1:
+        from .errors import UserError
+
+        raise UserError(f"NDSWEEP_DEVICES={text!r}: expected a positive integer")
+    return int(text)
+
+
+def sweep_devices() -> list:
+    """The devices a sweep's blocks are split over: the first `configure(devices=N)` of
+    JAX's default backend, or all of them.
+
+    **Raises:** `UserError` when the process has fewer devices than asked for."""
+    import jax
+
+    from .errors import UserError
+
+    have = jax.devices()
+    wanted = (_applied or {}).get("devices")
+    if wanted is None:
+        return have
+    if wanted > len(have):
+        raise UserError(
+            f"--devices {wanted}: this process has {len(have)} {have[0].platform} device(s)"
+        )
+    return have[:wanted]
 
 
 def configuration() -> dict | None:

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..config import sweep_devices
 from ..model.groups import Groups
 from ..model.inputs import TorqueInput
 from ..types import Batch
@@ -32,9 +33,19 @@ from .stored import StoredJit, clear
 TRACE_COUNT: collections.Counter[str] = collections.Counter()
 
 
+#: Each device's share of a block is a whole number of these lanes: the float64 values
+#: of one AVX-512 vector. XLA computes an array's tail past its last whole vector with
+#: scalar code, whose transcendental functions round differently; with whole vectors only,
+#: a design's result does not depend on where in a block it falls, so results are the
+#: same, bit for bit, whatever the number of devices, the chunk size or the design's
+#: neighbours.
+LANE_QUANTUM = 8
+
+
 def device_multiple() -> int:
-    """Blocks are rounded up to a multiple of this (the devices a block is split over)."""
-    return len(jax.devices())
+    """Blocks are rounded up to a multiple of this: the devices a block is split over,
+    times `LANE_QUANTUM`."""
+    return len(sweep_devices()) * LANE_QUANTUM
 
 
 def stack(items: Sequence[Any]) -> Any:
@@ -59,7 +70,7 @@ def _sharded(batched: Callable) -> Callable:
     """`batched` with each device running its share of the lanes with its own loops (so
     that a slow lane holds up only its own part of the block); the `StoredJit` that calls
     it splits the block over the devices."""
-    devices = jax.devices()
+    devices = sweep_devices()
     if len(devices) == 1:
         return batched
     mesh = jax.sharding.Mesh(np.array(devices), ("lanes",))
@@ -163,8 +174,8 @@ def _slice(tree: Any, start: int, stop: int) -> Any:
 
 
 def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
-    """The `job` over the batched `args` in blocks of `block` (rounded up to the devices),
-    padded; the results concatenated and cut back to the batch.
+    """The `job` over the batched `args` in blocks of `block` (rounded up to a multiple of
+    `device_multiple()`), padded; the results concatenated and cut back to the batch.
 
     A block is dealt to the devices like cards (device d gets entries d, d + D, ...), so
     that a block's designs, which are neighbours on a grid and alike in cost, and its
@@ -174,8 +185,9 @@ def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     fn = _JOBS[job]
     n = batch_size(args)
-    devices = device_multiple()
-    block = -(-block // devices) * devices
+    multiple = device_multiple()
+    block = -(-block // multiple) * multiple
+    devices = len(sweep_devices())
     deal = np.arange(block).reshape(-1, devices).T.ravel()
     undeal = np.argsort(deal)
     outs = []
@@ -200,10 +212,12 @@ def step_thresholds(
     **Arguments:**
         p: batched groups (every leaf of shape (N,)).
         settings, thresholds: integrator and search settings.
-        block: designs per compiled call (one compile per block size).
+        block: designs per compiled call (one compile per block size), rounded up to
+            a multiple of `device_multiple()`.
         lanes: the search pool's vmapped lanes per device (`ndsweep.engine.pool.
             search_pool`): each lane takes the next run of its design's search, or the
-            next design, as soon as its run ends.
+            next design, as soon as its run ends. A multiple of `LANE_QUANTUM` (8) keeps
+            every design's result independent of its lane, bit for bit.
         pool: False runs one design per lane, each lane's search waiting for the block's
             slowest run at every level (the engine before the pool; same results, bit for
             bit, kept for comparison).
@@ -264,7 +278,8 @@ def run_batch(
         p: batched groups.
         level, horizon: the step level and the horizon of each run.
         settings: integrator settings.
-        block: runs per compiled call; lanes: the pool's vmapped lanes per device.
+        block: runs per compiled call (rounded up as in `step_thresholds`); lanes: the
+            pool's vmapped lanes per device (best a multiple of `LANE_QUANTUM`).
 
     **Returns:** a batched `RunResult` (numpy leaves of leading size N).
     """

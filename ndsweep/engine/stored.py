@@ -40,7 +40,7 @@ import jax
 import numpy as np
 
 from ..atomic import atomic_write_bytes
-from ..config import configuration
+from ..config import configuration, sweep_devices
 from ..errors import NdsweepWarning
 from ..provenance import source_digest, versions
 
@@ -154,7 +154,7 @@ class StoredJit:
         self.needs = needs
 
     def _shardings(self) -> dict:
-        devices = jax.devices()
+        devices = sweep_devices()
         if not self.sharded or len(devices) == 1:
             return {}
         mesh = jax.sharding.Mesh(np.array(devices), ("lanes",))
@@ -162,7 +162,7 @@ class StoredJit:
         return dict(in_shardings=spec, out_shardings=spec)
 
     def _devices(self) -> int:
-        return jax.device_count() if self.sharded else 1
+        return len(sweep_devices()) if self.sharded else 1
 
     def _key(self, args: tuple, static: dict) -> tuple[tuple, Any, list]:
         leaves, tree = jax.tree.flatten(args)

@@ -28,15 +28,30 @@ def write_parquet(df: pd.DataFrame, path: str | Path, meta: dict, **options: Any
     atomic_write_bytes(path, lambda tmp: pq.write_table(table, tmp, **options))
 
 
+#: A dataset folder's schema file (`ndsweep.study.store` writes it; pyarrow's name).
+_COMMON_METADATA = "_common_metadata"
+
+
+def result_files(path: str | Path) -> list[Path]:
+    """The Parquet files of a result: the file itself, or a dataset folder's parts in
+    order."""
+    path = Path(path)
+    return sorted(path.glob("part-*.parquet")) if path.is_dir() else [path]
+
+
 def read_metadata(path: str | Path) -> dict:
-    """ndsweep's metadata of a result file (UserError if it is not ndsweep's)."""
+    """ndsweep's metadata of a result file or dataset folder (UserError if it is not
+    ndsweep's)."""
     path = Path(path)
     if not path.exists():
         raise UserError(f"result file not found: {path}")
+    source = path / _COMMON_METADATA if path.is_dir() else path
+    if path.is_dir() and not source.exists():
+        raise UserError(f"{path}: a folder that is not an ndsweep dataset (no {source.name})")
     try:
-        schema = pq.read_schema(path)
+        schema = pq.read_schema(source)
     except Exception:
-        raise UserError(f"{path}: not a Parquet file") from None
+        raise UserError(f"{source}: not a Parquet file") from None
     raw = (schema.metadata or {}).get(METADATA_KEY)
     if raw is None:
         raise UserError(f"{path}: not an ndsweep result (no ndsweep metadata)")
@@ -44,8 +59,14 @@ def read_metadata(path: str | Path) -> dict:
 
 
 def load(path: str | Path) -> pd.DataFrame:
-    """Load an ndsweep result as a pandas DataFrame; its metadata is in `df.attrs`."""
+    """Load an ndsweep result (a file, or a dataset folder, its parts in order) as a pandas
+    DataFrame; its metadata is in `df.attrs`."""
     meta = read_metadata(path)
-    df = pd.read_parquet(path)
+    path = Path(path)
+    if path.is_dir():
+        tables = [pq.read_table(f) for f in result_files(path)]
+        df = pa.concat_tables(tables).to_pandas()
+    else:
+        df = pd.read_parquet(path)
     df.attrs["ndsweep"] = meta
     return df

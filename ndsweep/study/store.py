@@ -241,16 +241,25 @@ class SweepStore:
                 tmp.unlink()
             for tmp in self.out.parent.glob(f".{self.out.name}.*.tmp"):  # the result's
                 tmp.unlink(missing_ok=True)
+            for pattern in (f".{self.out.name}.tmp-*", f".{self.out.name}.old-*"):  # a dataset's
+                for tmp in self.out.parent.glob(pattern):
+                    shutil.rmtree(tmp, ignore_errors=True)
             for old in self.out.parent.glob(f".{self.dir.name}.done-*"):  # a finished run's
                 shutil.rmtree(old, ignore_errors=True)
             yield [self._verify(i) for i in range(len(self.rows))]
         finally:
             self.release()
 
-    def finish(self, meta: dict, transform: Callable[[pd.DataFrame], pd.DataFrame]) -> None:
-        """Write the result file from the saved chunks, one row group per chunk (so memory
-        stays that of a chunk), each through `transform`; then remove the saved chunks.
-        The saved chunks go only once the result is on disk."""
+    def finish(
+        self,
+        meta: dict,
+        transform: Callable[[pd.DataFrame], pd.DataFrame],
+        folder: bool = False,
+    ) -> None:
+        """Write the result from the saved chunks, one row group per chunk (so memory
+        stays that of a chunk), each through `transform`: one file, or with `folder` a
+        dataset folder of one file per chunk; then remove the saved chunks. The saved
+        chunks go only once the result is on disk."""
         info = json.dumps({"versions": versions(), **meta}).encode()
 
         def chunk(i: int) -> pa.Table:
@@ -262,19 +271,24 @@ class SweepStore:
         schema = _union_schema([chunk(i).schema for i in range(len(self.rows))])
         schema = schema.with_metadata({**(schema.metadata or {}), METADATA_KEY: info})
 
+        def conformed(i: int) -> pa.Table:
+            table = chunk(i)
+            columns = [
+                table.column(f.name) if f.name in table.column_names
+                else pa.nulls(table.num_rows, f.type)
+                for f in schema
+            ]  # fmt: skip
+            return pa.Table.from_arrays(columns, names=schema.names).cast(schema)
+
         def write(tmp: str) -> None:
             with pq.ParquetWriter(tmp, schema) as writer:
                 for i in range(len(self.rows)):
-                    table = chunk(i)
-                    columns = [
-                        table.column(f.name) if f.name in table.column_names
-                        else pa.nulls(table.num_rows, f.type)
-                        for f in schema
-                    ]  # fmt: skip
-                    names = [f.name for f in schema]
-                    writer.write_table(pa.Table.from_arrays(columns, names=names).cast(schema))
+                    writer.write_table(conformed(i))
 
-        atomic_write_bytes(self.out, write)  # durable before the parts go
+        if folder:
+            self._write_dataset(schema, conformed)
+        else:
+            atomic_write_bytes(self.out, write)  # durable before the parts go
         # The folder is renamed away in one step, lock included, while the lock is held:
         # a run starting now finds no folder (and makes its own), never half of this one.
         done = self.dir.with_name(f".{self.dir.name}.done-{os.getpid()}-{secrets.token_hex(4)}")
@@ -284,6 +298,41 @@ class SweepStore:
             self._lock.release()
             self._lock = None
         shutil.rmtree(done, ignore_errors=True)
+
+    def _write_dataset(self, schema: pa.Schema, table: Callable[[int], pa.Table]) -> None:
+        """The result as a dataset folder (`part-NNNNNN.parquet`, one per chunk, each with
+        the whole metadata, and `_common_metadata`), made beside `out` and renamed into
+        place, so that a reader never sees half a dataset."""
+        tmp = self.out.with_name(f".{self.out.name}.tmp-{secrets.token_hex(4)}")
+        tmp.mkdir()
+        try:
+            for i in range(len(self.rows)):
+                path = tmp / dataset_part(i)
+                pq.write_table(table(i), path)
+                with open(path, "rb+") as f:
+                    os.fsync(f.fileno())
+            pq.write_metadata(schema, tmp / COMMON_METADATA)
+            fsync_dir(tmp)
+            old = None
+            if self.out.exists():  # a previous result of this study, checked before
+                old = self.out.with_name(f".{self.out.name}.old-{secrets.token_hex(4)}")
+                os.rename(self.out, old)
+            os.rename(tmp, self.out)
+            fsync_dir(self.out.parent)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+#: A dataset folder's schema file (the union schema with ndsweep's metadata, no rows).
+COMMON_METADATA = "_common_metadata"
+
+
+def dataset_part(i: int) -> str:
+    """The file name of a dataset folder's chunk `i`."""
+    return f"part-{i:06d}.parquet"
 
 
 def _union_schema(schemas: list[pa.Schema]) -> pa.Schema:
@@ -321,16 +370,34 @@ def _writable_folder(out: Path, parent: Path) -> None:
 
 
 def check_output(
-    out: Path, is_previous: bool | None, force: bool, what: str = "a previous result of this study"
+    out: Path,
+    is_previous: bool | None,
+    force: bool,
+    what: str = "a previous result of this study",
+    folder: bool = False,
 ) -> None:
-    """Check an output file's path before anything is computed: its folder exists and is
-    writable, it is not a folder, and an existing file is overwritten only if it is
-    `what` (`is_previous`; None when `out` does not exist) or with `force`."""
+    """Check an output's path before anything is computed: its folder exists and is
+    writable, it is not a folder (or, with `folder`, it is a dataset folder, new or
+    ndsweep's), and an existing output is overwritten only if it is `what` (`is_previous`;
+    None when `out` does not exist) or with `force`."""
     out = Path(out)
-    if out.is_dir():
-        raise UserError(f"{out}: is a folder; give a file name, e.g. {out / 'result.parquet'}")
+    if folder:
+        if out.exists() and not out.is_dir():
+            raise UserError(f"{out}: is a file; a dataset output names a folder")
+        if out.is_dir() and any(out.iterdir()) and not (out / COMMON_METADATA).exists():
+            raise UserError(
+                f"{out}: is a folder with other files in it, not an ndsweep dataset; give "
+                "a new folder, or a file name ending in .parquet"
+            )
+    elif out.is_dir():
+        raise UserError(
+            f"{out}: is a folder; give a file name, e.g. {out / 'result.parquet'}, or end "
+            "the name with / for a dataset folder"
+        )
     _writable_folder(out, out.parent if str(out.parent) else Path("."))
     if out.exists() and not is_previous and not force:
+        if folder and not any(out.iterdir()):
+            return  # an empty folder
         raise UserError(f"{out}: exists and is not {what}; --force overwrites it")
 
 

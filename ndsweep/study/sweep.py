@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
 from tqdm.auto import tqdm
 
 from ..engine.batch import ramp_thresholds, run_batch, step_thresholds
@@ -128,12 +127,12 @@ def fingerprint(study: Study) -> dict:
         "study_sha256": study.digest,
         "cart": meta["cart"],
         "solver": meta["solver"],
-        "runtime": _runtime(),
+        "runtime": runtime(),
         **fingerprint_versions(),
     }
 
 
-def _runtime() -> dict:
+def runtime() -> dict:
     """How this process computes: precision, backend, and what a failed lane gives."""
     import jax
 
@@ -171,14 +170,17 @@ def run_study(
     yes: bool = False,
     load_result: bool = True,
     on_chunk: Callable[[int], None] | None = None,
+    executor: Any = "local",
+    dataset: bool | None = None,
 ) -> pd.DataFrame | None:
     """Run a study: every grid point, chunk by chunk.
 
     **Arguments:**
         study: a `Study`, or the path of a study file.
-        out: the result file (Parquet, written atomically at the end, with the study and
-            the versions in its metadata); None computes in memory only. Finished chunks
-            are kept in `OUT.parts/` until the end.
+        out: the result (Parquet, written atomically at the end, with the study and the
+            versions in its metadata): one file, or a dataset folder of one file per
+            chunk (see `dataset`); None computes in memory only. Finished chunks are kept
+            in `OUT.parts/` until the end.
         resume: continue an interrupted run with the same `out`, redoing only the
             unfinished chunks.
         progress: show a progress bar.
@@ -188,18 +190,28 @@ def run_study(
         load_result: return the result (read back from `out`); False returns None, so
             that a grid larger than memory can be written to a file.
         on_chunk: called with the chunk's number after each chunk is saved.
+        executor: where the chunks are computed: "local" (this process, over its
+            devices), "dask" (a `LocalCluster` of one worker per core), a
+            `ndsweep.DaskExecutor`, or a `distributed.Client` of your own. The result is
+            the same, bit for bit.
+        dataset: write `out` as a dataset folder (True) or one file (False); None decides
+            by the path: a folder when `out` ends with "/" or is an existing folder.
 
     **Returns:** the results as a pandas DataFrame (the README's schema), with the
     metadata in `df.attrs["ndsweep"]` when written to `out`.
 
     **Raises:** `UserError` for a bad study file, an output that cannot or must not be
-    written, a live run on the same `out`, or saved chunks of a run with other inputs.
-    A damaged or foreign saved chunk is computed again, with an `NdsweepWarning`.
+    written, a live run on the same `out`, saved chunks of a run with other inputs, an
+    executor that cannot run (an unreachable scheduler, a worker of another version),
+    or chunks that failed (the others are saved first). A damaged or foreign saved chunk
+    is computed again, with an `NdsweepWarning`.
 
     Example:
         >>> df = ndsweep.run_study("studies/fig7.toml", out="results/fig7.parquet")
         >>> df.pivot_table(index="h_r", columns="K", values="min_torque_Nm")
     """
+    from .executors import make_executor
+
     if not isinstance(study, Study):
         study = load_study(study, yes=yes)
     if not yes:
@@ -211,21 +223,31 @@ def run_study(
         )
     meta = {**_meta(study), "warnings": notes}
     jobs = _jobs(study)
+    runner = make_executor(executor)
     if out is None:
-        frames: list[pd.DataFrame] = []
-        _compute(
-            study, jobs, [False] * len(jobs), lambda i, df: frames.append(df), progress, on_chunk
-        )
-        df = _with_si(study, pd.concat(frames, ignore_index=True))
+        frames: dict[int, pd.DataFrame] = {}
+        with runner:
+            todo = [False] * len(jobs)
+            _compute(study, jobs, todo, frames.__setitem__, progress, on_chunk, runner)
+        df = _with_si(study, pd.concat([frames[i] for i in sorted(frames)], ignore_index=True))
         df.attrs["ndsweep"] = meta
         return df
+    folder = is_dataset_path(out) if dataset is None else dataset
     out = Path(out)
-    check_output(out, is_previous_result(out, study), force)
+    check_output(out, is_previous_result(out, study), force, folder=folder)
     store = SweepStore(out, fingerprint(study), [stop - start for _, start, stop in jobs])
     with store.open(resume, restart) as done:
-        _compute(study, jobs, done, store.save, progress, on_chunk)
-        store.finish(meta, lambda df: _with_si(study, df))
+        if not all(done):
+            with runner:
+                _compute(study, jobs, done, store.save, progress, on_chunk, runner)
+        store.finish(meta, lambda df: _with_si(study, df), folder=folder)
     return load(out) if load_result else None
+
+
+def is_dataset_path(out: str | Path) -> bool:
+    """Whether an output path names a dataset folder: it ends with a slash, or it is an
+    existing folder."""
+    return str(out).endswith(("/", os.sep)) or Path(out).is_dir()
 
 
 def _compute(
@@ -235,19 +257,21 @@ def _compute(
     sink: Callable[[int, pd.DataFrame], None],
     progress: bool,
     on_chunk: Callable[[int], None] | None,
+    runner: Any,
 ) -> None:
-    """Every chunk not `done`, computed and handed to `sink` (typed as it reads back from
-    Parquet) as it finishes."""
+    """Every chunk not `done`, computed by the executor `runner` and handed to `sink`
+    (typed as it reads back from Parquet) as it finishes, in whatever order."""
+    from .executors import Chunk
+
     done_points = sum(stop - start for (_, start, stop), d in zip(jobs, done, strict=True) if d)
     total = study.n_points * len(study.inputs)
+    todo = [Chunk(i, *job) for i, job in enumerate(jobs) if not done[i]]
     with tqdm(
         total=total, unit="pt", disable=not progress, desc=study.title[:30], initial=done_points
     ) as bar:
-        for i, (input_type, start, stop) in enumerate(jobs):
-            if done[i]:
-                continue
-            df = compute_chunk(study, input_type, np.arange(start, stop))
-            sink(i, pa.Table.from_pandas(df, preserve_index=False).to_pandas())
+        for i, table in runner.map(study, todo):
+            sink(i, table.to_pandas())
+            _, start, stop = jobs[i]
             bar.update(stop - start)
             if on_chunk is not None:
                 on_chunk(i)
