@@ -55,12 +55,12 @@ def _set_on_error(on_error: str) -> None:
         )
 
 
-def _set_cpu_devices(jax: Any, n: int) -> None:
+def _set_cpu_devices(jax: Any, n: int, at_least: bool = False) -> None:
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # the backends are initialised already
         have = len(jax.devices("cpu"))
-        if have != n:
+        if have < n or (have != n and not at_least):
             warnings.warn(
                 f"ndsweep.configure(cpu_devices={n}) cannot take effect: JAX was initialised "
                 f"first, with {have} CPU device(s); configure ndsweep before any JAX "
@@ -117,8 +117,12 @@ def configure(
     # cannot take the ones JAX would otherwise hoist out as hidden arguments.
     jax.config.update("jax_embedded_constants_max_bytes", 1 << 30)
     forced = "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
-    if cpu_devices is not None or devices is not None or not forced:
-        _set_cpu_devices(jax, cpu_devices or devices or os.cpu_count() or 1)
+    if cpu_devices is not None:
+        _set_cpu_devices(jax, cpu_devices)
+    elif devices is not None:  # a sweep on N devices: N CPU devices, or more already there
+        _set_cpu_devices(jax, devices, at_least=True)
+    elif not forced:
+        _set_cpu_devices(jax, os.cpu_count() or 1)
     path = _cache_dir(compile_cache)
     if path is not None:
         jax.config.update("jax_compilation_cache_dir", path)

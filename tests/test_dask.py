@@ -31,21 +31,17 @@ from .helpers import CLIMB_STUDY, PAPER_CART, one_line_error
 MAP = CLIMB_STUDY.replace("[0.1, 0.2, 0.3]", "{{linspace = [0.1, 0.32, 12]}}").replace(
     "[0.6, 0.95, 1.2]", "{{linspace = [0.6, 1.2, 8]}}"
 )
-#: Thresholds (the search pool) with points the model flags (a corner that would pull): rows with
-#: a status, never a failed task.
+#: Thresholds (the search pool) with points the model cannot compute (no rest state) or
+#: flags (a corner that would pull): rows with a status, never a failed task. Its solver
+#: and chunks are those of `tests/test_sweep.py`'s failed-points study: one program for both.
 THRESHOLDS = """
 kind = "min_torque"
 title = "dask thresholds"
 [base]
 cart = "{cart}"
 [grid]
-h_r = [0.1, 0.25, 0.4]
+h_r = [0.04, 0.25, 0.4]
 K = [40, 2000]
-[input]
-type = "step"
-[solver]
-horizon_s = 3.0
-bracket = 1.02
 [run]
 chunk_size = 2
 """
@@ -94,7 +90,7 @@ def test_dask_gives_the_local_frame_and_a_dataset_folder(cluster, local, study_f
     out = tmp_path / "thresholds"
     df = run_study(study_files["thresholds"], f"{out}/", progress=False, executor=cluster)
     same(df, local["thresholds"])
-    assert set(df.status) >= {"ok", "corner_separation"}  # bad points are rows
+    assert set(df.status) == {"ok", "no_equilibrium", "corner_separation"}  # bad points: rows
     assert df.attrs["ndsweep"] == local["thresholds"].attrs["ndsweep"]
     # one file per chunk, read alike by pyarrow's dataset and pandas, with the metadata
     parts = sorted(out.glob("part-*.parquet"))
@@ -218,16 +214,19 @@ def test_a_worker_of_another_version_is_refused(cluster, study_files, monkeypatc
     assert cluster.client.run(lambda: 1)  # the shared cluster is still up
 
 
-def test_cli_dask_run_and_its_bad_input(study_files, local, tmp_path, capsys, monkeypatch):
+def test_cli_dask_run_and_its_bad_input(cluster, study_files, local, tmp_path, capsys, monkeypatch):
     out = tmp_path / "map"
     args = ["run", str(study_files["map"]), "--no-progress", "--out", f"{out}/"]
-    assert main([*args, "--executor", "dask", "--workers", "2", "--devices", "2"]) == 0
+    address = cluster.client.scheduler.address  # a running scheduler, as on a cluster
+    assert main([*args, "--executor", "dask", "--scheduler", address]) == 0
     assert "wrote dataset folder" in capsys.readouterr().out
     same(load(out), local["map"])
     bad = [
         (["--workers", "2"], "--executor dask"),
         (["--executor", "dask", "--scheduler", "tcp://127.0.0.1:9", "--timeout", "1"], "reach"),
         (["--executor", "dask", "--workers", "0"], "positive whole number"),
+        (["--executor", "dask", "--scheduler", "tcp://127.0.0.1:9", "--devices", "2"],
+         "NDSWEEP_DEVICES"),
         (["--executor", "dask", "--tls-cert", "c.pem"], "--tls-cert goes with"),
         (["--executor", "dask", "--scheduler", "tls://127.0.0.1:9", "--tls-cert", "no.pem"],
          "no such file"),

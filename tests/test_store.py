@@ -311,6 +311,42 @@ def test_output_checked_before_computing(static_file, tmp_path, capsys):
     assert _run(static_file, notes) == 0 and len(pd.read_parquet(notes)) == 13
 
 
+def test_dataset_folder_output(static_file, tmp_path, capsys):
+    """--out FOLDER/ writes one part per chunk; a previous dataset of the study is replaced
+    whole, a leftover of a killed write is cleared, other folders are refused."""
+    from ndsweep.study.io import load
+
+    single = tmp_path / "single.parquet"
+    assert _run(static_file, single) == 0
+    want = load(single)
+    out = tmp_path / "ds"
+    assert _run(static_file, f"{out}/") == 0
+    assert "wrote dataset folder" in capsys.readouterr().out
+    parts = sorted(p.name for p in out.glob("part-*.parquet"))
+    assert parts == [f"part-{i:06d}.parquet" for i in range(3)]  # 12 points, chunks of 5
+    pd.testing.assert_frame_equal(load(out), want, check_exact=True)
+    assert load(out).attrs["ndsweep"]["study"] == want.attrs["ndsweep"]["study"]
+    # a killed write's temporary folder is cleared; an existing dataset (here named without
+    # the slash: an existing folder) of the same study is replaced, edited study included
+    stale = tmp_path / ".ds.tmp-deadbeef"
+    stale.mkdir()
+    (stale / "part-000000.parquet").write_text("half")
+    static_file.write_text(STATIC.replace("12]", "7]"))
+    assert _run(static_file, out) == 0
+    assert not stale.exists() and len(load(out)) == 7
+    assert sorted(p.name for p in out.glob("part-*.parquet")) == parts[:2]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ds")]
+    # a folder with other files is refused even with --force; a file is not a folder
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    for args in ([f"{mine}/"], [f"{mine}/", "--force"], [f"{single}/"]):
+        assert _run(static_file, *args) == 2
+        err = capsys.readouterr().err
+        assert one_line_error(err), err
+    assert (mine / "notes.txt").read_text() == "keep" and len(list(mine.iterdir())) == 1
+
+
 def test_unwritable_folder_is_refused(static_file, tmp_path, capsys):
     locked = tmp_path / "locked"
     locked.mkdir()

@@ -163,6 +163,11 @@ class DaskExecutor:
     ):
         if scheduler is not None and workers is not None:
             raise UserError("--workers starts a local cluster; it cannot go with --scheduler")
+        if scheduler is not None and devices is not None:
+            raise UserError(
+                "--devices sets a local cluster's workers; a remote worker's devices are set "
+                "by NDSWEEP_DEVICES in its own environment"
+            )
         for what, value in (("--workers", workers), ("--devices", devices)):
             if value is not None and not (
                 isinstance(value, int) and not isinstance(value, bool) and value >= 1
@@ -206,7 +211,8 @@ class DaskExecutor:
             threads_per_worker=1,
             processes=True,
             host="127.0.0.1",  # loopback only: a scheduler runs whatever it is sent
-            dashboard_address=None,
+            dashboard_address=None,  # no dashboard; its HTTP routes (health) on loopback,
+            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},  # on a free port
             silence_logs=logging.ERROR,
             env=env,
         )
