@@ -94,9 +94,7 @@ def test_ramp_thresholds_through_the_pool(cart):
     pooled = ramp_thresholds(p, rate, SOLVER, SEARCH, block=2, lanes=1)
     for i in range(3):
         one = ndsweep.ramp_threshold_jit(_design(p, i), rate[i], SOLVER, SEARCH)
-        # the batch computes in whole vectors (ndsweep.engine.batch.LANE_QUANTUM), the
-        # single design in scalar code: they agree to round-off, not to the bit
-        np.testing.assert_allclose(pooled.torque[i], np.asarray(one.torque), rtol=1e-12)
+        assert np.array_equal(pooled.torque[i], np.asarray(one.torque), equal_nan=True)
         assert pooled.status[i] == int(one.status)
 
 

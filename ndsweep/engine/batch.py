@@ -33,19 +33,21 @@ from .stored import StoredJit, clear
 TRACE_COUNT: collections.Counter[str] = collections.Counter()
 
 
-#: Each device's share of a block is a whole number of these lanes: the float64 values
-#: of one AVX-512 vector. XLA computes an array's tail past its last whole vector with
-#: scalar code, whose transcendental functions round differently; with whole vectors only,
-#: a design's result does not depend on where in a block it falls, so results are the
-#: same, bit for bit, whatever the number of devices, the chunk size or the design's
-#: neighbours.
+#: Each device's share of a block, when it is larger than this, is rounded up to a whole
+#: number of these lanes: the float64 values of one AVX-512 vector. XLA computes an array's
+#: tail past its last whole vector with scalar code, whose transcendental functions round
+#: differently; with whole vectors only, a design's result does not depend on where in a
+#: block it falls, so results are the same, bit for bit, whatever its neighbours and the
+#: chunk size. A share of this size or smaller is all tail (scalar code, one lane as
+#: another) and stays as it is: padding it would cost a small batch several times its
+#: work, since every lane of a vectorised loop runs each step.
 LANE_QUANTUM = 8
 
 
-def device_multiple() -> int:
-    """Blocks are rounded up to a multiple of this: the devices a block is split over,
-    times `LANE_QUANTUM`."""
-    return len(sweep_devices()) * LANE_QUANTUM
+def device_share(block: int) -> int:
+    """How many entries of a block of `block` each device gets (see `LANE_QUANTUM`)."""
+    share = -(-block // len(sweep_devices()))
+    return share if share <= LANE_QUANTUM else -(-share // LANE_QUANTUM) * LANE_QUANTUM
 
 
 def stack(items: Sequence[Any]) -> Any:
@@ -174,8 +176,9 @@ def _slice(tree: Any, start: int, stop: int) -> Any:
 
 
 def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
-    """The `job` over the batched `args` in blocks of `block` (rounded up to a multiple of
-    `device_multiple()`), padded; the results concatenated and cut back to the batch.
+    """The `job` over the batched `args` in blocks of `block` (rounded up to the devices
+    and to whole vectors, `device_share`), padded; the results concatenated and cut back
+    to the batch.
 
     A block is dealt to the devices like cards (device d gets entries d, d + D, ...), so
     that a block's designs, which are neighbours on a grid and alike in cost, and its
@@ -185,9 +188,8 @@ def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     fn = _JOBS[job]
     n = batch_size(args)
-    multiple = device_multiple()
-    block = -(-block // multiple) * multiple
     devices = len(sweep_devices())
+    block = device_share(block) * devices
     deal = np.arange(block).reshape(-1, devices).T.ravel()
     undeal = np.argsort(deal)
     outs = []
@@ -213,7 +215,7 @@ def step_thresholds(
         p: batched groups (every leaf of shape (N,)).
         settings, thresholds: integrator and search settings.
         block: designs per compiled call (one compile per block size), rounded up to
-            a multiple of `device_multiple()`.
+            the devices and to whole vectors (`device_share`).
         lanes: the search pool's vmapped lanes per device (`ndsweep.engine.pool.
             search_pool`): each lane takes the next run of its design's search, or the
             next design, as soon as its run ends. A multiple of `LANE_QUANTUM` (8) keeps
