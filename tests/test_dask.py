@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 
+import jax
 import numpy as np
 import pandas as pd
 import pyarrow.dataset as pads
@@ -17,6 +18,7 @@ import pytest
 import ndsweep
 from ndsweep.cli import main
 from ndsweep.config import configuration, configure
+from ndsweep.engine.batch import step_thresholds
 from ndsweep.errors import UserError
 from ndsweep.study import executors
 from ndsweep.study.executors import DaskExecutor, WorkerMismatch, _dask_task
@@ -25,7 +27,7 @@ from ndsweep.study.spec import Study, load_study
 from ndsweep.study.store import parts_dir
 from ndsweep.study.sweep import run_study
 
-from .helpers import CLIMB_STUDY, PAPER_CART, one_line_error
+from .helpers import CLIMB_STUDY, PAPER_CART, ROOT, one_line_error
 
 #: 24 chunks of 4 points: enough that a fault strikes in the middle of the sweep.
 MAP = CLIMB_STUDY.replace("[0.1, 0.2, 0.3]", "{{linspace = [0.1, 0.32, 12]}}").replace(
@@ -244,19 +246,33 @@ def test_cli_dask_run_and_its_bad_input(cluster, study_files, local, tmp_path, c
     same(load(out), local["map"])
 
 
-def test_one_device_gives_the_frame_of_two(local, study_files):
-    """The climb map over 1 of this process's 2 devices: the same rows, bit for bit."""
+def test_one_device_gives_the_frame_of_two(study_files, tmp_path):
+    """A climb map over 1 of this process's 2 devices and over both: the same rows, bit for
+    bit (chunks of 16: each device's share is whole vectors, 8 or 16 lanes); and the
+    friction model's thresholds (the model whose round-off grows fastest) over 1 and 2
+    devices, with blocks that give each device a share of 40 (one program, shared with
+    tests/test_shipped_results.py's fig7_friction points)."""
+    f = tmp_path / "map16.toml"
+    f.write_text(study_files["map"].read_text().replace("chunk_size = 4", "chunk_size = 16"))
+    study = load_study(ROOT / "studies" / "fig7_friction.toml")
+    index = np.arange(0, study.n_points, 11)  # 12 designs: mu_c 0.8, 1.2, inf; h/r ...
+    p = study.groups_at(study.points(index), index.size)
     applied = configuration()
     assert applied is not None and len(ndsweep.config.sweep_devices()) == 2
+    friction_two = step_thresholds(p, study.settings, study.thresholds, block=80)
+    two = run_study(f, None, progress=False)
     try:
         configure(**{**applied, "devices": 1})
         assert len(ndsweep.config.sweep_devices()) == 1
-        one = run_study(study_files["map"], None, progress=False)
+        one = run_study(f, None, progress=False)
+        friction_one = step_thresholds(p, study.settings, study.thresholds, block=40)
     finally:
         configure(**applied)
-    two = local["map"]
     same(one, two)
     assert np.isfinite(two.t_end).all()
+    for a, b in zip(jax.tree.leaves(friction_one), jax.tree.leaves(friction_two), strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+    assert np.isfinite(friction_two.torque).sum() >= 6  # thresholds, not only failures
 
 
 def test_lost_scheduler_keeps_the_saved_parts_and_resume_finishes(local, study_files, tmp_path):

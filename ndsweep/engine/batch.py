@@ -14,7 +14,7 @@ design, in order.
 from __future__ import annotations
 
 import collections
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -68,21 +68,11 @@ def pad(tree: Any, size: int) -> Any:
     return _take(tree, np.minimum(np.arange(size), n - 1))
 
 
-def _sharded(batched: Callable) -> Callable:
-    """`batched` with each device running its share of the lanes with its own loops (so
-    that a slow lane holds up only its own part of the block); the `StoredJit` that calls
-    it splits the block over the devices."""
-    devices = sweep_devices()
-    if len(devices) == 1:
-        return batched
-    mesh = jax.sharding.Mesh(np.array(devices), ("lanes",))
-    spec = jax.sharding.PartitionSpec("lanes")
-    return jax.shard_map(batched, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-
-
 # The block functions take the horizon as data, so that they compile once per solver and
 # search settings whatever the horizon. Each takes `valid`, which marks the block's padding
-# (the last entries of each device's share), so that the pools do not run it.
+# (the last entries of a device's share), so that the pools do not run it. Each runs one
+# device's share of a block, as a plain program: every device runs the same program (see
+# `_blocks`).
 # (Each imports the integrator only when it is traced: a process that loads stored block
 # functions never imports it.)
 def _step(
@@ -101,7 +91,7 @@ def _step(
         search = StepSearch(solver, thresholds)
         return search_pool(p, horizon, jnp.sum(valid), search, solver, lanes, max(1, lanes // 4))
 
-    return _sharded(pool)(p, horizon, valid)
+    return pool(p, horizon, valid)
 
 
 def _step_vmap(
@@ -113,7 +103,7 @@ def _step_vmap(
         TRACE_COUNT["step_thresholds_vmap"] += 1
         return min_climb_torque(p, solver, thresholds, horizon)
 
-    return _sharded(lambda p, horizon, valid: jax.vmap(one)(p, horizon))(p, horizon, valid)
+    return jax.vmap(one)(p, horizon)
 
 
 def _ramp(
@@ -135,7 +125,7 @@ def _ramp(
         runs = simulate_pool(p, ramps, horizon, solver, lanes, jnp.sum(valid))
         return jax.vmap(lambda r: ramp_result(r, solver))(runs)
 
-    return _sharded(pool)(p, rate, horizon, valid)
+    return pool(p, rate, horizon, valid)
 
 
 def _run(
@@ -150,14 +140,14 @@ def _run(
         levels = TorqueInput(level, jnp.zeros_like(level), jnp.full_like(level, jnp.inf))
         return simulate_pool(p, levels, horizon, solver, lanes, jnp.sum(valid))
 
-    return _sharded(pool)(p, level, horizon, valid)
+    return pool(p, level, horizon, valid)
 
 
 #: What the block functions import when they are traced.
 _NEEDS = ("ndsweep.engine.pool", "ndsweep.engine.thresholds")
 
 _JOBS = {
-    name: StoredJit(name, fn, sharded=True, needs=_NEEDS)
+    name: StoredJit(name, fn, needs=_NEEDS)
     for name, fn in (
         ("step_thresholds", _step),
         ("step_thresholds_vmap", _step_vmap),
@@ -182,22 +172,35 @@ def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
 
     A block is dealt to the devices like cards (device d gets entries d, d + D, ...), so
     that a block's designs, which are neighbours on a grid and alike in cost, and its
-    padding are shared evenly."""
+    padding are shared evenly. Each device runs its share with the same plain program
+    (one compile per share size), all dispatched before any result is awaited, so the
+    devices compute side by side and a slow lane holds up only its own device. (One SPMD
+    program over all the devices, `shard_map`, would be compiled differently for each
+    device count, and the friction model's results would then depend on it in the last
+    bits; the plain program's do not depend on the share size.)"""
     for name, value in (("block", block), *((k, static[k]) for k in ("lanes",) if k in static)):
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     fn = _JOBS[job]
     n = batch_size(args)
-    devices = len(sweep_devices())
-    block = device_share(block) * devices
-    deal = np.arange(block).reshape(-1, devices).T.ravel()
-    undeal = np.argsort(deal)
+    devices = sweep_devices()
+    block = device_share(block) * len(devices)
+    deal = np.arange(block).reshape(-1, len(devices)).T  # (device, its share)
     outs = []
+    undeal = np.argsort(deal.ravel())
     for start in range(0, n, block):
         part = _slice(args, start, start + block)
-        valid = np.arange(block) < batch_size(part)
-        out = fn(*_take(pad(part, block), deal), valid[deal], **static)
-        outs.append(_slice(_take(jax.device_get(out), undeal), 0, batch_size(part)))
+        size = batch_size(part)
+        valid = np.arange(block) < size
+        part = pad(part, block)
+        # a device whose share is all padding (a small batch) is not called: its rows
+        # are the first device's, cut away below with the rest of the padding
+        busy = [d for d in range(len(devices)) if valid[deal[d]].any()]
+        shares = [(*_take(part, deal[d]), valid[deal[d]]) for d in busy]
+        results = jax.device_get(fn.each(shares, [devices[d] for d in busy], **static))
+        results += [results[0]] * (len(devices) - len(busy))
+        out = jax.tree.map(lambda *xs: np.concatenate(xs), *results)
+        outs.append(_slice(_take(out, undeal), 0, size))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
 
 

@@ -11,7 +11,7 @@ serialised module is written next to JAX's compilation cache; a later process lo
 The key of a stored module is everything that could change what it computes:
 - the entry point's name and its static arguments (the solver and search settings);
 - the structure, shapes and dtypes of its array arguments;
-- the devices a batch is split over, and the platform;
+- the platform (each device runs the same program: a batch's share of one device);
 - the runtime: x64, equinox's error mode, the versions of ndsweep and of the packages it
   computes with, and a hash of ndsweep's source (an edited installation never loads a
   module traced from other code).
@@ -40,7 +40,7 @@ import jax
 import numpy as np
 
 from ..atomic import atomic_write_bytes
-from ..config import configuration, sweep_devices
+from ..config import configuration
 from ..errors import NdsweepWarning
 from ..provenance import source_digest, versions
 
@@ -137,39 +137,24 @@ class StoredJit:
     """`fn` jitted, and exported to the store on its first call for each key.
 
     Called as `stored(*args, **static)`: `args` are pytrees of arrays (or numbers), `static`
-    the hashable arguments it specialises on. With `sharded`, every argument and result
-    has a leading batch axis, which is split over the process's devices (`fn` then runs
-    under `jax.shard_map`, see `ndsweep.engine.batch`).
+    the hashable arguments it specialises on. It runs on the device its arguments are on
+    (`ndsweep.engine.batch` puts each device's share of a block there).
 
     `needs` names the modules `fn` imports lazily (so that loading a stored program does
     not import them); they are imported before `fn` is traced, never during the trace,
     where the arrays a module makes at import would become the trace's values."""
 
-    def __init__(
-        self, name: str, fn: Callable, *, sharded: bool = False, needs: tuple[str, ...] = ()
-    ):
+    def __init__(self, name: str, fn: Callable, *, needs: tuple[str, ...] = ()):
         self.name = name
         self.fn = fn
-        self.sharded = sharded
         self.needs = needs
-
-    def _shardings(self) -> dict:
-        devices = sweep_devices()
-        if not self.sharded or len(devices) == 1:
-            return {}
-        mesh = jax.sharding.Mesh(np.array(devices), ("lanes",))
-        spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("lanes"))
-        return dict(in_shardings=spec, out_shardings=spec)
-
-    def _devices(self) -> int:
-        return len(sweep_devices()) if self.sharded else 1
 
     def _key(self, args: tuple, static: dict) -> tuple[tuple, Any, list]:
         leaves, tree = jax.tree.flatten(args)
         leaves = [_as_array(x) for x in leaves]
         avals = tuple((x.shape, x.dtype.str) for x in leaves)
         return (
-            (self.name, tuple(sorted(static.items())), tree, avals, self._devices()),
+            (self.name, tuple(sorted(static.items())), tree, avals),
             tree,
             leaves,
         )
@@ -181,31 +166,43 @@ class StoredJit:
 
     def __call__(self, *args: Any, **static: Any) -> Any:
         key, tree, leaves = self._key(args, static)
+        return self._run(key, tree, leaves, static)(leaves)
+
+    def _run(self, key: tuple, tree: Any, leaves: list, static: dict) -> Callable:
         run = _loaded.get(key)
         if run is None:
             run = self._prepare(key, tree, leaves, static)
             _loaded[key] = run
-        return run(leaves)
+        return run
+
+    def each(self, shares: list[tuple], devices: list, **static: Any) -> list:
+        """The program on every share of arguments (each a tuple of arrays of the same
+        shapes), share i on device i: all dispatched before any result is awaited, so the
+        devices compute side by side. Returns the results (on their devices)."""
+        key, tree, first = self._key(shares[0], static)
+        run = self._run(key, tree, first, static)
+        outs = []
+        for share, device in zip(shares, devices, strict=True):
+            leaves = first if share is shares[0] else [_as_array(x) for x in jax.tree.leaves(share)]
+            outs.append(run(jax.device_put(leaves, device)))
+        return outs
 
     def _file(self, key: tuple) -> Path | None:
         folder = store_dir()
-        name, static, tree, avals, devices = key
+        name, static, tree, avals = key
         if folder is None or not _storable(tree):
             return None
         types = [f"{t.__module__}.{t.__qualname__}" for t in _node_types(tree)]
-        text = json.dumps(
-            [name, repr(static), str(tree), types, avals, devices, runtime()], sort_keys=True
-        )
+        text = json.dumps([name, repr(static), str(tree), types, avals, runtime()], sort_keys=True)
         return folder / f"{name}-{hashlib.sha256(text.encode()).hexdigest()[:32]}{SUFFIX}"
 
     def _prepare(self, key: tuple, tree: Any, leaves: list, static: dict) -> Callable:
-        shardings = self._shardings()
         path = self._file(key)
         if path is not None and path.exists():
             loaded = self._load(path)
             if loaded is not None:
                 exported, out_tree = loaded
-                call = jax.jit(exported.call, **shardings)
+                call = jax.jit(exported.call)
                 return lambda xs: out_tree.unflatten(call(*xs))
         for module in self.needs:
             importlib.import_module(module)
@@ -217,7 +214,7 @@ class StoredJit:
             out_trees.append(out_tree)
             return out_leaves
 
-        jitted = jax.jit(flat, **shardings)
+        jitted = jax.jit(flat)
         if path is None:  # no store: a plain jit, traced on its first call
             return lambda xs: _plain_call(jitted, out_trees, xs)
         shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
@@ -244,7 +241,7 @@ class StoredJit:
             )
         # The process that stores a module runs it the way a later one will, so that both
         # compile the same program and share the compilation cache's entry.
-        call = jax.jit(exported.call, **shardings)
+        call = jax.jit(exported.call)
         return lambda xs: out_tree.unflatten(call(*xs))
 
     def _load(self, path: Path) -> tuple | None:
