@@ -78,19 +78,18 @@ def main() -> dict:
             t_start = time.perf_counter() - t
             ndsweep.run_study(small, progress=False, executor=ex)  # each worker loads it
             ndsweep.run_study(static, progress=False, executor=ex)
-            mem: list[dict] = []
+            t = time.perf_counter()  # the same output as the local side: one file
+            dask = ndsweep.run_study(big, d / "dask.parquet", progress=False, executor=ex)
+            t_dask = time.perf_counter() - t
+            t = time.perf_counter()
+            ndsweep.run_study(static, d / "s-dask.parquet", progress=False, executor=ex)
+            t_static_dask = time.perf_counter() - t
+            mem: list[dict] = []  # in a run of its own: sampling costs a round trip a chunk
 
             def sample(i: int) -> None:
                 mem.append(ex.client.run(_rss))
 
-            t = time.perf_counter()
-            dask = ndsweep.run_study(
-                big, f"{d / 'dask'}/", progress=False, executor=ex, on_chunk=sample
-            )
-            t_dask = time.perf_counter() - t
-            t = time.perf_counter()
-            ndsweep.run_study(static, f"{d / 's-dask'}/", progress=False, executor=ex)
-            t_static_dask = time.perf_counter() - t
+            ndsweep.run_study(big, f"{d / 'mem'}/", progress=False, executor=ex, on_chunk=sample)
         pd.testing.assert_frame_equal(local, dask, check_exact=True)  # before any figure
         n_chunks, n_static = -(-len(local) // 4096), 200
         per_worker = {w: [m[w] for m in mem if w in m] for w in mem[0]}

@@ -487,9 +487,9 @@ def _security(args: argparse.Namespace) -> Any:
     try:
         from distributed.security import Security
     except ImportError:
-        from .study.executors import DASK_EXTRA
+        from .study.executors import dask_missing
 
-        raise UserError(f"--executor dask needs Dask: {DASK_EXTRA}") from None
+        raise dask_missing() from None
     return Security(
         tls_ca_file=args.tls_ca_file,
         tls_client_cert=args.tls_cert,
@@ -499,8 +499,10 @@ def _security(args: argparse.Namespace) -> Any:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    if args.executor == "local" and (args.scheduler or args.workers):
-        raise UserError("--scheduler and --workers go with --executor dask")
+    if args.executor == "local" and (args.scheduler or args.workers):  # before JAX starts
+        from .study.executors import make_executor
+
+        make_executor("local", args.scheduler, args.workers)  # refuses them
     security = _security(args)
     if args.executor == "dask":  # its errors are reported here in one line each
         import logging

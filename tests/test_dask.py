@@ -21,7 +21,7 @@ from ndsweep.config import configuration, configure
 from ndsweep.engine.batch import step_thresholds
 from ndsweep.errors import UserError
 from ndsweep.study import executors
-from ndsweep.study.executors import DaskExecutor, WorkerMismatch, _dask_task
+from ndsweep.study.executors import Chunk, DaskExecutor, WorkerMismatch, _dask_task
 from ndsweep.study.io import load, read_metadata
 from ndsweep.study.spec import Study, load_study
 from ndsweep.study.store import parts_dir
@@ -208,11 +208,15 @@ def test_a_worker_of_another_version_is_refused(cluster, study_files, monkeypatc
     msg = str(err.value)
     assert f"runs ndsweep {ours}" in msg and "client runs ndsweep 9.9.9" in msg
     assert "Dask worker tcp://127.0.0.1:" in msg
-    # a task reaching a worker that differs (one that joined later) refuses to run
+    # a task reaching a worker that differs (one that joined later) refuses to run there,
+    # and the sweep stops with the same line
+    study = load_study(study_files["map"])
+    with pytest.raises(UserError, match=f"runs ndsweep {ours} .*client runs ndsweep 9.9.9"):
+        list(cluster.map(study, [Chunk(0, "step", 0, 4)]))
     other = executors.identity()
     monkeypatch.undo()
     with pytest.raises(WorkerMismatch, match="client runs ndsweep 9.9.9"):
-        _dask_task(load_study(study_files["map"]), "step", 0, 4, other)
+        _dask_task(study, "step", 0, 4, other)
     assert cluster.client.run(lambda: 1)  # the shared cluster is still up
 
 
@@ -239,9 +243,11 @@ def test_cli_dask_run_and_its_bad_input(cluster, study_files, local, tmp_path, c
         err = capsys.readouterr().err
         assert one_line_error(err) and needle in err, (extra, err)
     monkeypatch.setitem(sys.modules, "distributed", None)  # the extra is not installed
-    assert main([*args, "--executor", "dask"]) == 2
+    fresh = tmp_path / "fresh"
+    assert main([*args[:-1], f"{fresh}/", "--executor", "dask"]) == 2
     err = capsys.readouterr().err
     assert one_line_error(err) and "pip install 'ndsweep[dask]'" in err
+    assert not fresh.exists() and not parts_dir(fresh).exists()  # refused before anything
     assert sorted(p.name for p in out.iterdir()) == before  # nothing written is lost
     same(load(out), local["map"])
 
@@ -249,8 +255,8 @@ def test_cli_dask_run_and_its_bad_input(cluster, study_files, local, tmp_path, c
 def test_one_device_gives_the_frame_of_two(study_files, tmp_path):
     """A climb map over 1 of this process's 2 devices and over both: the same rows, bit for
     bit (chunks of 16: each device's share is whole vectors, 8 or 16 lanes); and the
-    friction model's thresholds (the model whose round-off grows fastest) over 1 and 2
-    devices, with blocks that give each device a share of 40 (one program, shared with
+    friction model's thresholds (the model whose round-off grows fastest) in blocks of 80
+    over 1 and 2 devices (shares of 80 and 40: the 40 shared with
     tests/test_shipped_results.py's fig7_friction points)."""
     f = tmp_path / "map16.toml"
     f.write_text(study_files["map"].read_text().replace("chunk_size = 4", "chunk_size = 16"))
@@ -265,7 +271,7 @@ def test_one_device_gives_the_frame_of_two(study_files, tmp_path):
         configure(**{**applied, "devices": 1})
         assert len(ndsweep.config.sweep_devices()) == 1
         one = run_study(f, None, progress=False)
-        friction_one = step_thresholds(p, study.settings, study.thresholds, block=40)
+        friction_one = step_thresholds(p, study.settings, study.thresholds, block=80)
     finally:
         configure(**applied)
     same(one, two)

@@ -20,9 +20,11 @@ would not be those of the client's fingerprint; the run stops with both named.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import os
 import secrets
+import sys
 from collections.abc import Iterable, Iterator
 from concurrent.futures import CancelledError
 from typing import Any, NamedTuple
@@ -190,7 +192,7 @@ class DaskExecutor:
         try:
             import distributed
         except ImportError:
-            raise UserError(f"--executor dask needs Dask: {DASK_EXTRA}") from None
+            raise dask_missing() from None
         return distributed
 
     def _local_cluster(self, distributed: Any) -> Any:
@@ -206,27 +208,30 @@ class DaskExecutor:
         else:  # the client's compilation cache and stored programs, shared on this machine
             env["NDSWEEP_CACHE_DIR"] = str(cache)
         env["EQX_ON_ERROR"] = os.environ.get("EQX_ON_ERROR", applied.get("on_error") or "nan")
-        return distributed.LocalCluster(
-            n_workers=n,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",  # loopback only: a scheduler runs whatever it is sent
-            dashboard_address=None,  # no dashboard; its HTTP routes (health) on loopback,
-            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},  # on a free port
-            silence_logs=logging.ERROR,
-            env=env,
-        )
+        # in the environment while the workers are spawned too: a worker sets up ndsweep
+        # while it starts (a main module that imports it), before Dask applies `env`
+        with _environ(env):
+            return distributed.LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",  # loopback only: a scheduler runs whatever it is sent
+                dashboard_address=None,  # no dashboard; its HTTP routes (health) on loopback,
+                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},  # on a free port
+                silence_logs=logging.ERROR,
+                env=env,
+            )
 
     def __enter__(self) -> DaskExecutor:
-        self._depth += 1
-        if self._depth > 1:  # one cluster for several studies: `with ex:` around them
+        if self._depth > 0:  # one cluster for several studies: `with ex:` around them
+            self._depth += 1
             return self
         distributed = self._distributed()
-        if self.client is None:
-            if self.scheduler is None:
+        try:
+            if self.client is None and self.scheduler is None:
                 self._cluster = self._local_cluster(distributed)
                 self.client = distributed.Client(self._cluster, set_as_default=False)
-            else:
+            elif self.client is None:
                 try:
                     self.client = distributed.Client(
                         self.scheduler,
@@ -237,9 +242,9 @@ class DaskExecutor:
                 except (OSError, TimeoutError, ValueError) as err:
                     raise UserError(
                         f"--scheduler {self.scheduler}: cannot reach the Dask scheduler "
-                        f"({str(err).splitlines()[0] if str(err) else type(err).__name__})"
+                        f"({_first_line(err)})"
                     ) from None
-        try:
+            self._depth = 1
             self._check_workers()
         except BaseException:
             self._depth = 1
@@ -321,32 +326,53 @@ class DaskExecutor:
                 c = futures[future]
                 if future.status == "cancelled":
                     raise _lost(self.scheduler, len(pending), len(futures))
-                try:  # a result lost with its worker is computed again by Dask
-                    table = future.result()
-                except WorkerMismatch as err:
-                    raise UserError(str(err)) from None
-                except lost:
-                    raise
-                except Exception as err:  # the task raised (after its retries)
-                    failed.append((c, err))
+                if future.status == "error":  # the task raised (after its retries)
+                    error = future.exception()
+                    if isinstance(error, WorkerMismatch):
+                        raise UserError(str(error))
+                    failed.append((c, error))
                 else:
-                    yield c.number, table
+                    try:  # a result lost with its worker is computed again by Dask
+                        table = future.result()
+                    except WorkerMismatch as err:
+                        raise UserError(str(err)) from None
+                    except lost:
+                        if client.status != "running":
+                            raise
+                        failed.append((c, sys.exc_info()[1]))  # type: ignore[arg-type]
+                    except Exception as err:  # it raised when it ran again
+                        failed.append((c, err))
+                    else:
+                        yield c.number, table
                 pending.discard(future)
                 future.release()
         except lost as err:
             raise _lost(self.scheduler, len(pending), len(futures)) from err
         finally:
-            for future in pending:
-                future.cancel()
+            if pending:  # one request; a client already closed has nothing to cancel
+                try:
+                    client.cancel(list(pending))
+                except Exception:
+                    pass
         if failed:
             c, first = failed[0]
             more = f" (and {len(failed) - 1} more chunks)" if len(failed) > 1 else ""
             raise UserError(
                 f"chunk {c.number} ({c.input_type} input, grid points {c.start} to "
                 f"{c.stop - 1}) failed on Dask{more}: {type(first).__name__}: "
-                f"{str(first).splitlines()[0] if str(first) else ''}; the other chunks are "
+                f"{_first_line(first)}; the other chunks are "
                 "saved, rerun with --resume to redo the failed ones"
             )
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err)
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def dask_missing() -> UserError:
+    """The error for `--executor dask` without Dask installed."""
+    return UserError(f"--executor dask needs Dask: {DASK_EXTRA}")
 
 
 def _lost(scheduler: str | None, left: int, total: int) -> UserError:
@@ -355,6 +381,21 @@ def _lost(scheduler: str | None, left: int, total: int) -> UserError:
         f"lost the Dask scheduler ({where}) with {left} of {total} chunks still "
         "to come; the chunks saved so far are kept: rerun with --resume to finish"
     )
+
+
+@contextlib.contextmanager
+def _environ(values: dict[str, str]) -> Iterator[None]:
+    """`values` in os.environ for the block, then the environment as it was."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def make_executor(
@@ -372,7 +413,9 @@ def make_executor(
             raise UserError("--scheduler and --workers go with --executor dask")
         return LocalExecutor()
     if executor == "dask":
-        return DaskExecutor(scheduler, workers, devices=devices, security=security, timeout=timeout)
+        ex = DaskExecutor(scheduler, workers, devices=devices, security=security, timeout=timeout)
+        ex._distributed()  # Dask missing: refused before anything is written
+        return ex
     if isinstance(executor, LocalExecutor | DaskExecutor):
         return executor
     if type(executor).__name__ == "Client" and hasattr(executor, "submit"):

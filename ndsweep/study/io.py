@@ -28,15 +28,24 @@ def write_parquet(df: pd.DataFrame, path: str | Path, meta: dict, **options: Any
     atomic_write_bytes(path, lambda tmp: pq.write_table(table, tmp, **options))
 
 
-#: A dataset folder's schema file (`ndsweep.study.store` writes it; pyarrow's name).
-_COMMON_METADATA = "_common_metadata"
+#: A dataset folder's schema file (the union schema with ndsweep's metadata, no rows;
+#: pyarrow's name for it).
+COMMON_METADATA = "_common_metadata"
+
+
+def dataset_part(i: int) -> str:
+    """The file name of a dataset folder's chunk `i`."""
+    return f"part-{i:06d}.parquet"
 
 
 def result_files(path: str | Path) -> list[Path]:
     """The Parquet files of a result: the file itself, or a dataset folder's parts in
-    order."""
+    chunk order (by number: a millionth chunk has seven digits)."""
     path = Path(path)
-    return sorted(path.glob("part-*.parquet")) if path.is_dir() else [path]
+    if not path.is_dir():
+        return [path]
+    parts = [(f.name[len("part-") : -len(".parquet")], f) for f in path.glob("part-*.parquet")]
+    return [f for n, f in sorted((int(n), f) for n, f in parts if n.isdigit())]
 
 
 def read_metadata(path: str | Path) -> dict:
@@ -45,7 +54,7 @@ def read_metadata(path: str | Path) -> dict:
     path = Path(path)
     if not path.exists():
         raise UserError(f"result file not found: {path}")
-    source = path / _COMMON_METADATA if path.is_dir() else path
+    source = path / COMMON_METADATA if path.is_dir() else path
     if path.is_dir() and not source.exists():
         raise UserError(f"{path}: a folder that is not an ndsweep dataset (no {source.name})")
     try:

@@ -41,7 +41,7 @@ import pyarrow.parquet as pq
 from ..atomic import atomic_write_bytes, atomic_write_text, fsync_dir
 from ..errors import NdsweepWarning, UserError
 from ..provenance import source_digest, versions
-from .io import METADATA_KEY, write_parquet
+from .io import COMMON_METADATA, METADATA_KEY, dataset_part, write_parquet
 
 _LOCK, _OWNER, _MANIFEST = "lock", "owner.json", "manifest.json"
 FORMAT = 2  # of the store's files; a store of another format is not resumed
@@ -307,11 +307,11 @@ class SweepStore:
         tmp.mkdir()
         try:
             for i in range(len(self.rows)):
-                path = tmp / dataset_part(i)
-                pq.write_table(table(i), path)
+                pq.write_table(table(i), tmp / dataset_part(i))
+            pq.write_metadata(schema, tmp / COMMON_METADATA)
+            for path in tmp.iterdir():  # durable before the folder is renamed into place
                 with open(path, "rb+") as f:
                     os.fsync(f.fileno())
-            pq.write_metadata(schema, tmp / COMMON_METADATA)
             fsync_dir(tmp)
             old = None
             if self.out.exists():  # a previous result of this study, checked before
@@ -324,15 +324,6 @@ class SweepStore:
             raise
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-
-
-#: A dataset folder's schema file (the union schema with ndsweep's metadata, no rows).
-COMMON_METADATA = "_common_metadata"
-
-
-def dataset_part(i: int) -> str:
-    """The file name of a dataset folder's chunk `i`."""
-    return f"part-{i:06d}.parquet"
 
 
 def _union_schema(schemas: list[pa.Schema]) -> pa.Schema:

@@ -8,6 +8,7 @@ chunks it has.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import warnings
@@ -269,12 +270,14 @@ def _compute(
     with tqdm(
         total=total, unit="pt", disable=not progress, desc=study.title[:30], initial=done_points
     ) as bar:
-        for i, table in runner.map(study, todo):
-            sink(i, table.to_pandas())
-            _, start, stop = jobs[i]
-            bar.update(stop - start)
-            if on_chunk is not None:
-                on_chunk(i)
+        # closed at once if the sink raises or on Ctrl-C: the executor cancels its tasks
+        with contextlib.closing(runner.map(study, todo)) as results:
+            for i, table in results:
+                sink(i, table.to_pandas())
+                _, start, stop = jobs[i]
+                bar.update(stop - start)
+                if on_chunk is not None:
+                    on_chunk(i)
 
 
 def _with_si(study: Study, df: pd.DataFrame) -> pd.DataFrame:
