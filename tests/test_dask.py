@@ -252,9 +252,10 @@ def test_cli_dask_run_and_its_bad_input(cluster, study_files, local, tmp_path, c
     same(load(out), local["map"])
 
 
-def test_one_device_gives_the_frame_of_two(study_files, tmp_path):
+def test_one_device_gives_the_frame_of_two(study_files, local, tmp_path):
     """A climb map over 1 of this process's 2 devices and over both: the same rows, bit for
-    bit (chunks of 16: each device's share is whole vectors, 8 or 16 lanes); and the
+    bit (chunks of 16: each device's share is whole vectors, 8 or 16 lanes; chunks of 4: one
+    device's share of 4 either way, a block under 16 never being split); and the
     friction model's thresholds (the model whose round-off grows fastest) in blocks of 80
     over 1 and 2 devices (shares of 80 and 40: the 40 shared with
     tests/test_shipped_results.py's fig7_friction points)."""
@@ -271,10 +272,12 @@ def test_one_device_gives_the_frame_of_two(study_files, tmp_path):
         configure(**{**applied, "devices": 1})
         assert len(ndsweep.config.sweep_devices()) == 1
         one = run_study(f, None, progress=False)
+        tiny = run_study(study_files["map"], None, progress=False)  # chunks of 4: one device
         friction_one = step_thresholds(p, study.settings, study.thresholds, block=80)
     finally:
         configure(**applied)
     same(one, two)
+    same(tiny, local["map"])
     assert np.isfinite(two.t_end).all()
     for a, b in zip(jax.tree.leaves(friction_one), jax.tree.leaves(friction_two), strict=True):
         assert np.array_equal(a, b, equal_nan=True)

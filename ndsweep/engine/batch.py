@@ -44,9 +44,19 @@ TRACE_COUNT: collections.Counter[str] = collections.Counter()
 LANE_QUANTUM = 8
 
 
+def block_devices(block: int) -> list:
+    """The devices a block of `block` entries is split over: as many of the sweep's as
+    give each a share of at least `LANE_QUANTUM` (at least one). A block of under 16 runs
+    on one device whatever the device count, so that a share under 8, computed partly in
+    scalar code, is the same share on every machine: results never depend on the number
+    of devices."""
+    devices = sweep_devices()
+    return devices[: max(1, min(len(devices), block // LANE_QUANTUM))]
+
+
 def device_share(block: int) -> int:
     """How many entries of a block of `block` each device gets (see `LANE_QUANTUM`)."""
-    share = -(-block // len(sweep_devices()))
+    share = -(-block // len(block_devices(block)))
     return share if share <= LANE_QUANTUM else -(-share // LANE_QUANTUM) * LANE_QUANTUM
 
 
@@ -184,7 +194,7 @@ def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     fn = _JOBS[job]
     n = batch_size(args)
-    devices = sweep_devices()
+    devices = block_devices(block)
     block = device_share(block) * len(devices)
     deal = np.arange(block).reshape(-1, len(devices)).T  # (device, its share)
     outs = []
