@@ -301,3 +301,51 @@ def test_lost_scheduler_keeps_the_saved_parts_and_resume_finishes(local, study_f
     df = run_study(study_files["map"], out, resume=True, progress=False, on_chunk=redone.append)
     assert len(redone) == 24 - saved
     same(df, local["map"])
+
+
+def _self_signed(folder):
+    """A CA-less self-signed certificate for 127.0.0.1 (its own CA), made with openssl."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    cert, key = folder / "cert.pem", folder / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+         "-keyout", str(key), "-out", str(cert), "-subj", "/CN=127.0.0.1",
+         "-addext", "subjectAltName=IP:127.0.0.1"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    return cert, key
+
+
+def test_a_tls_scheduler(study_files, local, tmp_path, capsys):
+    """A scheduler that requires TLS: the run with the CLI's TLS files gives the local
+    frame; without them, one line and exit 2."""
+    import distributed
+    from distributed.security import Security
+
+    cert, key = _self_signed(tmp_path)
+    files = dict(tls_ca_file=str(cert), require_encryption=True)
+    roles = ("scheduler", "worker", "client")
+    security = Security(
+        **files,
+        **{f"tls_{r}_cert": str(cert) for r in roles},
+        **{f"tls_{r}_key": str(key) for r in roles},
+    )
+    with distributed.LocalCluster(
+        n_workers=1, processes=False, protocol="tls", host="127.0.0.1",
+        dashboard_address=None, security=security,
+    ) as tls_cluster:  # fmt: skip
+        address = tls_cluster.scheduler_address
+        assert address.startswith("tls://127.0.0.1:")
+        out = tmp_path / "map.parquet"
+        args = ["run", str(study_files["map"]), "--no-progress", "--out", str(out)]
+        dask = ["--executor", "dask", "--scheduler", address, "--timeout", "5"]
+        tls = ["--tls-ca-file", str(cert), "--tls-cert", str(cert), "--tls-key", str(key)]
+        assert main([*args, *dask, *tls]) == 0
+        same(load(out), local["map"])
+        assert main([*args, *dask]) == 2  # no TLS files: refused by the scheduler
+        err = capsys.readouterr().err
+        assert one_line_error(err) and address in err, err

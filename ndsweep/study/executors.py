@@ -239,10 +239,13 @@ class DaskExecutor:
                         security=self.security,
                         set_as_default=False,
                     )
-                except (OSError, TimeoutError, ValueError) as err:
+                except (OSError, TimeoutError, ValueError, TypeError) as err:
+                    hint = ""
+                    if str(self.scheduler).startswith("tls://") and self.security is None:
+                        hint = "; a tls:// scheduler needs --tls-ca-file, --tls-cert, --tls-key"
                     raise UserError(
                         f"--scheduler {self.scheduler}: cannot reach the Dask scheduler "
-                        f"({_first_line(err)})"
+                        f"({_first_line(err)}){hint}"
                     ) from None
             self._depth = 1
             self._check_workers()
