@@ -499,11 +499,17 @@ def _security(args: argparse.Namespace) -> Any:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    if args.executor == "local" and (args.scheduler or args.workers):  # before JAX starts
-        from .study.executors import make_executor
+    from .study.executors import make_executor
 
-        make_executor("local", args.scheduler, args.workers)  # refuses them
     security = _security(args)
+    executor = make_executor(  # option mistakes and a missing Dask: refused before JAX
+        args.executor,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        devices=args.devices if args.executor == "dask" else None,
+        security=security,
+        timeout=args.timeout,
+    )
     if args.executor == "dask":  # its errors are reported here in one line each
         import logging
 
@@ -512,7 +518,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         from .config import ensure_configured
 
         ensure_configured(devices=args.devices)  # before JAX starts
-    from .study.executors import make_executor
     from .study.io import result_files
     from .study.spec import load_study
     from .study.sweep import is_dataset_path, run_study
@@ -522,14 +527,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         from .config import sweep_devices
 
         sweep_devices()  # fewer devices than asked for: refused before anything runs
-    executor = make_executor(
-        args.executor,
-        scheduler=args.scheduler,
-        workers=args.workers,
-        devices=args.devices if args.executor == "dask" else None,
-        security=security,
-        timeout=args.timeout,
-    )
     if args.out:
         out = Path(args.out)
         dataset = is_dataset_path(args.out)

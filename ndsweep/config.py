@@ -105,9 +105,9 @@ def configure(
         >>> ndsweep.configure(cpu_devices=4, compile_cache=None)
     """
     global _applied
-    if devices is not None and not (
-        isinstance(devices, int) and not isinstance(devices, bool) and devices >= 1
-    ):
+    from .errors import is_positive_int
+
+    if devices is not None and not is_positive_int(devices):
         raise ValueError(f"devices must be a positive integer, got {devices!r}")
     _set_on_error(on_error)
     import jax

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import sweep_devices
+from ..errors import is_positive_int
 from ..model.groups import Groups
 from ..model.inputs import TorqueInput
 from ..types import Batch
@@ -190,7 +191,7 @@ def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
     device count, and the friction model's results would then depend on it in the last
     bits; the plain program's do not depend on the share size.)"""
     for name, value in (("block", block), *((k, static[k]) for k in ("lanes",) if k in static)):
-        if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+        if not is_positive_int(value):
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     fn = _JOBS[job]
     n = batch_size(args)

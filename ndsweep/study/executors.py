@@ -31,7 +31,7 @@ from typing import Any, NamedTuple
 
 import pyarrow as pa
 
-from ..errors import UserError
+from ..errors import UserError, is_positive_int
 
 #: The Dask extra's install line, for the error when it is missing.
 DASK_EXTRA = "pip install 'ndsweep[dask]'"
@@ -171,9 +171,7 @@ class DaskExecutor:
                 "by NDSWEEP_DEVICES in its own environment"
             )
         for what, value in (("--workers", workers), ("--devices", devices)):
-            if value is not None and not (
-                isinstance(value, int) and not isinstance(value, bool) and value >= 1
-            ):
+            if value is not None and not is_positive_int(value):
                 raise UserError(f"{what} {value!r}: expected a positive integer")
         self.scheduler = scheduler
         self.workers = workers
