@@ -231,6 +231,8 @@ def test_cli_dask_run_and_its_bad_input(cluster, study_files, local, tmp_path, c
         (["--workers", "2"], "--executor dask"),
         (["--executor", "dask", "--scheduler", "tcp://127.0.0.1:9", "--timeout", "1"], "reach"),
         (["--executor", "dask", "--workers", "0"], "positive whole number"),
+        (["--executor", "dask", "--timeout", "0"], "must be positive"),
+        (["--devices", "two"], "positive whole number"),
         (["--executor", "dask", "--scheduler", "tcp://127.0.0.1:9", "--devices", "2"],
          "NDSWEEP_DEVICES"),
         (["--executor", "dask", "--tls-cert", "c.pem"], "--tls-cert goes with"),
@@ -349,3 +351,15 @@ def test_a_tls_scheduler(study_files, local, tmp_path, capsys):
         assert main([*args, *dask]) == 2  # no TLS files: refused by the scheduler
         err = capsys.readouterr().err
         assert one_line_error(err) and address in err, err
+
+
+@pytest.mark.parametrize("text", ["0", "two", "-1", "1.5"])
+def test_a_bad_ndsweep_devices_is_one_line(text, monkeypatch):
+    """NDSWEEP_DEVICES (how a worker is told its devices) is checked like a CLI option."""
+    from ndsweep.config import _env_devices
+
+    monkeypatch.setenv("NDSWEEP_DEVICES", text)
+    with pytest.raises(UserError, match=f"NDSWEEP_DEVICES='{text}': expected a positive integer"):
+        _env_devices()
+    monkeypatch.setenv("NDSWEEP_DEVICES", "3")
+    assert _env_devices() == 3
