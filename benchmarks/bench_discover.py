@@ -1,11 +1,23 @@
-"""Confusion matrix of `ndsweep discover` on synthetic campaigns (not part of the tests).
+"""Confusion matrix of `ndsweep discover` on synthetic campaigns, and the lab's loop closed
+with `plan` against rows added at random (not part of the tests).
 
-For every effect of the library and for none, campaigns at two noise levels and several
-seeds (the hidden magnitude drawn from the effect's realistic range), run blind: how often
-the workflow names the hidden effect, says `ambiguous`, or names another one; and the gaps.
+1. Confusion: campaigns with no effect, each effect of the library, pairs of effects, and
+   an effect outside the library (a friction-limited corner, discovered with a library
+   that lacks `corner_slip`); small campaigns (6 rows: three heights, a step and a
+   1 N m/s ramp each) and rich ones (12 rows: four heights, a step and ramps at 1 and
+   3 N m/s); two noise levels. The hidden magnitudes are drawn from each effect's
+   realistic range. Each verdict is right (the hidden name; `unexplained` for the effect
+   outside the library), ambiguous (`ambiguous`, or `unexplained` for an effect the
+   library has) or wrong (another name).
+2. Closing the loop: for each single effect, a weak magnitude in a small campaign; while
+   the verdict is ambiguous or unexplained, "measure" (the generator, with noise) the first
+   proposed experiment and rerun, up to MAX_ADDED rows; the same with rows at random
+   conditions of the planner's search space. How many added rows each needed.
+
 Writes results/discover_confusion.json.
 
     .venv/bin/python -m benchmarks.bench_discover [--seeds N] [--noise 0.03,0.06]
+        [--only confusion|loop]
 """
 
 from __future__ import annotations
@@ -13,81 +25,206 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import tempfile
+import math
 import time
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
+
 import ndsweep
-from ndsweep.calibration.synthetic import synthetic_campaign
+from ndsweep.calibration.plan import candidate_conditions
+from ndsweep.calibration.synthetic import measure, synthetic_campaign
 from ndsweep.model.effects import EFFECTS
 
 ROOT = Path(__file__).resolve().parents[1]
+SLIP_INERTIA = 8e-4  # the paper wheel's spin inertia [kg m^2], for the slip cases
+SIZES = {
+    "small": dict(heights_r=(0.08, 0.16, 0.28), rates=(1.0,)),
+    "rich": dict(),  # synthetic_campaign's defaults: 12 rows
+}
+PAIRS = ("drivetrain_friction+motor_lag", "drivetrain_efficiency+tire_stiffening")
+OUTSIDE = "corner_slip (outside)"
+#: Weak magnitudes, ambiguous in a small campaign at sd 0.03 (the loop's starting point).
+WEAK = {
+    "drivetrain_friction": 0.12,
+    "drivetrain_efficiency": 0.985,
+    "motor_lag": 0.015,
+    "tire_stiffening": 15.0,
+    "corner_slip": 2.5,
+}
+MAX_ADDED = 6
+UNDECIDED = ("ambiguous", "unexplained")
+
+
+def _rows(df: pd.DataFrame, cart: ndsweep.Cart, tmp: Path) -> pd.DataFrame:
+    f = tmp / "campaign.csv"
+    df.to_csv(f, index=False)
+    return ndsweep.read_measurements(f, cart)
+
+
+def _case(hidden: str, cart: ndsweep.Cart) -> tuple[str | None, ndsweep.Cart, list[str] | None]:
+    """(the generator's effect, the cart, the library discover gets) of a case."""
+    if hidden == OUTSIDE:
+        return (
+            "corner_slip",
+            cart.replace(wheel_inertia=SLIP_INERTIA),
+            [e for e in EFFECTS if e != "corner_slip"],
+        )
+    if "corner_slip" in hidden:
+        return hidden, cart.replace(wheel_inertia=SLIP_INERTIA), None
+    return (None if hidden == "none" else hidden), cart, None
+
+
+def _grade(hidden: str, named: str) -> str:
+    right = "unexplained" if hidden == OUTSIDE else hidden
+    if named == right:
+        return "right"
+    return "ambiguous" if named in UNDECIDED else "wrong"
+
+
+def confusion(cart, noises, seeds, tmp) -> dict:
+    cases = ["none", *EFFECTS, *PAIRS, OUTSIDE]
+    runs = []
+    for size, layout in SIZES.items():
+        for sd in noises:
+            for hidden in cases:
+                effect, c, library = _case(hidden, cart)
+                for seed in range(seeds):
+                    s = 1000 * (1 + cases.index(hidden)) + 10 * seed + int(100 * sd)
+                    s += 7 * list(SIZES).index(size)
+                    df, truth = synthetic_campaign(c, effect, s, sd, **layout)
+                    t = time.perf_counter()
+                    rep = ndsweep.discover(_rows(df, c, tmp), c, effects=library)
+                    runs.append(
+                        dict(
+                            hidden=hidden,
+                            size=size,
+                            rows=len(df),
+                            sd=sd,
+                            seed=s,
+                            truth=truth,
+                            named=rep.named_effect,
+                            grade=_grade(hidden, rep.named_effect),
+                            leaders=rep.leaders,
+                            gap_before=rep.gap_before,
+                            gap_after=rep.gap_after,
+                            seconds=time.perf_counter() - t,
+                        )
+                    )
+                    print(
+                        f"{size:5s} sd {sd:.2f} {hidden:40s} -> {rep.named_effect:40s} "
+                        f"{runs[-1]['grade']:9s} {runs[-1]['seconds']:5.1f} s",
+                        flush=True,
+                    )
+    table = {}
+    for hidden in cases:
+        for size in SIZES:
+            sel = [r for r in runs if r["hidden"] == hidden and r["size"] == size]
+            n = collections.Counter(r["grade"] for r in sel)
+            table[f"{hidden} / {size}"] = {g: n.get(g, 0) / len(sel) for g in GRADES}
+    return dict(runs=runs, rates=table)
+
+
+GRADES = ("right", "ambiguous", "wrong")
+
+
+def _loop(hidden, cart, seed, sd, tmp, chooser) -> dict:
+    """Rows added until a verdict (up to MAX_ADDED): the planner's first proposal, or a
+    random condition (`chooser`)."""
+    effect, c, library = _case(hidden, cart)
+    df, truth = synthetic_campaign(c, effect, seed, sd, WEAK[hidden], **SIZES["small"])
+    rng = np.random.default_rng(seed + 1)
+    pick = np.random.default_rng(seed + 2)
+    space = None
+    verdicts = []
+    for added in range(MAX_ADDED + 1):
+        rep = ndsweep.discover(_rows(df, c, tmp), c, effects=library, plan=chooser == "plan")
+        verdicts.append(rep.named_effect)
+        if added == 0 and rep.named_effect not in UNDECIDED:
+            return dict(hidden=hidden, start=rep.named_effect, added=None, verdicts=verdicts)
+        if rep.named_effect not in UNDECIDED or added == MAX_ADDED:
+            break
+        if chooser == "plan":
+            e = rep.next_experiments[0]
+        else:
+            space = space or candidate_conditions(_rows(df, c, tmp), c)
+            cond = space[int(pick.integers(len(space)))]
+            e = dict(
+                step_height_m=cond.step_height_m,
+                input=cond.input,
+                ramp_rate_Nm_s=None if math.isnan(cond.ramp_rate_Nm_s) else cond.ramp_rate_Nm_s,
+                preload_Nm=cond.cart.preload,
+            )
+        df = pd.concat([df, pd.DataFrame([measure(c, truth, e, rng, sd)])], ignore_index=True)
+    named = verdicts[-1]
+    return dict(
+        hidden=hidden,
+        start=verdicts[0],
+        named=named,
+        right=named == hidden,
+        added=added if named == hidden else None,
+        verdicts=verdicts,
+    )
+
+
+def closing_the_loop(cart, sd, tmp) -> list[dict]:
+    out = []
+    for hidden in EFFECTS:
+        for chooser in ("plan", "random"):
+            t = time.perf_counter()
+            r = dict(chooser=chooser, **_loop(hidden, cart, 11, sd, tmp, chooser))
+            r["seconds"] = time.perf_counter() - t
+            out.append(r)
+            print(
+                f"loop {hidden:22s} {chooser:6s}: start {r['start']}, "
+                f"{r.get('named')} after {r['added']} added rows ({r['seconds']:.0f} s)",
+                flush=True,
+            )
+    return out
 
 
 def main():
+    import tempfile
+
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--noise", default="0.03,0.06")
+    ap.add_argument("--only", choices=("confusion", "loop"))
     args = ap.parse_args()
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
     noises = [float(x) for x in args.noise.split(",")]
-    cases = ["none", *EFFECTS]
-    runs = []
-    t0 = time.perf_counter()
-    for sd in noises:
-        for hidden in cases:
-            for seed in range(args.seeds):
-                s = 1000 * (1 + cases.index(hidden)) + 10 * seed + int(100 * sd)
-                df, truth = synthetic_campaign(cart, None if hidden == "none" else hidden, s, sd)
-                with tempfile.TemporaryDirectory() as tmp:
-                    path = Path(tmp) / "campaign.csv"
-                    df.to_csv(path, index=False)
-                    rep = ndsweep.discover(path, cart).to_dict()
-                runs.append(
-                    dict(
-                        hidden=hidden,
-                        truth=truth,
-                        sd=sd,
-                        seed=s,
-                        named=rep["named_effect"],
-                        leading=rep["leading"],
-                        gap_before=rep["gap_before"],
-                        gap_after=rep["gap_after"],
-                    )
-                )
-                print(
-                    f"sd {sd:.2f} {hidden:22s} -> {rep['named_effect']:22s} gap "
-                    f"{rep['gap_before']:6.2f} -> {rep['gap_after']:5.2f}",
-                    flush=True,
-                )
-    matrix = {h: collections.Counter(r["named"] for r in runs if r["hidden"] == h) for h in cases}
-    rate = {h: matrix[h][h] / sum(matrix[h].values()) for h in cases}
-    ok_gap = [
-        r["gap_after"] <= 1.5 and r["gap_after"] <= r["gap_before"] / 3
-        for r in runs
-        if r["named"] == r["hidden"] and r["hidden"] != "none"
-    ]
-    result = dict(
-        noise_sd_Nm=noises,
-        seeds=args.seeds,
-        rows_per_campaign=12,
-        confusion={h: dict(m) for h, m in matrix.items()},
-        correct_rate=rate,
-        gap_criteria_met=sum(ok_gap) / max(1, len(ok_gap)),
-        seconds=time.perf_counter() - t0,
-        runs=runs,
-    )
     out = ROOT / "results" / "discover_confusion.json"
-    out.write_text(json.dumps(result, indent=2))
-    print(
-        "\n| hidden | "
-        + " | ".join(["named: " + c for c in cases] + ["ambiguous", "correct"])
-        + " |"
-    )
-    print("|---" * (len(cases) + 3) + "|")
-    for h in cases:
-        cells = [str(matrix[h].get(c, 0)) for c in cases] + [str(matrix[h].get("ambiguous", 0))]
-        print(f"| {h} | " + " | ".join(cells) + f" | {rate[h]:.0%} |")
+    result = json.loads(out.read_text()) if out.exists() and args.only else {}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        if args.only != "loop":
+            result["confusion"] = dict(
+                noise_sd_Nm=noises, seeds=args.seeds, **confusion(cart, noises, args.seeds, tmp)
+            )
+        if args.only != "confusion":
+            result["closing_the_loop"] = dict(
+                sd_Nm=noises[0],
+                weak=WEAK,
+                max_added=MAX_ADDED,
+                runs=closing_the_loop(cart, noises[0], tmp),
+            )
+    result["seconds"] = time.perf_counter() - t0
+    out.write_text(json.dumps(result, indent=2, default=float))
+    if "confusion" in result:
+        print("\n| hidden / campaign | right | ambiguous | wrong |\n|---|---|---|---|")
+        for k, v in result["confusion"]["rates"].items():
+            print(f"| {k} | " + " | ".join(f"{v[g]:.0%}" for g in GRADES) + " |")
+    if "closing_the_loop" in result:
+        print("\n| hidden | start | added rows, planned | added rows, random |\n|---|---|---|---|")
+        runs = result["closing_the_loop"]["runs"]
+        for h in EFFECTS:
+            p, r = (
+                next(x for x in runs if x["hidden"] == h and x["chooser"] == c)
+                for c in ("plan", "random")
+            )
+            print(f"| {h} | {p['start']} | {p['added']} | {r['added']} |")
     print(f"wrote {out}")
 
 

@@ -81,6 +81,7 @@ _EXPORTS = {
     "CalibrationReport": "calibration.discover",
     "DiscoveryReport": "calibration.discover",
     "Fit": "calibration.fitting",
+    "plan_experiments": "calibration.plan",
 }
 __all__ = ["configure", "UserError", "NdsweepWarning", *_EXPORTS]
 

@@ -261,7 +261,15 @@ _FIT_COMMANDS = {
         "find, name and add the effect missing from the model",
         "Calibrate the baseline, report where it disagrees with the data, fit every "
         "candidate effect, decide (none / the effect's name / ambiguous), write the "
-        "augmented cart and a report (report.json, report.md, before_after.png).",
+        "augmented cart and a report (report.json, report.md, before_after.png); where "
+        "the verdict is ambiguous or unexplained, propose the next experiments.",
+    ),
+    "plan": (
+        "propose the measurements that best tell the leading models apart",
+        "Fit the baseline and the candidate effects as `discover` does, then search the "
+        "conditions a lab can set (step height, step or ramp input, ramp rate, preload, "
+        "payload) for where the leading models' predicted thresholds lie furthest apart, "
+        "in units of the measurement sd; write plan.json and plan.md.",
     ),
 }
 
@@ -273,10 +281,10 @@ def _add_fit_commands(sub: Any) -> None:
         p.add_argument("--cart", required=True, help="cart file (TOML, SI units)")
         p.add_argument(
             "--free",
-            default="k_vertical" if name == "discover" else None,
+            default=None if name == "calibrate" else "k_vertical",
             required=name == "calibrate",
             help="comma-separated cart keys to fit"
-            + (" (default: k_vertical)" if name == "discover" else ", e.g. k_vertical,k_radial"),
+            + (", e.g. k_vertical,k_radial" if name == "calibrate" else " (default: k_vertical)"),
         )
         p.add_argument("--sd", type=_positive, help="torque sd [N m] for rows without one")
         p.add_argument(
@@ -285,7 +293,7 @@ def _add_fit_commands(sub: Any) -> None:
             metavar="KEY=VALUE",
             help="override a cart key (repeatable), e.g. --set wheel_inertia=8e-4",
         )
-        if name == "discover":
+        if name != "calibrate":
             p.add_argument(
                 "--effects",
                 help="comma-separated candidate effects (default: the whole library)",
@@ -445,6 +453,34 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plan(args: argparse.Namespace) -> int:
+    from .calibration.discover import discover
+    from .calibration.files import write_plan
+    from .calibration.plan import describe
+    from .model.cart import load_cart
+    from .model.effects import get_effect
+    from .study.store import check_output_folder
+
+    check_output_folder(Path(args.out), "plan.json", args.force)
+    cart = load_cart(args.cart, parse_set_options(args.set))
+    free = _keys(args.free, "--free")
+    effects = _keys(args.effects, "--effects") if args.effects else None
+    for e in effects or []:
+        get_effect(e)
+    rep = discover(
+        args.data, cart, free, effects, sd=args.sd, log=lambda m: print(m, flush=True), plan=True
+    )
+    out = Path(args.out)
+    write_plan(out, rep, Path(args.data).name)
+    print(f"verdict: {rep.named_effect} ({rep.reason})")
+    if rep.next_experiments:
+        print(f"to tell {', '.join(rep.leaders)} apart, {describe(rep.next_experiments[0])}")
+    else:
+        print("no condition of the search tells the leaders apart (every one is implausible)")
+    print(f"wrote {out}/plan.json, plan.md")
+    return 0
+
+
 def cmd_discover(args: argparse.Namespace) -> int:
     from .calibration.discover import discover
     from .model.cart import load_cart
@@ -465,6 +501,10 @@ def cmd_discover(args: argparse.Namespace) -> int:
         f"gap (RMS z): {rep.gap_before:.2f} -> {rep.gap_after:.2f}; "
         f"cross-validated: {rep.gap_before_cv:.2f} -> {rep.gap_after_cv:.2f}"
     )
+    if rep.next_experiments:
+        from .calibration.plan import describe
+
+        print(f"next: {describe(rep.next_experiments[0])}")
     print(f"wrote {out}/report.json, report.md, before_after.png, cart_augmented.toml")
     return 0
 
@@ -798,6 +838,7 @@ _COMMANDS = {
     "plot": cmd_plot,
     "calibrate": cmd_calibrate,
     "discover": cmd_discover,
+    "plan": cmd_plan,
     "reference": cmd_reference,
 }
 

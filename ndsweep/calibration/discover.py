@@ -15,9 +15,10 @@ from ..errors import UserError
 from ..model.cart import Cart, load_cart
 from ..model.effects import EFFECTS, get_effect
 from .data import read_measurements
+from .decision import MAX_PAIRS, needs_pairs, rank_pairs, residual_patterns, trends
 from .decision import decide as _decide
-from .decision import trends
 from .fitting import Fit, fit
+from .lockstep import Ask, Lockstep
 from .params import make_param
 from .predict import FIT_SETTINGS
 
@@ -112,14 +113,27 @@ class DiscoveryReport:
     """What `discover` found: the fields of report.json, and the fits behind them.
 
     Attributes:
-        named_effect: the missing effect's name, "none" or "ambiguous".
+        named_effect: the missing effect's name, a pair's "a+b", "none", "ambiguous" or
+            "unexplained".
         reason: why, in one sentence.
         criterion: "AICc" or "BIC".
-        leading: the candidates within reach of the best.
+        leading: the models within reach of the best.
+        leaders: the models the next experiments tell apart (ambiguous or unexplained:
+            the leading ones, at most three; else empty).
+        next_experiments: the conditions that best tell the leaders apart, best first
+            (`ndsweep.calibration.plan.plan_experiments`); empty unless ambiguous or
+            unexplained.
+        remaining: where the best model (the named one, else the best fitted) still
+            disagrees: its name, the rows beyond 2 sd, the trends of z, and the residual
+            patterns ranked by how much of its chi2 each explains (`residual_patterns`),
+            with `hint`, what kind of effect would fit them.
         gap_before, gap_after: RMS of z = (simulated - measured)/sd, baseline and augmented.
         gap_before_cv, gap_after_cv: the same for leave-one-condition-out predictions.
         baseline: the baseline fit, with where it disagrees (`disagreement`).
         candidates: one fit per candidate effect.
+        pairs: one fit per pair of effects tried (where no single effect brings the
+            residual to the noise; the pairs ranked by their single effects' scores, at
+            most MAX_PAIRS).
         rows: measured, baseline and augmented thresholds and z, row by row.
         duplicate_rows: how many rows are exact copies of another (each counted as a
             measurement of its own).
@@ -139,6 +153,10 @@ class DiscoveryReport:
     gap_after_cv: float
     baseline: dict
     candidates: list[dict]
+    pairs: list[dict]
+    leaders: list[str]
+    next_experiments: list[dict]
+    remaining: dict
     rows: list[dict]
     duplicate_rows: int
     warnings: list[str]
@@ -212,6 +230,34 @@ def calibrate(
     )
 
 
+def _fitter(
+    rows: pd.DataFrame,
+    cart: Cart,
+    keys: list[str],
+    name: str,
+    settings: SolverSettings,
+    around: Sequence[Fit],
+) -> Callable[[Ask], Fit]:
+    return lambda ask: fit(rows, cart, keys, name, settings, around, ask)
+
+
+def _by_score(fits: Sequence[Fit]) -> list[Fit]:
+    use_aicc = all(math.isfinite(f.aicc) for f in fits)
+    return sorted(fits, key=lambda f: f.aicc if use_aicc else f.bic)
+
+
+def _leaders(verdict_leading: list[str], models: dict[str, Fit]) -> list[Fit]:
+    """The fits a next experiment should tell apart: the verdict's leading models (at
+    most three), completed to two by the next best."""
+    out = [models[n] for n in verdict_leading if n in models][:3]
+    for f in _by_score(list(models.values())):
+        if len(out) >= 2:
+            break
+        if f not in out:
+            out.append(f)
+    return out
+
+
 def discover(
     data: str | Path | pd.DataFrame,
     cart: Cart | str | Path,
@@ -220,8 +266,11 @@ def discover(
     sd: float | None = None,
     settings: SolverSettings = FIT_SETTINGS,
     log: Callable[[str], None] | None = None,
+    plan: bool | None = None,
 ) -> DiscoveryReport:
-    """Calibrate the baseline, fit every candidate effect, and name the missing one.
+    """Calibrate the baseline, fit every candidate effect (and pairs of them where no single
+    one is enough), name the missing one, and where the data cannot decide, propose the
+    next experiments.
 
     **Arguments:**
         data: a measured-data file (CSV or Parquet), or rows from `read_measurements`.
@@ -230,9 +279,15 @@ def discover(
         effects: the candidate effects (default: the whole library, `ndsweep.EFFECTS`).
         sd: torque sd [N m] for rows without one.
         settings: the engine's settings.
-        log: called with a line of progress before each fit.
+        log: called with a line of progress before each stage.
+        plan: propose next experiments (`next_experiments`): None where the verdict is
+            ambiguous or unexplained, True always (between the verdict's model and the
+            runner-up where it named one), False never.
 
     **Returns:** a `DiscoveryReport`.
+
+    The candidates' fits run side by side (`Lockstep`): each of their requests for
+    thresholds joins one batched engine call per round.
 
     Example:
         >>> rep = ndsweep.discover("studies/data/table2.csv", "studies/paper_cart.toml")
@@ -256,12 +311,50 @@ def discover(
             raise UserError("corner_slip needs the cart's wheel_inertia > 0")
     say("calibrating the baseline")
     base = fit(rows, cart, list(free), "baseline", settings)
-    cands = []
-    for name in effects:
-        say(f"fitting {name}")
-        cands.append(fit(rows, cart, [*free, EFFECTS[name].key], name, settings, around=base))
-    verdict = _decide(base, cands)
-    after = next((c for c in cands if c.name == verdict.named), base)
+    lock: Lockstep[Fit] = Lockstep(settings)
+    say(f"fitting {len(effects)} effects side by side: {', '.join(effects)}")
+    tasks = [_fitter(rows, cart, [*free, EFFECTS[n].key], n, settings, [base]) for n in effects]
+    cands = lock.run(tasks)
+    pairs: list[Fit] = []
+    # a pair needs rows for AICc: n > k + 1 with k = free + 2
+    if needs_pairs(base, cands) and len(rows) > len(free) + 3:
+        chosen = rank_pairs(cands)[:MAX_PAIRS]
+        if chosen:
+            say(f"no single effect is enough; fitting {len(chosen)} pairs side by side")
+            singles = {c.name: c for c in cands}
+            pairs = lock.run(
+                [
+                    _fitter(
+                        rows,
+                        cart,
+                        [*free, EFFECTS[a].key, EFFECTS[b].key],
+                        f"{a}+{b}",
+                        settings,
+                        [base, singles[a], singles[b]],
+                    )
+                    for a, b in chosen
+                ]
+            )
+    verdict = _decide(base, cands, pairs)
+    models = {f.name: f for f in [base, *cands, *pairs]}
+    after = models.get(verdict.named, base)
+    undecided = verdict.named in ("ambiguous", "unexplained")
+    leaders: list[Fit] = []
+    experiments: list[dict] = []
+    if plan or (plan is None and undecided):
+        from .plan import plan_experiments
+
+        leaders = _leaders(verdict.leading if undecided else [verdict.named], models)
+        if verdict.named == "none":
+            leaders = _leaders(["baseline"], models)
+        say(f"planning the next experiment: {' vs '.join(f.name for f in leaders)}")
+        experiments = plan_experiments(rows, cart, leaders, settings)
+    best = after if after is not base else _by_score([*cands, *pairs])[0]
+    remaining = dict(
+        model=best.name,
+        **trends(rows, best.z),
+        **residual_patterns(rows, best),
+    )
     return DiscoveryReport(
         named_effect=verdict.named,
         reason=verdict.reason,
@@ -273,6 +366,10 @@ def discover(
         gap_after_cv=after.gap_cv,
         baseline=dict(**base.as_dict(), disagreement=trends(rows, base.z)),
         candidates=[c.as_dict() for c in cands],
+        pairs=[c.as_dict() for c in pairs],
+        leaders=[f.name for f in leaders],
+        next_experiments=experiments,
+        remaining=remaining,
         rows=_row_table(rows, base, after),
         duplicate_rows=rows.attrs.get("duplicate_rows", 0),
         warnings=rows.attrs.get("warnings", []),

@@ -76,3 +76,22 @@ def write_discovery(
     write_cart(out_dir / "cart_baseline.toml", report.baseline_cart, base.sigmas, header)
     header = [f"Augmented by {origin}: named effect {report.named_effect} ({report.reason})."]
     write_cart(out_dir / "cart_augmented.toml", report.augmented_cart, after.sigmas, header)
+
+
+def write_plan(out_dir: str | Path, report: DiscoveryReport, data_name: str) -> None:
+    """What `ndsweep plan` writes in `out_dir`: plan.json (the verdict, the leaders and the
+    proposed experiments) and plan.md."""
+    from .markdown import plan_markdown
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rep = report.to_dict()
+    keep = ("named_effect", "reason", "criterion", "leaders", "next_experiments")
+    plan = {k: rep[k] for k in keep}
+    plan["models"] = {
+        c["name"]: c
+        for c in [rep["baseline"], *rep["candidates"], *rep["pairs"]]
+        if c["name"] in rep["leaders"]
+    }
+    atomic_write_text(out_dir / "plan.json", json.dumps(_clean(plan), indent=2) + "\n")
+    atomic_write_text(out_dir / "plan.md", plan_markdown(rep, data_name))

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
@@ -21,8 +22,13 @@ from scipy import optimize, stats
 from ..engine.settings import SolverSettings
 from ..errors import UserError
 from ..model.cart import Cart
+from .lockstep import Ask
 from .params import Param, make_param
-from .predict import FIT_SETTINGS, predict
+from .predict import FIT_SETTINGS, conditions, thresholds_of
+
+#: A starting grid larger than this is replaced by the combinations of the earlier fits'
+#: values (a pair of effects: each from neutral to its single fit, k_v from each fit).
+GRID_CAP = 64
 
 MISS_Z = 50.0  # the residual of a row that does not climb within the bracket
 
@@ -40,6 +46,7 @@ class Fit:
     z_cv: np.ndarray
     chi2: float
     n: int
+    cov_u: np.ndarray = dataclasses.field(repr=False, default_factory=lambda: np.zeros((0, 0)))
 
     @property
     def k(self) -> int:
@@ -116,8 +123,8 @@ def _z(rows: pd.DataFrame, sim: np.ndarray) -> np.ndarray:
 class _Problem:
     """The residuals of a fit, with their forward-difference Jacobians, cached by point."""
 
-    def __init__(self, rows: pd.DataFrame, params: list[Param], settings: SolverSettings):
-        self.rows, self.params, self.settings = rows, params, settings
+    def __init__(self, rows: pd.DataFrame, params: list[Param], ask: Ask):
+        self.rows, self.params, self.ask = rows, params, ask
         self.lo = np.array([p.lo for p in params])
         self.hi = np.array([p.hi for p in params])
         self.steps = np.array([p.step for p in params])
@@ -127,8 +134,8 @@ class _Problem:
         return {p.key: p.value(x) for p, x in zip(self.params, u, strict=True)}
 
     def residuals(self, us: list[np.ndarray]) -> list[np.ndarray]:
-        sims = predict(self.rows, [self.variant(u) for u in us], self.settings)
-        return [_z(self.rows, s) for s in sims]
+        sims = self.ask(conditions(self.rows, [self.variant(u) for u in us]))
+        return [_z(self.rows, s) for s in sims.reshape(len(us), len(self.rows))]
 
     def evaluate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """z at u and the forward-difference Jacobian there, in one batch."""
@@ -152,12 +159,25 @@ class _Problem:
             method="trf",
         )
 
-    def grid_start(self, around: Fit | None) -> np.ndarray:
-        """The best point of the coarse grid over every parameter; given `around` (a fit of
-        some of them), its fitted values join their grids. (A narrower grid around them is
-        not enough: the thresholds have several local minima in k_v.)"""
-        fixed = {} if around is None else dict(zip(around.values, around.u, strict=True))
-        axes = [tuple(p.grid) + ((fixed[p.key],) if p.key in fixed else ()) for p in self.params]
+    def grid_start(self, around: Sequence[Fit]) -> np.ndarray:
+        """The best point of the coarse grid over every parameter; the values of the
+        earlier fits `around` (fits of some of the parameters) join their grids. (A
+        narrower grid around them is not enough: the thresholds have several local minima
+        in k_v.) Where that grid would exceed GRID_CAP points (a pair of effects), it is
+        the combinations of the earlier fits' values instead: each parameter at every
+        earlier fit's value, and an effect also at its neutral value and half-way."""
+        fitted: dict[str, list[float]] = {}
+        for f in around:
+            for key, u in zip(f.values, f.u, strict=True):
+                fitted.setdefault(key, []).append(float(u))
+        axes = [tuple(p.grid) + tuple(fitted.get(p.key, ())) for p in self.params]
+        if math.prod(len(a) for a in axes) > GRID_CAP:
+            axes = []
+            for p in self.params:
+                us = fitted.get(p.key, [p.neutral_u])
+                if p.effect:
+                    us = [p.neutral_u, *(0.5 * (p.neutral_u + u) for u in us), *us]
+                axes.append(tuple(dict.fromkeys(us)))
         grid = [np.array(u) for u in itertools.product(*axes)]
         zs = self.residuals(grid)
         return grid[int(np.argsort([np.sum(z**2) for z in zs])[0])]
@@ -195,7 +215,8 @@ class _Problem:
         lev = np.clip(np.einsum("ij,jk,ik->i", J, np.linalg.inv(jtj + prior), J), 0.0, 0.999)
         rows = self.rows
         sim = rows.torque_Nm.to_numpy() + z * rows.torque_sd_Nm.to_numpy()
-        return Fit(name, self.params, u, sigma_u, sim, z, z / (1.0 - lev), chi2, n)
+        cov = np.linalg.pinv(jtj) * scale
+        return Fit(name, self.params, u, sigma_u, sim, z, z / (1.0 - lev), chi2, n, cov)
 
 
 def fit(
@@ -204,7 +225,8 @@ def fit(
     keys: list[str],
     name: str = "baseline",
     settings: SolverSettings = FIT_SETTINGS,
-    around: Fit | None = None,
+    around: Fit | Sequence[Fit] = (),
+    ask: Ask | None = None,
 ) -> Fit:
     """Bounded weighted least squares of the cart keys `keys` to the rows' thresholds.
 
@@ -214,7 +236,9 @@ def fit(
         keys: the cart keys to free (an effect's key frees that effect).
         name: the fit's name in reports.
         settings: the engine's settings.
-        around: an earlier fit of some of `keys`, whose values join the starting grid.
+        around: earlier fits of some of `keys`, whose values join the starting grid.
+        ask: where thresholds come from (a `Lockstep`'s, to batch this fit with others;
+            default: the engine, directly).
 
     **Returns:** a `Fit`.
     """
@@ -223,6 +247,9 @@ def fit(
         raise UserError(
             f"fewer data rows ({len(rows)}) than free parameters ({len(params)}: {', '.join(keys)})"
         )
-    problem = _Problem(rows, params, settings)
-    sol = problem.refine_first(problem.solve(problem.grid_start(around), 10))
+    if ask is None:
+        ask = lambda conds: thresholds_of(conds, settings)  # noqa: E731
+    problem = _Problem(rows, params, ask)
+    sol = problem.solve(problem.grid_start([around] if isinstance(around, Fit) else around), 10)
+    sol = problem.refine_first(sol)
     return problem.result(sol.x, name)

@@ -9,6 +9,57 @@ def _fmt_params(c):
     )
 
 
+def _remaining(rep: dict) -> list[str]:
+    """What the best model leaves: rows beyond 2 sd, and the residual's pattern."""
+    r = rep.get("remaining")
+    if not r:
+        return []
+    rows = (
+        ", ".join(f"{x['label']} (z = {x['z']:+.1f})" for x in r["rows_beyond_2sd"])
+        or "none beyond 2 sd"
+    )
+    out = ["", f"## What {r['model']} leaves", "", f"Rows: {rows}. Pattern: {r['hint']}."]
+    if rep["named_effect"] == "unexplained":
+        out += [
+            "",
+            "| residual pattern | coefficient | share of chi2 | p after |",
+            "|---|---|---|---|",
+        ]
+        out += [
+            f"| {p['pattern']} | {p['coefficient']:+.3g} {p['unit']} | "
+            f"{p['share_of_chi2']:.0%} | {p['p_value_after']:.2g} |"
+            for p in r["patterns"]
+        ]
+    return out
+
+
+def _next_experiments(rep: dict) -> list[str]:
+    """The proposed measurements, the best in a sentence."""
+    from .plan import describe
+
+    ex = rep.get("next_experiments") or []
+    if not ex:
+        return []
+    names = rep["leaders"]
+    out = [
+        "",
+        "## Next experiment",
+        "",
+        f"To tell {', '.join(names)} apart: **{describe(ex[0])}**.",
+        "",
+        "| condition | " + " | ".join(f"{n} (N m)" for n in names) + " | separation (sd) |",
+        "|---|" + "---|" * len(names) + "---|",
+    ]
+    for e in ex:
+        cond = describe(e).split(":")[0].removeprefix("measure ")
+        preds = " | ".join(
+            f"{e['predicted'][n]['torque_Nm']:.3f} ± {e['predicted'][n]['spread_Nm']:.3f}"
+            for n in names
+        )
+        out.append(f"| {cond} | {preds} | {e['separation_sd']:.1f} |")
+    return out
+
+
 def report_markdown(rep: dict, data_name: str) -> str:
     """report.md: the verdict, the baseline and where it disagrees, the candidates, and the
     measured and simulated thresholds row by row (`rep` as report.json holds it)."""
@@ -66,12 +117,13 @@ def report_markdown(rep: dict, data_name: str) -> str:
         "|---|---|---|---|---|---|",
     ]
     key = "aicc" if rep["criterion"] == "AICc" else "bic"
-    for c in [b, *rep["candidates"]]:
+    for c in [b, *rep["candidates"], *rep.get("pairs", [])]:
         score = c[key]
         out.append(
             f"| {c['name']} | {_fmt_params(c)} | {c['chi2']:.2f} | "
             f"{score:.2f} | {c['cv_error']:.2f} | {c['gap']:.2f} |"
         )
+    out += _remaining(rep) + _next_experiments(rep)
     out += [
         "",
         "## Measured and simulated",
@@ -88,3 +140,14 @@ def report_markdown(rep: dict, data_name: str) -> str:
         )
     out += ["", "![before and after](before_after.png)", ""]
     return "\n".join(out)
+
+
+def plan_markdown(rep: dict, data_name: str) -> str:
+    """plan.md of `ndsweep plan`: the verdict and the proposed experiments."""
+    out = [
+        f"# ndsweep plan: {data_name}",
+        "",
+        f"Verdict on the data: `{rep['named_effect']}`. {rep['reason']}.",
+    ]
+    out += _next_experiments(rep) or ["", "No condition of the search is plausible."]
+    return "\n".join(out) + "\n"

@@ -44,6 +44,17 @@ class Param:
         return float(self.value(u) * su if self.log else su)
 
     @property
+    def effect(self) -> bool:
+        """Whether this is an effect's key (else a cart parameter)."""
+        return self.key in EFFECT_BY_KEY
+
+    @property
+    def neutral_u(self) -> float:
+        """The fit coordinate of the starting value: the cart's value, or the effect's
+        neutral value."""
+        return 0.0 if self.log or self.inverse else self.start
+
+    @property
     def unit(self) -> str:
         """The cart key's SI unit."""
         return CART_KEYS[self.key][0]

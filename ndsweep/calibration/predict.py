@@ -4,18 +4,76 @@ all (parameter values, row) pairs of a request."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from collections.abc import Sequence
+
 import numpy as np
 import pandas as pd
 
 from ..engine.batch import ramp_thresholds, stack, step_thresholds
 from ..engine.settings import SolverSettings, ThresholdSettings
 from ..errors import UserError
-from ..model.cart import to_groups
+from ..model.cart import Cart, to_groups
 
 BLOCK = 16  # designs per compiled call: one shape, so one compile per input type
 #: Solver settings of calibration and discovery: thresholds to ~1e-3 N m, far inside any
 #: measurement's sd, at a looser rtol than the studies' default.
 FIT_SETTINGS = SolverSettings(rtol=1e-6)
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """One experiment to predict: a cart at a step height [m] under a step or ramp input
+    (ramp_rate [N m/s], NaN for a step)."""
+
+    cart: Cart
+    step_height_m: float
+    input: str
+    ramp_rate_Nm_s: float = math.nan
+
+
+def conditions(rows: pd.DataFrame, variants: Sequence[dict[str, float]]) -> list[Condition]:
+    """Every (variant, row) pair as a `Condition`, variant by variant: each variant's cart
+    key changes applied on top of each row's cart."""
+    return [
+        Condition(row.cart.replace(**v), row.step_height_m, row.input, row.ramp_rate_Nm_s)
+        for v in variants
+        for row in rows.itertuples()
+    ]
+
+
+def thresholds_of(
+    conds: Sequence[Condition],
+    settings: SolverSettings = FIT_SETTINGS,
+    thresholds: ThresholdSettings = ThresholdSettings(),
+) -> np.ndarray:
+    """The simulated commanded threshold [N m] of every condition, NaN where it did not
+    climb: all step conditions in one batched search, all ramp conditions in another."""
+    out = np.full(len(conds), np.nan)
+    for kind in ("step", "ramp"):
+        idx = [i for i, c in enumerate(conds) if c.input == kind]
+        if not idx:
+            continue
+        p = stack([to_groups(conds[i].cart, conds[i].step_height_m) for i in idx])
+        settings_k = settings.for_groups(p)  # the friction model where a row needs it
+        if settings_k.friction and np.any(np.asarray(p.Jw_mb2) <= 0):
+            raise UserError(
+                "rows with corner_friction, floor_friction or approach_speed need the "
+                "cart's wheel_inertia > 0 (a massless wheel would spin up at once when it "
+                "slips; the paper cart's wheel has about 8e-4 kg m^2)"
+            )
+        if kind == "step":
+            th = step_thresholds(p, settings_k, thresholds, block=BLOCK)
+        else:
+            rate = np.array(
+                [conds[i].cart.units.to_nd(conds[i].ramp_rate_Nm_s, "torque_rate") for i in idx]
+            )
+            th = ramp_thresholds(p, rate, settings_k, thresholds, block=BLOCK)
+        out[idx] = np.array(
+            [conds[i].cart.units.to_si(t, "torque") for i, t in zip(idx, th.torque, strict=True)]
+        )
+    return out
 
 
 def predict(
@@ -33,32 +91,5 @@ def predict(
 
     **Returns:** the thresholds, NaN where a row did not climb.
     """
-    carts, heights, kinds, rates = [], [], [], []
-    for v in variants:
-        for row in rows.itertuples():
-            carts.append(row.cart.replace(**v))
-            heights.append(row.step_height_m)
-            kinds.append(row.input)
-            rates.append(row.ramp_rate_Nm_s)
-    out = np.full(len(carts), np.nan)
-    for kind in ("step", "ramp"):
-        idx = [i for i, k in enumerate(kinds) if k == kind]
-        if not idx:
-            continue
-        p = stack([to_groups(carts[i], heights[i]) for i in idx])
-        settings_k = settings.for_groups(p)  # the friction model where a row needs it
-        if settings_k.friction and np.any(np.asarray(p.Jw_mb2) <= 0):
-            raise UserError(
-                "rows with corner_friction, floor_friction or approach_speed need the "
-                "cart's wheel_inertia > 0 (a massless wheel would spin up at once when it "
-                "slips; the paper cart's wheel has about 8e-4 kg m^2)"
-            )
-        if kind == "step":
-            th = step_thresholds(p, settings_k, thresholds, block=BLOCK)
-        else:
-            rate = np.array([carts[i].units.to_nd(rates[i], "torque_rate") for i in idx])
-            th = ramp_thresholds(p, rate, settings_k, thresholds, block=BLOCK)
-        out[idx] = np.array(
-            [carts[i].units.to_si(t, "torque") for i, t in zip(idx, th.torque, strict=True)]
-        )
-    return out.reshape(len(variants), len(rows))
+    sims = thresholds_of(conditions(rows, variants), settings, thresholds)
+    return sims.reshape(len(variants), len(rows))

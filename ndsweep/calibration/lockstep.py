@@ -1,0 +1,106 @@
+"""Several fits side by side, their threshold requests batched into one engine call.
+
+A least-squares fit asks for thresholds one small batch at a time (a point and its
+forward-difference neighbours), far too few designs to fill the engine's lanes. `Lockstep`
+runs each fit in a thread of its own; every request waits until each running fit has made
+its next one, and the round's requests then go to `thresholds_of` as one batch. The rounds
+are deterministic: round r holds the r-th request of every fit that makes one, in the
+fits' order, so the results do not depend on thread timing.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Sequence
+from typing import Generic, TypeVar
+
+import numpy as np
+
+from ..engine.settings import SolverSettings
+from .predict import FIT_SETTINGS, Condition, thresholds_of
+
+T = TypeVar("T")
+#: What a task gets to ask for thresholds: conditions -> thresholds [N m].
+Ask = Callable[[Sequence[Condition]], np.ndarray]
+
+
+class Lockstep(Generic[T]):
+    """Run `tasks` (each a callable of an `Ask`) side by side; returns their results in
+    order. The first task's exception, if any, is raised once every task has ended."""
+
+    def __init__(self, settings: SolverSettings = FIT_SETTINGS):
+        self.settings = settings
+        self._cv = threading.Condition()
+        self._live = 0
+        self._pending: dict[int, Sequence[Condition]] = {}
+        self._answers: dict[int, np.ndarray | BaseException] = {}
+        self._round = 0
+        self.rounds = 0  # engine calls made (for reports and benchmarks)
+        self.designs = 0  # conditions predicted
+
+    def run(self, tasks: Sequence[Callable[[Ask], T]]) -> list[T]:
+        if len(tasks) == 1:  # nothing to batch with: no thread
+            return [tasks[0](self._direct)]
+        results: list[T | None] = [None] * len(tasks)
+        errors: list[BaseException | None] = [None] * len(tasks)
+        self._live = len(tasks)
+
+        def body(i: int) -> None:
+            try:
+                results[i] = tasks[i](lambda conds: self._ask(i, conds))
+            except BaseException as e:  # re-raised by run, in task order
+                errors[i] = e
+            finally:
+                self._leave()
+
+        threads = [threading.Thread(target=body, args=(i,), daemon=True) for i in range(len(tasks))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for e in errors:
+            if e is not None:
+                raise e
+        return results  # type: ignore[return-value]
+
+    def _direct(self, conds: Sequence[Condition]) -> np.ndarray:
+        self.rounds += 1
+        self.designs += len(conds)
+        return thresholds_of(conds, self.settings)
+
+    def _ask(self, i: int, conds: Sequence[Condition]) -> np.ndarray:
+        with self._cv:
+            self._pending[i] = conds
+            mine = self._round
+            if len(self._pending) == self._live:
+                self._flush()
+            while self._round == mine:
+                self._cv.wait()
+            answer = self._answers.pop(i)
+        if isinstance(answer, BaseException):
+            raise answer
+        return answer
+
+    def _leave(self) -> None:
+        with self._cv:
+            self._live -= 1
+            if self._pending and len(self._pending) == self._live:
+                self._flush()
+
+    def _flush(self) -> None:
+        """Answer the round's requests with one engine call (under the lock: every other
+        task is waiting for it)."""
+        order = sorted(self._pending)
+        batch = [c for i in order for c in self._pending[i]]
+        try:
+            sims: np.ndarray | BaseException = self._direct(batch)
+        except BaseException as e:  # every task of the round gets it
+            sims = e
+        start = 0
+        for i in order:
+            n = len(self._pending[i])
+            self._answers[i] = sims if isinstance(sims, BaseException) else sims[start : start + n]
+            start += n
+        self._pending.clear()
+        self._round += 1
+        self._cv.notify_all()

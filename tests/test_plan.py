@@ -1,0 +1,254 @@
+"""Discovery's second stage: pairs of effects, the "unexplained" verdict with the residual's
+pattern, the next-experiment planner, and the lab's loop closed with it."""
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import ndsweep
+from ndsweep.calibration.decision import (
+    CONSISTENT_P,
+    decide,
+    rank_pairs,
+    residual_patterns,
+)
+from ndsweep.calibration.fitting import Fit
+from ndsweep.calibration.lockstep import Lockstep
+from ndsweep.calibration.params import make_param
+from ndsweep.calibration.predict import Condition, thresholds_of
+from ndsweep.calibration.synthetic import measure, synthetic_campaign
+from ndsweep.cli import main
+from ndsweep.model.effects import EFFECTS
+
+from .helpers import PAPER_CART, one_line_error
+
+SMALL = dict(heights_r=(0.08, 0.16, 0.28), rates=(1.0,))  # 6 rows: three heights, step + ramp
+
+
+# ----------------------------------------------------------------------------- pure logic
+def _fake(cart, name, keys, chi2, n, cv=None):
+    """A Fit with a given chi2 over n rows (and cv error), for the decision's logic."""
+    params = [make_param(cart, k) for k in keys]
+    z = np.full(n, math.sqrt(chi2 / n))
+    zc = z * (1.0 if cv is None else cv / z[0])
+    k = len(params)
+    return Fit(name, params, np.zeros(k), np.ones(k), np.zeros(n), z, zc, chi2, n)
+
+
+def test_decide_pairs_unexplained_and_ambiguous(cart):
+    """The verdict's rules on fits with chosen chi2 (16 rows): the chi2 quantiles come from
+    scipy, the margins are the documented ones."""
+    from scipy import stats
+
+    n, kv = 16, ["k_vertical"]
+    bad = float(stats.chi2.isf(1e-4, n - 2))  # a single effect far from the noise
+    good = float(stats.chi2.isf(0.5, n - 3))  # a pair at the noise
+    base = _fake(cart, "baseline", kv, 400.0, n, cv=6.0)
+    singles = [
+        _fake(cart, name, [*kv, EFFECTS[name].key], bad + i, n, cv=3.0)
+        for i, name in enumerate(["drivetrain_friction", "motor_lag", "tire_stiffening"])
+    ]
+    assert [p for p in rank_pairs(singles)][0] == ("drivetrain_friction", "motor_lag")
+
+    def pair(a, b, chi2, cv=1.0):
+        return _fake(cart, f"{a}+{b}", [*kv, EFFECTS[a].key, EFFECTS[b].key], chi2, n, cv)
+
+    fl = pair("drivetrain_friction", "motor_lag", good)
+    ft = pair("drivetrain_friction", "tire_stiffening", good + 30)
+    d = decide(base, singles, [fl, ft])
+    assert d.named == "drivetrain_friction+motor_lag", d.reason
+    # the same pair, but a runner-up pair within 4: ambiguous, both leading
+    close = pair("drivetrain_friction", "tire_stiffening", good + 2)
+    d = decide(base, singles, [fl, close])
+    assert d.named == "ambiguous" and set(d.leading[:2]) == {fl.name, close.name}
+    # no pair at the noise: unexplained, whatever the margins
+    worse = pair("drivetrain_friction", "motor_lag", float(stats.chi2.isf(CONSISTENT_P / 2, n - 3)))
+    d = decide(base, singles, [worse])
+    assert d.named == "unexplained" and "no model brings the residual to the noise" in d.reason
+    # a single effect at the noise: the first stage decides, as before
+    ok = _fake(cart, "motor_lag", [*kv, "motor_lag"], good, n, cv=1.0)
+    assert decide(base, [singles[0], ok]).named == "motor_lag"
+    assert decide(_fake(cart, "baseline", kv, good, n), singles).named == "none"
+
+
+def test_residual_patterns_find_a_constructed_residual(cart):
+    """Residuals made exactly proportional to the torque, or constant: the pattern named
+    first is that one, with its coefficient, and it takes all of the chi2."""
+    rows, _ = synthetic_campaign(cart, None, seed=1, sd=0.04)
+    rows = rows.assign(cart=[cart] * len(rows))
+    sim = np.linspace(1.0, 4.0, len(rows))
+    sd = rows.torque_sd_Nm.to_numpy()
+    for pattern, resid in (
+        ("proportional to torque", 0.07 * sim),
+        ("constant offset", np.full(len(rows), -0.2)),
+    ):
+        z = -resid / sd  # z = (simulated - measured)/sd
+        f = Fit(
+            "m",
+            [make_param(cart, "k_vertical")],
+            np.zeros(1),
+            np.ones(1),
+            sim,
+            z,
+            z,
+            float(np.sum(z**2)),
+            len(rows),
+        )
+        out = residual_patterns(rows, f)
+        best = out["patterns"][0]
+        assert best["pattern"] == pattern
+        assert best["coefficient"] == pytest.approx(
+            resid[0] / (sim[0] if "torque" in pattern else 1)
+        )
+        assert best["share_of_chi2"] == pytest.approx(1.0)
+        assert pattern in out["hint"] and "to the noise" in out["hint"]
+
+
+def test_lockstep_answers_each_task_as_if_alone(cart):
+    """Three tasks asking for ramp thresholds in rounds of different sizes (one stops
+    early): each gets what the engine gives for its own conditions alone; an error in one
+    task is raised once all have ended."""
+    h = [0.006, 0.01, 0.014, 0.018]
+    conds = [Condition(cart, x, "ramp", r) for x in h for r in (1.0, 3.0)]
+
+    def task(sizes):
+        return lambda ask: [ask(conds[:s]) for s in sizes]
+
+    lock = Lockstep()
+    got = lock.run([task([8, 2]), task([3]), task([5, 1, 4])])
+    assert lock.rounds == 3 and lock.designs == 8 + 3 + 5 + 2 + 1 + 4
+    alone = thresholds_of(conds)
+    for answers, sizes in zip(got, ([8, 2], [3], [5, 1, 4]), strict=True):
+        for a, s in zip(answers, sizes, strict=True):
+            np.testing.assert_allclose(a, alone[:s], rtol=1e-9)
+
+    def broken(ask):
+        ask(conds[:1])
+        raise RuntimeError("task failed")
+
+    with pytest.raises(RuntimeError, match="task failed"):
+        Lockstep().run([task([2, 2, 2]), broken])
+
+
+# ----------------------------------------------------------------------------- the workflow
+def test_a_pair_of_hidden_effects_is_named_with_both_values(cart):
+    """Drive friction and motor lag at once (12 rows): no single effect reaches the noise;
+    the pair is named with both magnitudes recovered."""
+    value = dict(drivetrain_friction=0.3, motor_lag=0.12)
+    df, truth = synthetic_campaign(cart, "drivetrain_friction+motor_lag", 7, 0.03, value)
+    rep = ndsweep.discover(_rows(df, cart), cart)
+    assert rep.named_effect == "drivetrain_friction+motor_lag", rep.reason
+    assert all(c["p_value"] < CONSISTENT_P for c in rep.candidates)
+    pair = next(p for p in rep.pairs if p["name"] == rep.named_effect)
+    for key in ("friction_torque", "motor_lag"):
+        fitted = pair["parameters"][key]
+        assert abs(fitted["value"] - truth[key]) < 4 * fitted["sigma"] + 0.1 * truth[key]
+    assert rep.gap_after <= 1.5 and rep.gap_after <= rep.gap_before / 3
+    assert rep.augmented_cart.motor_lag == pytest.approx(pair["parameters"]["motor_lag"]["value"])
+
+
+def _rows(df, cart):
+    """The rows of a campaign table, as `read_measurements` gives them."""
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "campaign.csv"
+        df.to_csv(f, index=False)
+        return ndsweep.read_measurements(f, cart)
+
+
+def test_an_effect_outside_the_library_is_unexplained(cart):
+    """A friction-limited corner (mu 1.0) with a library that lacks it: `unexplained`, not
+    the closest wrong name. Slip lowers the step thresholds and leaves slow ramps alone
+    (docs/model.md), so what remains is below the model, on the step rows."""
+    cart = cart.replace(wheel_inertia=8e-4)
+    df, _ = synthetic_campaign(cart, "corner_slip", 3, 0.03, 1.0)
+    library = [e for e in EFFECTS if e != "corner_slip"]
+    rep = ndsweep.discover(_rows(df, cart), cart, effects=library)
+    assert rep.named_effect == "unexplained", rep.reason
+    assert rep.pairs and all(p["p_value"] < CONSISTENT_P for p in rep.pairs)
+    best = rep.remaining["patterns"][0]
+    assert best["pattern"] == "step rows only" and best["coefficient"] < 0, rep.remaining
+    assert rep.next_experiments and len(rep.leaders) >= 2
+
+
+@pytest.mark.parametrize("hidden, value", [("drivetrain_friction", 0.12)])
+def test_the_proposed_experiment_settles_an_ambiguous_campaign(cart, hidden, value):
+    """The lab's loop: a small campaign (6 rows) with a weak hidden effect is ambiguous;
+    measure the first proposed experiment (the generator, with noise), rerun; within three
+    added rows the hidden effect is named. Each proposal's predictions are the engine's
+    thresholds for the leaders' fitted carts, checked through the single-design search."""
+    df, truth = synthetic_campaign(cart, hidden, 11, 0.03, value, **SMALL)
+    rng = np.random.default_rng(5)
+    rep = ndsweep.discover(_rows(df, cart), cart)
+    assert rep.named_effect == "ambiguous", rep.reason  # the premise
+    for added in range(1, 4):  # noqa: B007 (reported on failure)
+        best = rep.next_experiments[0]
+        ranked = [e["separation_sd"] for e in rep.next_experiments]
+        assert ranked == sorted(ranked, reverse=True) and best["separation_sd"] > 1
+        _check_prediction(rep, best)
+        df = pd.concat([df, pd.DataFrame([measure(cart, truth, best, rng, 0.03)])])
+        rep = ndsweep.discover(_rows(df, cart), cart)
+        if rep.named_effect not in ("ambiguous", "unexplained"):
+            break
+    assert rep.named_effect == hidden, (added, rep.reason)
+
+
+def _check_prediction(rep, e):
+    """A proposal's predicted thresholds, and its separation, from independent paths: the
+    single-design search (`min_climb_torque_jit`/`ramp_threshold_jit`) for each leader's
+    fitted cart, and the separation's formula."""
+    fits = {f["name"]: f for f in [rep.baseline, *rep.candidates, *rep.pairs]}
+    for name in rep.leaders:
+        values = {k: v["value"] for k, v in fits[name]["parameters"].items()}
+        c = rep.cart.replace(preload=e["preload_Nm"], **values)
+        p = ndsweep.to_groups(c, e["step_height_m"])
+        settings = ndsweep.SolverSettings(rtol=1e-6)
+        if e["input"] == "step":
+            t = ndsweep.min_climb_torque_jit(p, settings).torque
+        else:
+            rate = c.units.to_nd(e["ramp_rate_Nm_s"], "torque_rate")
+            t = ndsweep.ramp_threshold_jit(p, rate, settings).torque
+        assert e["predicted"][name]["torque_Nm"] == pytest.approx(
+            c.units.to_si(float(t), "torque"), abs=2e-3
+        )
+    seps = [
+        abs(e["predicted"][a]["torque_Nm"] - e["predicted"][b]["torque_Nm"])
+        / math.sqrt(
+            e["sd_Nm"] ** 2
+            + e["predicted"][a]["spread_Nm"] ** 2
+            + e["predicted"][b]["spread_Nm"] ** 2
+        )
+        for i, a in enumerate(rep.leaders)
+        for b in rep.leaders[i + 1 :]
+    ]
+    assert e["separation_sd"] == pytest.approx(min(seps))
+
+
+def test_plan_command_writes_the_proposals(tmp_path, capsys, cart):
+    """`ndsweep plan` on the paper's Table II: ambiguous, leaders and proposals in plan.json
+    and a sentence in plan.md; bad input is one line, exit 2."""
+    from .helpers import ROOT
+
+    out = tmp_path / "plan"
+    data = ROOT / "studies" / "data" / "table2.csv"
+    assert main(["plan", str(data), "--cart", str(PAPER_CART), "--out", str(out)]) == 0
+    plan = json.loads((out / "plan.json").read_text())
+    assert plan["named_effect"] == "ambiguous" and len(plan["leaders"]) >= 2
+    assert plan["next_experiments"] and set(plan["models"]) == set(plan["leaders"])
+    text = (out / "plan.md").read_text()
+    assert "**measure " in text and "sd apart" in text
+    capsys.readouterr()
+    (tmp_path / "file").write_text("x")
+    for args, needle in (
+        ([str(tmp_path / "nope.csv"), "--out", str(tmp_path / "o")], "nope.csv"),
+        ([str(data), "--out", str(tmp_path / "file")], "is a file"),
+        ([str(data), "--out", str(tmp_path / "o"), "--effects", "magic"], "unknown effect"),
+    ):
+        rc = main(["plan", *args, "--cart", str(PAPER_CART)])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and one_line_error(err) and needle in err, err
