@@ -65,7 +65,7 @@ def measure(
     sd: float,
     settings: SolverSettings = FIT_SETTINGS,
 ) -> dict:
-    """"Measure" a proposed experiment (a dict of `plan_experiments`: step height, input,
+    """ "Measure" a proposed experiment (a dict of `plan_experiments`: step height, input,
     ramp rate, preload, mass) with the model and the hidden `truth` (cart keys), plus noise
     of sd [N m]: a row of the data-file format."""
     rate = experiment["ramp_rate_Nm_s"]
