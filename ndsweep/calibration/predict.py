@@ -49,14 +49,17 @@ def thresholds_of(
     thresholds: ThresholdSettings = ThresholdSettings(),
 ) -> np.ndarray:
     """The simulated commanded threshold [N m] of every condition, NaN where it did not
-    climb: all step conditions in one batched search, all ramp conditions in another."""
+    climb: one batched search per input type and contact model (each condition runs the
+    model it needs, `SolverSettings.for_groups`, whatever else is in the batch)."""
     out = np.full(len(conds), np.nan)
-    for kind in ("step", "ramp"):
-        idx = [i for i, c in enumerate(conds) if c.input == kind]
-        if not idx:
-            continue
-        p = stack([to_groups(conds[i].cart, conds[i].step_height_m) for i in idx])
-        settings_k = settings.for_groups(p)  # the friction model where a row needs it
+    groups = [to_groups(c.cart, c.step_height_m) for c in conds]
+    batches: dict[tuple[str, SolverSettings], list[int]] = {}
+    for i, (c, g) in enumerate(zip(conds, groups, strict=True)):
+        # each design's own contact model: a rolling design never runs the friction model
+        # because a batch-mate needs it
+        batches.setdefault((c.input, settings.for_groups(g)), []).append(i)
+    for (kind, settings_k), idx in batches.items():
+        p = stack([groups[i] for i in idx])
         if settings_k.friction and np.any(np.asarray(p.Jw_mb2) <= 0):
             raise UserError(
                 "rows with corner_friction, floor_friction or approach_speed need the "
