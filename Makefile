@@ -29,6 +29,8 @@ studies: $(STAMP)
 		--out results/discover_table2
 	$(VENV)/bin/ndsweep discover studies/data/table2.csv --cart studies/paper_cart.toml \
 		--set wheel_inertia=8e-4 --out results/discover_table2_slip
+	$(VENV)/bin/ndsweep plan studies/data/table2.csv --cart studies/paper_cart.toml \
+		--set wheel_inertia=8e-4 --out results/plan_table2
 
 # Speed and memory against a numba-compiled peer and a scipy baseline in the same run,
 # then one process against a 2-worker Dask LocalCluster; writes results/benchmarks.json.

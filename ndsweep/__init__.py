@@ -106,6 +106,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .calibration.discover import calibrate as calibrate
     from .calibration.discover import discover as discover
     from .calibration.fitting import Fit as Fit
+    from .calibration.plan import plan_experiments as plan_experiments
     from .engine.batch import ramp_thresholds as ramp_thresholds
     from .engine.batch import run_batch as run_batch
     from .engine.batch import stack as stack

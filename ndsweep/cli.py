@@ -299,6 +299,12 @@ def _add_fit_commands(sub: Any) -> None:
                 help="comma-separated candidate effects (default: the whole library)",
             )
             p.add_argument("--out", required=True, help="output folder")
+            if name == "plan":
+                p.add_argument(
+                    "--leaders",
+                    help="comma-separated models to tell apart (baseline, effects, fitted "
+                    "pairs a+b; default: the verdict's leading ones)",
+                )
         else:
             p.add_argument("--out", required=True, help="output cart file (TOML)")
         p.add_argument(
@@ -467,8 +473,16 @@ def cmd_plan(args: argparse.Namespace) -> int:
     effects = _keys(args.effects, "--effects") if args.effects else None
     for e in effects or []:
         get_effect(e)
+    leaders = _keys(args.leaders, "--leaders") if args.leaders else None
     rep = discover(
-        args.data, cart, free, effects, sd=args.sd, log=lambda m: print(m, flush=True), plan=True
+        args.data,
+        cart,
+        free,
+        effects,
+        sd=args.sd,
+        log=lambda m: print(m, flush=True),
+        plan=True,
+        leaders=leaders,
     )
     out = Path(args.out)
     write_plan(out, rep, Path(args.data).name)

@@ -248,6 +248,11 @@ def test_plan_command_writes_the_proposals(tmp_path, capsys, cart):
         ([str(tmp_path / "nope.csv"), "--out", str(tmp_path / "o")], "nope.csv"),
         ([str(data), "--out", str(tmp_path / "file")], "is a file"),
         ([str(data), "--out", str(tmp_path / "o"), "--effects", "magic"], "unknown effect"),
+        ([str(data), "--out", str(tmp_path / "o"), "--leaders", "baseline"], "at least two"),
+        (
+            [str(data), "--out", str(tmp_path / "o"), "--leaders", "baseline,magic"],
+            "'magic' is not a model of this run",
+        ),
     ):
         rc = main(["plan", *args, "--cart", str(PAPER_CART)])
         err = capsys.readouterr().err.strip()

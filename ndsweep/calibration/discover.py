@@ -267,6 +267,7 @@ def discover(
     settings: SolverSettings = FIT_SETTINGS,
     log: Callable[[str], None] | None = None,
     plan: bool | None = None,
+    leaders: str | Sequence[str] | None = None,
 ) -> DiscoveryReport:
     """Calibrate the baseline, fit every candidate effect (and pairs of them where no single
     one is enough), name the missing one, and where the data cannot decide, propose the
@@ -283,6 +284,9 @@ def discover(
         plan: propose next experiments (`next_experiments`): None where the verdict is
             ambiguous or unexplained, True always (between the verdict's model and the
             runner-up where it named one), False never.
+        leaders: the models the plan tells apart (names: "baseline", effects of the
+            library, or fitted pairs "a+b"), instead of the verdict's leading ones; implies
+            `plan`.
 
     **Returns:** a `DiscoveryReport`.
 
@@ -303,6 +307,15 @@ def discover(
             f"fewer data rows ({len(rows)}) than the free parameters of a candidate "
             f"({len(free) + 1}: {', '.join(free)} and the effect's)"
         )
+    wanted = _names(leaders) if leaders is not None else None
+    for name in wanted or []:
+        if name != "baseline" and not all(n in effects for n in name.split("+")):
+            raise UserError(
+                f"--leaders: '{name}' is not a model of this run (the baseline, an effect of "
+                f"{', '.join(effects)}, or a fitted pair of them, 'a+b')"
+            )
+    if wanted is not None and len(wanted) < 2:
+        raise UserError("--leaders: name at least two models to tell apart")
     say = log or (lambda _: None)
     if "corner_slip" in effects and not cart.wheel_inertia > 0:
         effects.remove("corner_slip")
@@ -318,9 +331,9 @@ def discover(
     pairs: list[Fit] = []
     # a pair needs rows for AICc: n > k + 1 with k = free + 2
     if needs_pairs(base, cands) and len(rows) > len(free) + 3:
-        chosen = rank_pairs(cands)[:MAX_PAIRS]
-        if chosen:
-            say(f"no single effect is enough; fitting {len(chosen)} pairs side by side")
+        tried = rank_pairs(cands)[:MAX_PAIRS]
+        if tried:
+            say(f"no single effect is enough; fitting {len(tried)} pairs side by side")
             singles = {c.name: c for c in cands}
             pairs = lock.run(
                 [
@@ -332,23 +345,31 @@ def discover(
                         settings,
                         [base, singles[a], singles[b]],
                     )
-                    for a, b in chosen
+                    for a, b in tried
                 ]
             )
     verdict = _decide(base, cands, pairs)
     models = {f.name: f for f in [base, *cands, *pairs]}
     after = models.get(verdict.named, base)
     undecided = verdict.named in ("ambiguous", "unexplained")
-    leaders: list[Fit] = []
+    chosen: list[Fit] = []
     experiments: list[dict] = []
-    if plan or (plan is None and undecided):
+    if plan or wanted or (plan is None and undecided):
         from .plan import plan_experiments
 
-        leaders = _leaders(verdict.leading if undecided else [verdict.named], models)
+        chosen = _leaders(verdict.leading if undecided else [verdict.named], models)
         if verdict.named == "none":
-            leaders = _leaders(["baseline"], models)
-        say(f"planning the next experiment: {' vs '.join(f.name for f in leaders)}")
-        experiments = plan_experiments(rows, cart, leaders, settings)
+            chosen = _leaders(["baseline"], models)
+        if wanted:
+            missing = [n for n in wanted if n not in models]
+            if missing:
+                raise UserError(
+                    f"--leaders: {', '.join(missing)} not fitted (a pair is fitted only "
+                    f"where no single effect reaches the noise; fitted: {', '.join(models)})"
+                )
+            chosen = [models[n] for n in wanted]
+        say(f"planning the next experiment: {' vs '.join(f.name for f in chosen)}")
+        experiments = plan_experiments(rows, cart, chosen, settings)
     best = after if after is not base else _by_score([*cands, *pairs])[0]
     remaining = dict(
         model=best.name,
@@ -367,7 +388,7 @@ def discover(
         baseline=dict(**base.as_dict(), disagreement=trends(rows, base.z)),
         candidates=[c.as_dict() for c in cands],
         pairs=[c.as_dict() for c in pairs],
-        leaders=[f.name for f in leaders],
+        leaders=[f.name for f in chosen],
         next_experiments=experiments,
         remaining=remaining,
         rows=_row_table(rows, base, after),
