@@ -45,13 +45,15 @@ SIZES = {
 }
 PAIRS = ("drivetrain_friction+motor_lag", "drivetrain_efficiency+tire_stiffening")
 OUTSIDE = "corner_slip (outside)"
-#: Weak magnitudes, ambiguous in a small campaign at sd 0.03 (the loop's starting point).
+#: (magnitude, seed) of a weak effect whose small campaign at sd 0.03 is ambiguous: the
+#: loop's starting point. (Found by trying magnitudes: a little weaker and the baseline is
+#: consistent with the noise, a little stronger and the effect is named at once.)
 WEAK = {
-    "drivetrain_friction": 0.12,
-    "drivetrain_efficiency": 0.985,
-    "motor_lag": 0.015,
-    "tire_stiffening": 15.0,
-    "corner_slip": 2.5,
+    "drivetrain_friction": (0.12, 11),
+    "drivetrain_efficiency": (0.97, 11),
+    "motor_lag": (0.022, 13),
+    "tire_stiffening": (12.5, 11),
+    "corner_slip": (2.5, 11),
 }
 MAX_ADDED = 6
 UNDECIDED = ("ambiguous", "unexplained")
@@ -129,11 +131,12 @@ def confusion(cart, noises, seeds, tmp) -> dict:
 GRADES = ("right", "ambiguous", "wrong")
 
 
-def _loop(hidden, cart, seed, sd, tmp, chooser) -> dict:
+def _loop(hidden, cart, sd, tmp, chooser) -> dict:
     """Rows added until a verdict (up to MAX_ADDED): the planner's first proposal, or a
     random condition (`chooser`)."""
     effect, c, library = _case(hidden, cart)
-    df, truth = synthetic_campaign(c, effect, seed, sd, WEAK[hidden], **SIZES["small"])
+    value, seed = WEAK[hidden]
+    df, truth = synthetic_campaign(c, effect, seed, sd, value, **SIZES["small"])
     rng = np.random.default_rng(seed + 1)
     pick = np.random.default_rng(seed + 2)
     space = None
@@ -173,7 +176,7 @@ def closing_the_loop(cart, sd, tmp) -> list[dict]:
     for hidden in EFFECTS:
         for chooser in ("plan", "random"):
             t = time.perf_counter()
-            r = dict(chooser=chooser, **_loop(hidden, cart, 11, sd, tmp, chooser))
+            r = dict(chooser=chooser, **_loop(hidden, cart, sd, tmp, chooser))
             r["seconds"] = time.perf_counter() - t
             out.append(r)
             print(
