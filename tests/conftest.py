@@ -11,11 +11,7 @@ from .helpers import H_HIGH, H_LOW, PAPER_CART, ROOT
 
 # The suite keeps its compilation cache inside the checkout (git-ignored): a fresh clone,
 # like CI's, starts cold, and the user's own cache is left alone.
-# Sweeps run on one of the process's two CPU devices: XLA's CPU client keys an executable
-# by its device, so a batched program split over two devices is compiled twice, and this
-# suite's time is mostly compiling. Results are the same, bit for bit, on any number of
-# devices; tests/test_dask.py checks that on one and two, and its Dask workers use two.
-ndsweep.configure(compile_cache=ROOT / ".jax_cache", cpu_devices=2, devices=1)
+ndsweep.configure(compile_cache=ROOT / ".jax_cache")
 # Strict dtype promotion: no silent mixing of dtypes sneaks into the engine.
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 

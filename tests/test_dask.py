@@ -62,17 +62,16 @@ def study_files(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def local(study_files, tmp_path_factory):
-    """Each study's result through the local executor (in this process, on the one device
-    the suite's sweeps use, tests/conftest.py)."""
+    """Each study's result through the local executor (in this process, its 2 devices)."""
     d = tmp_path_factory.mktemp("dask-local")
     return {k: run_study(f, d / f"{k}.parquet", progress=False) for k, f in study_files.items()}
 
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A 2-worker LocalCluster, each worker with one device like this process's sweeps (so
-    they load the programs this process stored)."""
-    with DaskExecutor(workers=2, devices=1) as ex:
+    """A 2-worker LocalCluster, each worker with this process's 2 devices (so they load the
+    programs this process stored)."""
+    with DaskExecutor(workers=2, devices=2) as ex:
         yield ex
 
 
@@ -268,16 +267,14 @@ def test_one_device_gives_the_frame_of_two(study_files, local, tmp_path):
     index = np.arange(0, study.n_points, 11)  # 12 designs: mu_c 0.8, 1.2, inf; h/r ...
     p = study.groups_at(study.points(index), index.size)
     applied = configuration()
-    assert applied is not None
+    assert applied is not None and len(ndsweep.config.sweep_devices()) == 2
+    friction_two = step_thresholds(p, study.settings, study.thresholds, block=80)
+    two = run_study(f, None, progress=False)
     try:
-        configure(**{**applied, "devices": 2})
-        assert len(ndsweep.config.sweep_devices()) == 2
-        friction_two = step_thresholds(p, study.settings, study.thresholds, block=80)
-        two = run_study(f, None, progress=False)
-        tiny = run_study(study_files["map"], None, progress=False)  # chunks of 4: one device
         configure(**{**applied, "devices": 1})
         assert len(ndsweep.config.sweep_devices()) == 1
         one = run_study(f, None, progress=False)
+        tiny = run_study(study_files["map"], None, progress=False)  # chunks of 4: one device
         friction_one = step_thresholds(p, study.settings, study.thresholds, block=80)
     finally:
         configure(**applied)
@@ -291,7 +288,7 @@ def test_one_device_gives_the_frame_of_two(study_files, local, tmp_path):
 
 def test_lost_scheduler_keeps_the_saved_parts_and_resume_finishes(local, study_files, tmp_path):
     out = tmp_path / "map.parquet"
-    with DaskExecutor(workers=1, devices=1) as ex:
+    with DaskExecutor(workers=1, devices=2) as ex:
 
         def lose_scheduler(i, seen=[]):  # noqa: B006
             seen.append(i)

@@ -123,8 +123,8 @@ class DiscoveryReport:
         next_experiments: the conditions that best tell the leaders apart, best first
             (`ndsweep.calibration.plan.plan_experiments`); empty unless ambiguous or
             unexplained.
-        remaining: where the best model (the named one, else the best fitted) still
-            disagrees: its name, the rows beyond 2 sd, the trends of z, and the residual
+        remaining: where the model of the verdict (the named one, the baseline for
+            "none", else the best by the criterion) still disagrees: its name, the rows beyond 2 sd, the trends of z, and the residual
             patterns ranked by how much of its chi2 each explains (`residual_patterns`),
             with `hint`, what kind of effect would fit them.
         gap_before, gap_after: RMS of z = (simulated - measured)/sd, baseline and augmented.
@@ -370,7 +370,7 @@ def discover(
             chosen = [models[n] for n in wanted]
         say(f"planning the next experiment: {' vs '.join(f.name for f in chosen)}")
         experiments = plan_experiments(rows, cart, chosen, settings)
-    best = after if after is not base else _by_score([*cands, *pairs])[0]
+    best = _by_score(list(models.values()))[0] if undecided else after
     remaining = dict(
         model=best.name,
         **trends(rows, best.z),
