@@ -118,15 +118,16 @@ class DiscoveryReport:
         reason: why, in one sentence.
         criterion: "AICc" or "BIC".
         leading: the models within reach of the best.
-        leaders: the models the next experiments tell apart (ambiguous or unexplained:
-            the leading ones, at most three; else empty).
+        leaders: the models the next experiments tell apart (the leading ones, at most
+            three, or those asked for; empty where no plan was made).
         next_experiments: the conditions that best tell the leaders apart, best first
             (`ndsweep.calibration.plan.plan_experiments`); empty unless ambiguous or
             unexplained.
         remaining: where the model of the verdict (the named one, the baseline for
-            "none", else the best by the criterion) still disagrees: its name, the rows beyond 2 sd, the trends of z, and the residual
-            patterns ranked by how much of its chi2 each explains (`residual_patterns`),
-            with `hint`, what kind of effect would fit them.
+            "none", else the best by the criterion) still disagrees: its name, the rows
+            beyond 2 sd, the trends of z, and the residual patterns ranked by how much of
+            its chi2 each explains (`residual_patterns`), with `hint`, what kind of effect
+            would fit them.
         gap_before, gap_after: RMS of z = (simulated - measured)/sd, baseline and augmented.
         gap_before_cv, gap_after_cv: the same for leave-one-condition-out predictions.
         baseline: the baseline fit, with where it disagrees (`disagreement`).
