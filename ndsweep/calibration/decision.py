@@ -271,8 +271,9 @@ def decide(base: Fit, candidates: list[Fit], pairs: Sequence[Fit] = ()) -> Decis
         ambiguous = _ambiguity(base, ranked, score, crit)
         if ambiguous is not None:
             leaders, reason = ambiguous
-            if score(base) - score(ranked[0]) < BEATS_BASELINE:
-                leaders = [*leaders, "baseline"]
+            if score(base) - score(ranked[0]) < BEATS_BASELINE:  # the baseline is in reach
+                ahead = score(base) < score(ranked[0])
+                leaders = ["baseline", *leaders] if ahead else [*leaders, "baseline"]
             return Decision("ambiguous", crit, leaders, reason)
         best = ranked[0]
         over = f"beats the baseline by {score(base) - score(best):.1f}"

@@ -95,7 +95,9 @@ def plan_experiments(
     top: int = TOP,
     seed: int = 0,
 ) -> list[dict]:
-    """The `top` conditions that best tell the `leaders` apart, best first.
+    """The `top` conditions that best tell the `leaders` apart, best first: the best of
+    each (input type, step height), so that the list offers different experiments, not
+    one step at five ramp rates.
 
     **Arguments:**
         rows: the measured rows (`read_measurements`): their conditions join the grid.
@@ -141,7 +143,13 @@ def plan_experiments(
         }
         closest[j] = min(seps, key=lambda k: seps[k])
         scores[j] = seps[closest[j]]
-    order = [int(j) for j in np.argsort(-scores, kind="stable") if usable[j]][:top]
+    order: list[int] = []
+    seen: set[tuple[str, float]] = set()
+    for j in np.argsort(-scores, kind="stable"):  # the best of each (input, step height)
+        key = (conds[j].input, conds[j].step_height_m)
+        if usable[j] and key not in seen and len(order) < top:
+            seen.add(key)
+            order.append(int(j))
     return [
         dict(
             **_labels(conds[j], cart),
