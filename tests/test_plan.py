@@ -64,6 +64,11 @@ def test_decide_pairs_unexplained_and_ambiguous(cart):
     close = pair("drivetrain_friction", "tire_stiffening", good + 2)
     d = decide(base, singles, [fl, close])
     assert d.named == "ambiguous" and set(d.leading[:2]) == {fl.name, close.name}
+    # the same pair from 8 rows, too few for its 3 parameters (9): ambiguous
+    small = [_fake(cart, f.name, [p.key for p in f.params], f.chi2, 8, 1.0) for f in (fl, ft)]
+    singles8 = [_fake(cart, f.name, [p.key for p in f.params], bad, 8, 3.0) for f in singles]
+    d = decide(_fake(cart, "baseline", kv, 400.0, 8, 6.0), singles8, small)
+    assert d.named == "ambiguous" and "too few to name a pair" in d.reason
     # no pair at the noise: unexplained, whatever the margins
     worse = pair("drivetrain_friction", "motor_lag", float(stats.chi2.isf(CONSISTENT_P / 2, n - 3)))
     d = decide(base, singles, [worse])

@@ -26,6 +26,9 @@ BEATS_RUNNER_UP = 4.0  # and over the runner-up
 MAX_PAIRS = 3  # pairs of effects fitted, at most (the best by their single effects' chi2)
 
 
+PAIR_ROWS_PER_PARAM = 3  # a pair is named only from at least this many rows per parameter
+
+
 @dataclasses.dataclass(frozen=True)
 class Decision:
     """The verdict of `decide`.
@@ -143,7 +146,7 @@ def residual_patterns(rows: pd.DataFrame, f: Fit) -> dict:
             else "but not to the noise"
         )
         hint = (
-            f"the residual of {f.name} looks most like a {b['pattern']} "
+            f"the residual of {f.name} follows best the pattern '{b['pattern']}' "
             f"({b['coefficient']:+.3g} {b['unit']}; the data {side} the model): it takes "
             f"{b['share_of_chi2']:.0%} of the chi2, {fits} (p = {b['p_value_after']:.2g} after)"
         )
@@ -188,6 +191,12 @@ def _named_pair(
     effect as a single effect must beat the baseline, and the next pair as a single effect
     must beat the runner-up."""
     best = ranked_pairs[0]
+    if best.n < PAIR_ROWS_PER_PARAM * best.k:
+        return (
+            f"{best.name} brings the residual to the noise, but {best.n} rows are too few to "
+            f"name a pair of effects ({best.k} parameters need {PAIR_ROWS_PER_PARAM * best.k} "
+            "rows: with fewer, a pair of the wrong effects fits small campaigns as well)"
+        )
     over_single = score(best_single) - score(best)
     if over_single < BEATS_BASELINE:
         return (
@@ -244,7 +253,8 @@ def decide(base: Fit, candidates: list[Fit], pairs: Sequence[Fit] = ()) -> Decis
     - where some single effect is consistent: the best one's name if it beats the
       baseline by BEATS_BASELINE and the runner-up by BEATS_RUNNER_UP in the criterion and
       predicts left-out conditions better than the baseline; else "ambiguous";
-    - where none is, but a pair is: the best pair's "a+b" if it beats the best single
+    - where none is, but a pair is: the best pair's "a+b" if the data have at least
+      PAIR_ROWS_PER_PARAM rows per parameter of the pair, and it beats the best single
       effect by BEATS_BASELINE and the next pair by BEATS_RUNNER_UP and predicts left-out
       conditions better than the best single effect; else "ambiguous";
     - "unexplained" where no model, single or pair, brings the residual to the noise.
