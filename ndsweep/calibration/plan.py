@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -128,7 +129,8 @@ def plan_experiments(
     ]
     sims = thresholds_of(batch, settings).reshape(len(leaders), draws + 1, len(conds))
     nominal = sims[:, 0, :]
-    with np.errstate(invalid="ignore"):
+    with warnings.catch_warnings():  # a condition where no draw climbs: NaN, left out below
+        warnings.simplefilter("ignore", RuntimeWarning)
         spread = np.nanstd(sims[:, 1:, :], axis=1)
     usable = np.all(np.isfinite(nominal), axis=0) & np.all(
         np.sum(np.isfinite(sims[:, 1:, :]), axis=1) * 2 >= draws, axis=0
