@@ -23,7 +23,7 @@ BEATS_BASELINE = 10.0  # information-criterion margin over the baseline
 BEATS_RUNNER_UP = 4.0  # and over the runner-up
 
 
-MAX_PAIRS = 3  # pairs of effects fitted, at most (the best by their single effects' chi2)
+MAX_PAIRS = 4  # pairs of effects fitted, at most (`rank_pairs`: the best single effect's first)
 
 
 PAIR_ROWS_PER_PARAM = 3  # a pair is named only from at least this many rows per parameter
@@ -70,11 +70,16 @@ def trends(rows: pd.DataFrame, z: np.ndarray) -> dict:
 
 
 def rank_pairs(singles: Sequence[Fit]) -> list[tuple[str, str]]:
-    """Every pair of the single effects (in their given order within a pair), best first by
-    the sum of their chi2 (the singles share one parameter count, so this is the order of
-    their summed scores)."""
+    """Every pair of the single effects (in their given order within a pair), in the order
+    to fit them: first the pairs with the best single effect (by their partner's chi2: the
+    effect that explains most is likely one of the two, and a weak partner's single fit can
+    be poor on its own), then the others by the sum of their chi2 (the singles share one
+    parameter count, so this is the order of their summed scores)."""
+    if not singles:
+        return []
+    best = min(singles, key=lambda f: f.chi2)
     pairs = [(a, b) for i, a in enumerate(singles) for b in singles[i + 1 :]]
-    pairs.sort(key=lambda ab: ab[0].chi2 + ab[1].chi2)
+    pairs.sort(key=lambda ab: (best not in ab, ab[0].chi2 + ab[1].chi2))
     return [(a.name, b.name) for a, b in pairs]
 
 
