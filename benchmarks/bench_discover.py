@@ -79,14 +79,31 @@ def _case(hidden: str, cart: ndsweep.Cart) -> tuple[str | None, ndsweep.Cart, li
 
 
 def _grade(hidden: str, named: str) -> str:
+    """right; partial (one effect of a hidden pair, the other unseen); ambiguous (or
+    unexplained, for an effect the library has); wrong (any effect that is not there)."""
     right = "unexplained" if hidden == OUTSIDE else hidden
     if named == right:
         return "right"
-    return "ambiguous" if named in UNDECIDED else "wrong"
+    if named in UNDECIDED:
+        return "ambiguous"
+    if "+" in hidden and set(named.split("+")) < set(hidden.split("+")):
+        return "partial"
+    return "wrong"
+
+
+def _rates(runs: list[dict], cases: list[str]) -> dict:
+    table = {}
+    for hidden in cases:
+        for size in SIZES:
+            sel = [r for r in runs if r["hidden"] == hidden and r["size"] == size]
+            if sel:
+                n = collections.Counter(_grade(r["hidden"], r["named"]) for r in sel)
+                table[f"{hidden} / {size}"] = {g: n.get(g, 0) / len(sel) for g in GRADES}
+    return table
 
 
 def confusion(cart, noises, seeds, tmp) -> dict:
-    cases = ["none", *EFFECTS, *PAIRS, OUTSIDE]
+    cases = CASES
     runs = []
     for size, layout in SIZES.items():
         for sd in noises:
@@ -119,16 +136,11 @@ def confusion(cart, noises, seeds, tmp) -> dict:
                         f"{runs[-1]['grade']:9s} {runs[-1]['seconds']:5.1f} s",
                         flush=True,
                     )
-    table = {}
-    for hidden in cases:
-        for size in SIZES:
-            sel = [r for r in runs if r["hidden"] == hidden and r["size"] == size]
-            n = collections.Counter(r["grade"] for r in sel)
-            table[f"{hidden} / {size}"] = {g: n.get(g, 0) / len(sel) for g in GRADES}
-    return dict(runs=runs, rates=table)
+    return dict(runs=runs, rates=_rates(runs, cases))
 
 
-GRADES = ("right", "ambiguous", "wrong")
+GRADES = ("right", "partial", "ambiguous", "wrong")
+CASES = ["none", *EFFECTS, *PAIRS, OUTSIDE]
 
 
 def _loop(hidden, cart, sd, tmp, chooser) -> dict:
@@ -193,7 +205,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--noise", default="0.03,0.06")
-    ap.add_argument("--only", choices=("confusion", "loop"))
+    ap.add_argument("--only", choices=("confusion", "loop", "regrade"))
     args = ap.parse_args()
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
     noises = [float(x) for x in args.noise.split(",")]
@@ -202,21 +214,28 @@ def main():
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        if args.only != "loop":
+        if args.only == "regrade":  # grade the saved runs again (no campaign is run)
+            runs = result["confusion"]["runs"]
+            for r in runs:
+                r["grade"] = _grade(r["hidden"], r["named"])
+            result["confusion"]["rates"] = _rates(runs, CASES)
+        elif args.only != "loop":
             result["confusion"] = dict(
                 noise_sd_Nm=noises, seeds=args.seeds, **confusion(cart, noises, args.seeds, tmp)
             )
-        if args.only != "confusion":
+        if args.only in (None, "loop"):
             result["closing_the_loop"] = dict(
                 sd_Nm=noises[0],
                 weak=WEAK,
                 max_added=MAX_ADDED,
                 runs=closing_the_loop(cart, noises[0], tmp),
             )
-    result["seconds"] = time.perf_counter() - t0
+    if args.only != "regrade":
+        result["seconds"] = time.perf_counter() - t0
     out.write_text(json.dumps(result, indent=2, default=float))
     if "confusion" in result:
-        print("\n| hidden / campaign | right | ambiguous | wrong |\n|---|---|---|---|")
+        print("\n| hidden / campaign | " + " | ".join(GRADES) + " |")
+        print("|---" * (len(GRADES) + 1) + "|")
         for k, v in result["confusion"]["rates"].items():
             print(f"| {k} | " + " | ".join(f"{v[g]:.0%}" for g in GRADES) + " |")
     if "closing_the_loop" in result:
