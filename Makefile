@@ -44,7 +44,7 @@ bench: $(BENCH_STAMP)
 	$(PY) -m benchmarks.bench_scale
 
 # Confusion matrix of `ndsweep discover` on synthetic campaigns; writes
-# results/discover_confusion.json (about 40 s per campaign).
+# results/discover_confusion.json, and the lab's loop closed with `plan` (about 25 minutes).
 bench-discover: $(STAMP)
 	$(PY) -m benchmarks.bench_discover
 
