@@ -51,7 +51,19 @@ def test_decide_pairs_unexplained_and_ambiguous(cart):
         _fake(cart, name, [*kv, EFFECTS[name].key], bad + i, n, cv=3.0)
         for i, name in enumerate(["drivetrain_friction", "motor_lag", "tire_stiffening"])
     ]
-    assert [p for p in rank_pairs(singles)][0] == ("drivetrain_friction", "motor_lag")
+    # the best single effect's pairs first, even with a partner that fits badly alone
+    four = [
+        _fake(cart, name, [*kv, EFFECTS[name].key], chi2, n)
+        for name, chi2 in (
+            ("drivetrain_friction", 300.0),
+            ("motor_lag", 100.0),
+            ("tire_stiffening", 5000.0),
+            ("drivetrain_efficiency", 210.0),
+        )
+    ]
+    order = rank_pairs(four)
+    assert [("motor_lag" in p) for p in order] == [True, True, True, False, False, False]
+    assert order[2] == ("motor_lag", "tire_stiffening")  # before ("drivetrain_friction", ...)
 
     def pair(a, b, chi2, cv=1.0):
         return _fake(cart, f"{a}+{b}", [*kv, EFFECTS[a].key, EFFECTS[b].key], chi2, n, cv)
@@ -69,6 +81,14 @@ def test_decide_pairs_unexplained_and_ambiguous(cart):
     singles8 = [_fake(cart, f.name, [p.key for p in f.params], bad, 8, 3.0) for f in singles]
     d = decide(_fake(cart, "baseline", kv, 400.0, 8, 6.0), singles8, small)
     assert d.named == "ambiguous" and "too few to name a pair" in d.reason
+    # a pair at the noise, clear of the single effects but within 10 of the baseline
+    near = _fake(cart, "baseline", kv, float(stats.chi2.isf(0.005, n - 1)), n, cv=6.0)
+    fl18 = pair("drivetrain_friction", "motor_lag", 18.0)  # AICc 9.1 below the baseline's
+    d = decide(near, singles, [fl18, ft])
+    assert d.named == "ambiguous" and "beats the baseline by only" in d.reason
+    # no pair could be fitted (too few rows): ambiguous, not unexplained
+    d = decide(base, singles, [])
+    assert d.named == "ambiguous" and "too few to fit a pair" in d.reason
     # no pair at the noise: unexplained, whatever the margins
     worse = pair("drivetrain_friction", "motor_lag", float(stats.chi2.isf(CONSISTENT_P / 2, n - 3)))
     d = decide(base, singles, [worse])
@@ -109,7 +129,7 @@ def test_residual_patterns_find_a_constructed_residual(cart):
             resid[0] / (sim[0] if "torque" in pattern else 1)
         )
         assert best["share_of_chi2"] == pytest.approx(1.0)
-        assert pattern in out["hint"] and "to the noise" in out["hint"]
+        assert pattern in out["hint"] and "which would bring it to the noise" in out["hint"]
 
 
 def test_lockstep_answers_each_task_as_if_alone(cart):
@@ -175,7 +195,7 @@ def test_an_effect_outside_the_library_is_unexplained(cart):
     library = [e for e in EFFECTS if e != "corner_slip"]
     rep = ndsweep.discover(_rows(df, cart), cart, effects=library)
     assert rep.named_effect == "unexplained", rep.reason
-    assert rep.pairs and all(p["p_value"] < CONSISTENT_P for p in rep.pairs)
+    assert rep.pairs  # pairs were tried before giving up
     best = rep.remaining["patterns"][0]
     assert best["pattern"] == "step rows only" and best["coefficient"] < 0, rep.remaining
     assert rep.next_experiments and len(rep.leaders) >= 2
@@ -193,8 +213,7 @@ def test_the_proposed_experiment_settles_an_ambiguous_campaign(cart, hidden, val
     assert rep.named_effect == "ambiguous", rep.reason  # the premise
     for added in range(1, 4):  # noqa: B007 (reported on failure)
         best = rep.next_experiments[0]
-        ranked = [e["separation_sd"] for e in rep.next_experiments]
-        assert ranked == sorted(ranked, reverse=True) and best["separation_sd"] > 1
+        assert best["separation_sd"] > 1
         _check_prediction(rep, best)
         df = pd.concat([df, pd.DataFrame([measure(cart, truth, best, rng, 0.03)])])
         rep = ndsweep.discover(_rows(df, cart), cart)

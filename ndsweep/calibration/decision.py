@@ -190,7 +190,11 @@ def _ambiguity(
 
 
 def _named_pair(
-    best_single: Fit, ranked_pairs: list[Fit], score: Callable[[Fit], float], crit: str
+    base: Fit,
+    best_single: Fit,
+    ranked_pairs: list[Fit],
+    score: Callable[[Fit], float],
+    crit: str,
 ) -> str | None:
     """Why the best pair cannot be named, or None if it can: it must beat the best single
     effect as a single effect must beat the baseline, and the next pair as a single effect
@@ -201,6 +205,11 @@ def _named_pair(
             f"{best.name} brings the residual to the noise, but {best.n} rows are too few to "
             f"name a pair of effects ({best.k} parameters need {PAIR_ROWS_PER_PARAM * best.k} "
             "rows: with fewer, a pair of the wrong effects fits small campaigns as well)"
+        )
+    if score(base) - score(best) < BEATS_BASELINE:
+        return (
+            f"{best.name} brings the residual to the noise but beats the baseline by only "
+            f"{score(base) - score(best):.1f} in {crit} (needs {BEATS_BASELINE:g})"
         )
     over_single = score(best_single) - score(best)
     if over_single < BEATS_BASELINE:
@@ -262,7 +271,8 @@ def decide(base: Fit, candidates: list[Fit], pairs: Sequence[Fit] = ()) -> Decis
       PAIR_ROWS_PER_PARAM rows per parameter of the pair, and it beats the best single
       effect by BEATS_BASELINE and the next pair by BEATS_RUNNER_UP and predicts left-out
       conditions better than the best single effect; else "ambiguous";
-    - "unexplained" where no model, single or pair, brings the residual to the noise.
+    - "unexplained" where no model, single or pair, brings the residual to the noise (the
+      pairs tried: at most MAX_PAIRS; "ambiguous" where the rows are too few for any).
     `leading` names the models a next experiment should tell apart, best first (the
     baseline among them where no effect beats it clearly).
     """
@@ -304,21 +314,32 @@ def decide(base: Fit, candidates: list[Fit], pairs: Sequence[Fit] = ()) -> Decis
     best_single = min(candidates, key=score)
     fitted = [*candidates, *pairs]
     good_pairs = sorted((p for p in pairs if consistent(p)), key=score)
+    if not pairs and len(candidates) >= 2:
+        return Decision(
+            "ambiguous",
+            crit,
+            leaders_by_score([base, *candidates], score, BEATS_RUNNER_UP),
+            f"no single effect brings the residual to the noise, and {base.n} rows are too "
+            "few to fit a pair of effects",
+        )
     if not good_pairs:
         best = min(fitted, key=score)
-        tried = f"{len(candidates)} single effects" + (
-            f" and {len(pairs)} pairs" if pairs else " (no pair could be fitted)"
+        n = len(candidates)
+        tried = f"{n} single effect(s) and {len(pairs)} pair(s)" + (
+            f" of {n * (n - 1) // 2} (those with the best single effect first)"
+            if len(pairs) < n * (n - 1) // 2
+            else ""
         )
         return Decision(
             "unexplained",
             crit,
-            leaders_by_score(fitted, score, BEATS_RUNNER_UP),
+            leaders_by_score([base, *fitted], score, BEATS_RUNNER_UP),
             f"no model brings the residual to the noise: of {tried}, the best, {best.name}, "
             f"leaves chi2 {best.chi2:.1f} on {best.dof} dof (p = {best.p_value:.2g}; "
             f"the noise level needs p > {CONSISTENT_P:g})",
         )
     ranked_pairs = sorted(pairs, key=score)
-    why_not = _named_pair(best_single, ranked_pairs, score, crit)
+    why_not = _named_pair(base, best_single, ranked_pairs, score, crit)
     best = ranked_pairs[0]
     if why_not is not None:
         return Decision("ambiguous", crit, leaders_by_score(fitted, score, BEATS_BASELINE), why_not)

@@ -242,6 +242,17 @@ def _fitter(
     return lambda ask: fit(rows, cart, keys, name, settings, around, ask)
 
 
+def _model_name(name: str, effects: list[str]) -> str:
+    """A model's name as the report spells it (a pair in library order), or UserError."""
+    parts = name.split("+")
+    if name != "baseline" and not (len(parts) <= 2 and all(n in effects for n in parts)):
+        raise UserError(
+            f"--leaders: '{name}' is not a model of this run (the baseline, an effect of "
+            f"{', '.join(effects)}, or a pair of them, 'a+b')"
+        )
+    return "+".join(sorted(parts, key=effects.index)) if len(parts) == 2 else name
+
+
 def _by_score(fits: Sequence[Fit]) -> list[Fit]:
     use_aicc = all(math.isfinite(f.aicc) for f in fits)
     return sorted(fits, key=lambda f: f.aicc if use_aicc else f.bic)
@@ -308,21 +319,15 @@ def discover(
             f"fewer data rows ({len(rows)}) than the free parameters of a candidate "
             f"({len(free) + 1}: {', '.join(free)} and the effect's)"
         )
-    wanted = _names(leaders) if leaders is not None else None
-    for name in wanted or []:
-        if name != "baseline" and not all(n in effects for n in name.split("+")):
-            raise UserError(
-                f"--leaders: '{name}' is not a model of this run (the baseline, an effect of "
-                f"{', '.join(effects)}, or a fitted pair of them, 'a+b')"
-            )
-    if wanted is not None and len(wanted) < 2:
-        raise UserError("--leaders: name at least two models to tell apart")
     say = log or (lambda _: None)
     if "corner_slip" in effects and not cart.wheel_inertia > 0:
         effects.remove("corner_slip")
         say("corner_slip left out: it needs the wheel's spin inertia (cart key wheel_inertia)")
         if not effects:
             raise UserError("corner_slip needs the cart's wheel_inertia > 0")
+    wanted = None if leaders is None else [_model_name(n, effects) for n in _names(leaders)]
+    if wanted is not None and len(wanted) < 2:
+        raise UserError("--leaders: name at least two models to tell apart")
     say("calibrating the baseline")
     base = fit(rows, cart, list(free), "baseline", settings)
     lock: Lockstep[Fit] = Lockstep(settings)

@@ -163,15 +163,17 @@ class _Problem:
         """The best point of the coarse grid over every parameter; the values of the
         earlier fits `around` (fits of some of the parameters) join their grids. (A
         narrower grid around them is not enough: the thresholds have several local minima
-        in k_v.) Where that grid would exceed GRID_CAP points (a pair of effects), it is
-        the combinations of the earlier fits' values instead: each parameter at every
-        earlier fit's value, and an effect also at its neutral value and half-way."""
+        in k_v.) For a pair of effects fitted singly before, where that grid would exceed
+        GRID_CAP points, it is the combinations of the earlier fits' values instead: each
+        parameter at every earlier fit's value, and an effect also at its neutral value and
+        half-way."""
         fitted: dict[str, list[float]] = {}
         for f in around:
             for key, u in zip(f.values, f.u, strict=True):
                 fitted.setdefault(key, []).append(float(u))
         axes = [tuple(p.grid) + tuple(fitted.get(p.key, ())) for p in self.params]
-        if math.prod(len(a) for a in axes) > GRID_CAP:
+        pair = sum(p.effect and p.key in fitted for p in self.params) >= 2
+        if pair and math.prod(len(a) for a in axes) > GRID_CAP:
             axes = []
             for p in self.params:
                 us = fitted.get(p.key, [p.neutral_u])

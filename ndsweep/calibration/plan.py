@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from ..engine.settings import SolverSettings
-from ..model.cart import Cart, to_groups
+from ..model.cart import CART_KEYS, Cart, to_groups
 from ..model.plausibility import check_start
 from .fitting import Fit
 from .predict import FIT_SETTINGS, Condition, thresholds_of
@@ -54,7 +54,15 @@ def candidate_conditions(rows: pd.DataFrame, cart: Cart) -> list[Condition]:
     """The conditions a lab can set: step heights (a grid over h/r and the data's own),
     a step or a ramp (at the data's rates and a grid), the data's preloads and the
     cart's, and, where the data vary the mass, those masses and a heavier payload; only
-    those with a plausible starting state."""
+    those with a plausible starting state. A cart key that every row sets alike (a column
+    of the data) holds for every condition."""
+    # what every row shares (a cart-key column such as approach_speed) holds for the plan too
+    shared = {}
+    for k in CART_KEYS:
+        values = {float(getattr(c, k)) for c in rows.cart}
+        if k not in ("preload", "mass") and len(values) == 1:
+            shared[k] = values.pop()
+    cart = cart.replace(**shared)
     r = cart.wheel_radius
     heights = sorted({round(float(h) * r, 6) for h in HEIGHTS_R} | set(rows.step_height_m))
     rates = sorted(set(RAMP_RATES) | {float(x) for x in rows.ramp_rate_Nm_s if x > 0})
