@@ -183,9 +183,9 @@ def _loop(hidden, cart, sd, tmp, chooser) -> dict:
     )
 
 
-def closing_the_loop(cart, sd, tmp) -> list[dict]:
+def closing_the_loop(cart, sd, tmp, effects=tuple(EFFECTS)) -> list[dict]:
     out = []
-    for hidden in EFFECTS:
+    for hidden in effects:
         for chooser in ("plan", "random"):
             t = time.perf_counter()
             r = dict(chooser=chooser, **_loop(hidden, cart, sd, tmp, chooser))
@@ -206,6 +206,7 @@ def main():
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--noise", default="0.03,0.06")
     ap.add_argument("--only", choices=("confusion", "loop", "regrade"))
+    ap.add_argument("--loop-effects", help="comma-separated effects whose loop is run again")
     args = ap.parse_args()
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
     noises = [float(x) for x in args.noise.split(",")]
@@ -224,11 +225,13 @@ def main():
                 noise_sd_Nm=noises, seeds=args.seeds, **confusion(cart, noises, args.seeds, tmp)
             )
         if args.only in (None, "loop"):
+            chosen = args.loop_effects.split(",") if args.loop_effects else list(EFFECTS)
+            runs = closing_the_loop(cart, noises[0], tmp, chosen)
+            if args.loop_effects and "closing_the_loop" in result:  # replace those effects' runs
+                kept = [r for r in result["closing_the_loop"]["runs"] if r["hidden"] not in chosen]
+                runs = sorted(kept + runs, key=lambda r: list(EFFECTS).index(r["hidden"]))
             result["closing_the_loop"] = dict(
-                sd_Nm=noises[0],
-                weak=WEAK,
-                max_added=MAX_ADDED,
-                runs=closing_the_loop(cart, noises[0], tmp),
+                sd_Nm=noises[0], weak=WEAK, max_added=MAX_ADDED, runs=runs
             )
     if args.only != "regrade":
         result["seconds"] = time.perf_counter() - t0
