@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import math
 import time
 from pathlib import Path
 
@@ -33,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 import ndsweep
-from ndsweep.calibration.plan import candidate_conditions
+from ndsweep.calibration.plan import candidate_conditions, experiment_settings
 from ndsweep.calibration.synthetic import measure, synthetic_campaign
 from ndsweep.model.effects import EFFECTS
 
@@ -164,13 +163,7 @@ def _loop(hidden, cart, sd, tmp, chooser) -> dict:
             e = rep.next_experiments[0]
         else:
             space = space or candidate_conditions(_rows(df, c, tmp), c)
-            cond = space[int(pick.integers(len(space)))]
-            e = dict(
-                step_height_m=cond.step_height_m,
-                input=cond.input,
-                ramp_rate_Nm_s=None if math.isnan(cond.ramp_rate_Nm_s) else cond.ramp_rate_Nm_s,
-                preload_Nm=cond.cart.preload,
-            )
+            e = experiment_settings(space[int(pick.integers(len(space)))], c)
         df = pd.concat([df, pd.DataFrame([measure(c, truth, e, rng, sd)])], ignore_index=True)
     named = verdicts[-1]
     return dict(

@@ -459,20 +459,30 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_plan(args: argparse.Namespace) -> int:
-    from .calibration.discover import discover
-    from .calibration.files import write_plan
-    from .calibration.plan import describe
+def _discovery_inputs(
+    args: argparse.Namespace, marker: str
+) -> tuple[Any, list[str], list[str] | None]:
+    """What `discover` and `plan` check before fitting: the output folder (`marker` marks
+    an earlier output), the cart with its --set overrides, --free and --effects."""
     from .model.cart import load_cart
     from .model.effects import get_effect
     from .study.store import check_output_folder
 
-    check_output_folder(Path(args.out), "plan.json", args.force)
+    check_output_folder(Path(args.out), marker, args.force)
     cart = load_cart(args.cart, parse_set_options(args.set))
     free = _keys(args.free, "--free")
     effects = _keys(args.effects, "--effects") if args.effects else None
     for e in effects or []:
         get_effect(e)
+    return cart, free, effects
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from .calibration.discover import discover
+    from .calibration.files import write_plan
+    from .calibration.plan import describe
+
+    cart, free, effects = _discovery_inputs(args, "plan.json")
     leaders = _keys(args.leaders, "--leaders") if args.leaders else None
     rep = discover(
         args.data,
@@ -497,16 +507,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 def cmd_discover(args: argparse.Namespace) -> int:
     from .calibration.discover import discover
-    from .model.cart import load_cart
-    from .model.effects import get_effect
-    from .study.store import check_output_folder
 
-    check_output_folder(Path(args.out), "report.json", args.force)
-    cart = load_cart(args.cart, parse_set_options(args.set))
-    free = _keys(args.free, "--free")
-    effects = _keys(args.effects, "--effects") if args.effects else None
-    for e in effects or []:
-        get_effect(e)
+    cart, free, effects = _discovery_inputs(args, "report.json")
     rep = discover(args.data, cart, free, effects, sd=args.sd, log=lambda m: print(m, flush=True))
     out = Path(args.out)
     rep.write(out, Path(args.data).name, f"`ndsweep discover {args.data}` from {args.cart}")

@@ -35,7 +35,7 @@ def _remaining(rep: dict) -> list[str]:
 
 def _next_experiments(rep: dict) -> list[str]:
     """The proposed measurements, the best in a sentence."""
-    from .plan import describe
+    from .plan import condition_text, describe
 
     ex = rep.get("next_experiments") or []
     if not ex:
@@ -51,7 +51,7 @@ def _next_experiments(rep: dict) -> list[str]:
         "|---|" + "---|" * len(names) + "---|",
     ]
     for e in ex:
-        cond = describe(e).split(":")[0].removeprefix("measure ")
+        cond = condition_text(e)
         preds = " | ".join(
             f"{e['predicted'][n]['torque_Nm']:.3f} ± {e['predicted'][n]['spread_Nm']:.3f}"
             for n in names

@@ -38,7 +38,10 @@ PAYLOAD = 1.25  # a heavier payload to try, times the heaviest mass in the data
 TOP = 5  # conditions reported
 
 
-def _labels(c: Condition, base: Cart) -> dict:
+def experiment_settings(c: Condition, base: Cart) -> dict:
+    """A condition as the settings of a proposed experiment (the keys of `plan_experiments`'
+    dicts): step height, input, ramp rate (None for a step), preload, and the mass where it
+    differs from `base`'s."""
     out = dict(
         step_height_m=c.step_height_m,
         input=c.input,
@@ -162,7 +165,7 @@ def plan_experiments(
             order.append(int(j))
     return [
         dict(
-            **_labels(conds[j], cart),
+            **experiment_settings(conds[j], cart),
             predicted={
                 f.name: dict(torque_Nm=float(nominal[i, j]), spread_Nm=float(spread[i, j]))
                 for i, f in enumerate(leaders)
@@ -175,20 +178,23 @@ def plan_experiments(
     ]
 
 
-def describe(e: dict) -> str:
-    """One sentence for a proposed experiment, e.g. "measure a step input at 4.0 mm:
-    drivetrain_friction predicts 1.86 N m, drivetrain_efficiency 1.72 N m, 4.7 sd apart"."""
+def condition_text(e: dict) -> str:
+    """A proposed experiment's settings in words, e.g. "a ramp input at 2 N m/s at 3.0 mm,
+    preload 0.73 N m"."""
     what = (
         "a step input" if e["input"] == "step" else f"a ramp input at {e['ramp_rate_Nm_s']:g} N m/s"
     )
-    where = f"{1e3 * e['step_height_m']:.1f} mm"
-    extra = ""
-    if "mass" in e:
-        extra += f", mass {e['mass']:.3g} kg"
+    extra = f", mass {e['mass']:.3g} kg" if "mass" in e else ""
     extra += f", preload {e['preload_Nm']:.3g} N m" if e["preload_Nm"] else ""
+    return f"{what} at {1e3 * e['step_height_m']:.1f} mm{extra}"
+
+
+def describe(e: dict) -> str:
+    """One sentence for a proposed experiment, e.g. "measure a step input at 4.0 mm:
+    drivetrain_friction predicts 1.86 N m, drivetrain_efficiency 1.72 N m, 4.7 sd apart"."""
     preds = [f"{name} {p['torque_Nm']:.2f} N m" for name, p in e["predicted"].items()]
     preds[0] = preds[0].replace(" ", " predicts ", 1)
     return (
-        f"measure {what} at {where}{extra}: {', '.join(preds)}; the closest two "
+        f"measure {condition_text(e)}: {', '.join(preds)}; the closest two "
         f"({' and '.join(e['pair'])}) {e['separation_sd']:.1f} sd apart"
     )

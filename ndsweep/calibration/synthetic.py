@@ -15,6 +15,11 @@ HEIGHTS_R = (0.05, 0.12, 0.2, 0.3)  # step heights over the wheel radius
 RAMP_RATES = (1.0, 3.0)  # N m/s
 
 
+def _label(h: float, kind: str, rate: float) -> str:
+    """A row's label: "8.4 mm step", "8.4 mm ramp 1 N m/s"."""
+    return f"{1e3 * h:.1f} mm {kind}" + ("" if kind == "step" else f" {rate:g} N m/s")
+
+
 def synthetic_campaign(
     cart: Cart,
     effect: str | None,
@@ -44,11 +49,7 @@ def synthetic_campaign(
             table.append(dict(step_height_m=h, input="ramp", ramp_rate_Nm_s=rate))
     df = pd.DataFrame(table)
     df["torque_sd_Nm"] = sd
-    df["label"] = [
-        f"{1e3 * r.step_height_m:.1f} mm {r.input}"
-        + ("" if r.input == "step" else f" {r.ramp_rate_Nm_s:g} N m/s")
-        for r in df.itertuples()
-    ]
+    df["label"] = [_label(r.step_height_m, r.input, r.ramp_rate_Nm_s) for r in df.itertuples()]
     rows = df.assign(preload_Nm=cart.preload, cart=[cart] * len(df), torque_Nm=0.0)
     clean = predict(rows, [truth], settings)[0]
     df["torque_Nm"] = clean + rng.normal(0.0, sd, len(df))
@@ -87,9 +88,7 @@ def measure(
         preload_Nm=experiment["preload_Nm"],
         torque_Nm=clean + float(rng.normal(0.0, sd)),
         torque_sd_Nm=sd,
-        label=f"{1e3 * cond.step_height_m:.1f} mm {cond.input}"
-        + ("" if rate is None else f" {rate:g} N m/s")
-        + " (planned)",
+        label=_label(cond.step_height_m, cond.input, cond.ramp_rate_Nm_s) + " (planned)",
     )
     if "mass" in experiment:
         row["mass"] = experiment["mass"]
