@@ -18,7 +18,7 @@ from .data import read_measurements
 from .decision import MAX_PAIRS, needs_pairs, rank_pairs, residual_patterns, trends
 from .decision import decide as _decide
 from .fitting import Fit, fit
-from .lockstep import Ask, Lockstep
+from .lockstep import Ask, Lockstep, Memo
 from .params import make_param
 from .predict import FIT_SETTINGS
 
@@ -329,8 +329,9 @@ def discover(
     if wanted is not None and len(wanted) < 2:
         raise UserError("--leaders: name at least two models to tell apart")
     say("calibrating the baseline")
-    base = fit(rows, cart, list(free), "baseline", settings)
-    lock: Lockstep[Fit] = Lockstep(settings)
+    memo = Memo(settings)  # every fit below shares what the others computed
+    base = fit(rows, cart, list(free), "baseline", settings, ask=memo)
+    lock: Lockstep[Fit] = Lockstep(settings, ask=memo)
     say(f"fitting {len(effects)} effects side by side: {', '.join(effects)}")
     tasks = [_fitter(rows, cart, [*free, EFFECTS[n].key], n, settings, [base]) for n in effects]
     cands = lock.run(tasks)

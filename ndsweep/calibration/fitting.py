@@ -121,38 +121,57 @@ def _z(rows: pd.DataFrame, sim: np.ndarray) -> np.ndarray:
 
 
 class _Problem:
-    """The residuals of a fit, with their forward-difference Jacobians, cached by point."""
+    """The residuals of a fit, cached by point, and their forward-difference Jacobians,
+    made only where the optimiser asks for one (a trial point it rejects needs none)."""
 
     def __init__(self, rows: pd.DataFrame, params: list[Param], ask: Ask):
         self.rows, self.params, self.ask = rows, params, ask
         self.lo = np.array([p.lo for p in params])
         self.hi = np.array([p.hi for p in params])
         self.steps = np.array([p.step for p in params])
-        self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._z: dict[tuple, np.ndarray] = {}
+        self._jac: dict[tuple, np.ndarray] = {}
 
     def variant(self, u: np.ndarray) -> dict[str, float]:
         return {p.key: p.value(x) for p, x in zip(self.params, u, strict=True)}
 
+    @staticmethod
+    def _key(u: np.ndarray) -> tuple:
+        return tuple(np.round(u, 12))
+
     def residuals(self, us: list[np.ndarray]) -> list[np.ndarray]:
-        sims = self.ask(conditions(self.rows, [self.variant(u) for u in us]))
-        return [_z(self.rows, s) for s in sims.reshape(len(us), len(self.rows))]
+        """z at each point of `us`, those not known yet in one batch."""
+        new = list({self._key(u): u for u in us if self._key(u) not in self._z}.items())
+        if new:
+            sims = self.ask(conditions(self.rows, [self.variant(u) for _, u in new]))
+            for (key, _), s in zip(new, sims.reshape(len(new), len(self.rows)), strict=True):
+                self._z[key] = _z(self.rows, s)
+        return [self._z[self._key(u)] for u in us]
+
+    def z(self, u: np.ndarray) -> np.ndarray:
+        return self.residuals([u])[0]
+
+    def jacobian(self, u: np.ndarray) -> np.ndarray:
+        """The forward-difference Jacobian of z at u (backward at an upper bound)."""
+        key = self._key(u)
+        if key not in self._jac:
+            h = np.where(u + self.steps <= self.hi, self.steps, -self.steps)
+            pts = [u + np.eye(len(u))[i] * h[i] for i in range(len(u))]
+            z0, *cols = self.residuals([u, *pts])
+            self._jac[key] = np.column_stack(
+                [(c - z0) / hi_ for c, hi_ in zip(cols, h, strict=True)]
+            )
+        return self._jac[key]
 
     def evaluate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """z at u and the forward-difference Jacobian there, in one batch."""
-        key = tuple(np.round(u, 12))
-        if key not in self._cache:
-            h = np.where(u + self.steps <= self.hi, self.steps, -self.steps)  # backward at hi
-            pts = [u] + [u + np.eye(len(u))[i] * h[i] for i in range(len(u))]
-            z0, *cols = self.residuals(pts)
-            jac = np.column_stack([(c - z0) / hi_ for c, hi_ in zip(cols, h, strict=True)])
-            self._cache[key] = (z0, jac)
-        return self._cache[key]
+        """z at u and the Jacobian there."""
+        return self.z(u), self.jacobian(u)
 
     def solve(self, u0: np.ndarray, nfev: int) -> optimize.OptimizeResult:
         return optimize.least_squares(
-            lambda u: self.evaluate(u)[0],
+            self.z,
             np.clip(u0, self.lo, self.hi),
-            jac=lambda u: self.evaluate(u)[1],
+            jac=lambda u, *_: self.jacobian(u),
             bounds=(self.lo, self.hi),
             x_scale=self.steps,
             max_nfev=nfev,

@@ -6,12 +6,17 @@ runs each fit in a thread of its own; every request waits until each running fit
 its next one, and the round's requests then go to `thresholds_of` as one batch. The rounds
 are deterministic: round r holds the r-th request of every fit that makes one, in the
 fits' order, so the results do not depend on thread timing.
+
+`Memo` answers a condition asked before (by any fit of the run) from what it got then:
+the engine is deterministic, and a design's threshold does not depend on its batch-mates,
+so this changes no result.
 """
 
 from __future__ import annotations
 
+import math
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from typing import Generic, TypeVar
 
 import numpy as np
@@ -24,12 +29,38 @@ T = TypeVar("T")
 Ask = Callable[[Sequence[Condition]], np.ndarray]
 
 
-class Lockstep(Generic[T]):
-    """Run `tasks` (each a callable of an `Ask`) side by side; returns their results in
-    order. The first task's exception, if any, is raised once every task has ended."""
+def _key(c: Condition) -> Hashable:
+    rate = c.ramp_rate_Nm_s
+    return (c.cart, c.step_height_m, c.input, None if math.isnan(rate) else rate)
+
+
+class Memo:
+    """An `Ask` that computes each distinct condition once: the first time it is asked
+    for, in one `thresholds_of` batch with the others then new; later, from memory."""
 
     def __init__(self, settings: SolverSettings = FIT_SETTINGS):
         self.settings = settings
+        self._known: dict[Hashable, float] = {}
+        self.computed = 0  # conditions sent to the engine
+
+    def __call__(self, conds: Sequence[Condition]) -> np.ndarray:
+        keys = [_key(c) for c in conds]
+        new = {k: c for k, c in zip(keys, conds, strict=True) if k not in self._known}
+        if new:
+            sims = thresholds_of(list(new.values()), self.settings)
+            self._known.update(zip(new, sims.tolist(), strict=True))
+            self.computed += len(new)
+        return np.array([self._known[k] for k in keys], dtype=float)
+
+
+class Lockstep(Generic[T]):
+    """Run `tasks` (each a callable of an `Ask`) side by side; returns their results in
+    order. The first task's exception, if any, is raised once every task has ended. Each
+    round's batch goes to `ask` (default: `thresholds_of` with `settings`)."""
+
+    def __init__(self, settings: SolverSettings = FIT_SETTINGS, ask: Ask | None = None):
+        self.settings = settings
+        self._engine: Ask = ask or (lambda conds: thresholds_of(conds, settings))
         self._cv = threading.Condition()
         self._live = 0
         self._pending: dict[int, Sequence[Condition]] = {}
@@ -66,7 +97,7 @@ class Lockstep(Generic[T]):
     def _direct(self, conds: Sequence[Condition]) -> np.ndarray:
         self.rounds += 1
         self.designs += len(conds)
-        return thresholds_of(conds, self.settings)
+        return self._engine(conds)
 
     def _ask(self, i: int, conds: Sequence[Condition]) -> np.ndarray:
         with self._cv:

@@ -11,12 +11,16 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-from ..engine.batch import ramp_thresholds, stack, step_thresholds
+from ..engine.batch import ramp_thresholds_later, step_thresholds_later
 from ..engine.settings import SolverSettings, ThresholdSettings
 from ..errors import UserError
-from ..model.cart import Cart, to_groups
+from ..model.cart import Cart, batch_groups, group_values
 
-BLOCK = 16  # designs per compiled call: one shape, so one compile per input type
+#: Designs per compiled call: one shape (128 per device on two), so one compile per input
+#: type, and large enough that each device's lane pool refills its lanes from a queue of
+#: designs instead of waiting for the slowest of a few (a fit's round of 100 to 300
+#: designs took 1.3x as long in blocks of 16).
+BLOCK = 256
 #: Solver settings of calibration and discovery: thresholds to ~1e-3 N m, far inside any
 #: measurement's sd, at a looser rtol than the studies' default.
 FIT_SETTINGS = SolverSettings(rtol=1e-6)
@@ -52,27 +56,32 @@ def thresholds_of(
     climb: one batched search per input type and contact model (each condition runs the
     model it needs, `SolverSettings.for_groups`, whatever else is in the batch)."""
     out = np.full(len(conds), np.nan)
-    groups = [to_groups(c.cart, c.step_height_m) for c in conds]
+    groups = [group_values(c.cart, c.step_height_m) for c in conds]
     batches: dict[tuple[str, SolverSettings], list[int]] = {}
     for i, (c, g) in enumerate(zip(conds, groups, strict=True)):
         # each design's own contact model: a rolling design never runs the friction model
         # because a batch-mate needs it
         batches.setdefault((c.input, settings.for_groups(g)), []).append(i)
+    pending = []
     for (kind, settings_k), idx in batches.items():
-        p = stack([groups[i] for i in idx])
+        p = batch_groups([groups[i] for i in idx])
         if settings_k.friction and np.any(np.asarray(p.Jw_mb2) <= 0):
             raise UserError(
                 "rows with corner_friction, floor_friction or approach_speed need the "
                 "cart's wheel_inertia > 0 (a massless wheel would spin up at once when it "
                 "slips; the paper cart's wheel has about 8e-4 kg m^2)"
             )
+        # every batch is dispatched before any is awaited: they queue on the devices
         if kind == "step":
-            th = step_thresholds(p, settings_k, thresholds, block=BLOCK)
+            later = step_thresholds_later(p, settings_k, thresholds, block=BLOCK)
         else:
             rate = np.array(
                 [conds[i].cart.units.to_nd(conds[i].ramp_rate_Nm_s, "torque_rate") for i in idx]
             )
-            th = ramp_thresholds(p, rate, settings_k, thresholds, block=BLOCK)
+            later = ramp_thresholds_later(p, rate, settings_k, thresholds, block=BLOCK)
+        pending.append((idx, later))
+    for idx, later in pending:
+        th = later()
         out[idx] = np.array(
             [conds[i].cart.units.to_si(t, "torque") for i, t in zip(idx, th.torque, strict=True)]
         )

@@ -14,7 +14,7 @@ design, in order.
 from __future__ import annotations
 
 import collections
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -179,7 +179,14 @@ def _slice(tree: Any, start: int, stop: int) -> Any:
 def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
     """The `job` over the batched `args` in blocks of `block` (rounded up to the devices
     and to whole vectors, `device_share`), padded; the results concatenated and cut back
-    to the batch.
+    to the batch (`_dispatch`, awaited)."""
+    return _dispatch(job, args, block, **static)()
+
+
+def _dispatch(job: str, args: tuple, block: int, **static: Any) -> Callable[[], Any]:
+    """`_blocks` without waiting: every block is dispatched, and the returned function
+    awaits the results and assembles them (so that jobs dispatched one after the other
+    queue on the devices with no wait between them).
 
     A block is dealt to the devices like cards (device d gets entries d, d + D, ...), so
     that a block's designs, which are neighbours on a grid and alike in cost, and its
@@ -198,7 +205,7 @@ def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
     devices = block_devices(block)
     block = device_share(block) * len(devices)
     deal = np.arange(block).reshape(-1, len(devices)).T  # (device, its share)
-    outs = []
+    pending = []
     undeal = np.argsort(deal.ravel())
     for start in range(0, n, block):
         part = _slice(args, start, start + block)
@@ -209,11 +216,18 @@ def _blocks(job: str, args: tuple, block: int, **static: Any) -> Any:
         # are the first device's, cut away below with the rest of the padding
         busy = [d for d in range(len(devices)) if valid[deal[d]].any()]
         shares = [(*_take(part, deal[d]), valid[deal[d]]) for d in busy]
-        results = jax.device_get(fn.each(shares, [devices[d] for d in busy], **static))
-        results += [results[0]] * (len(devices) - len(busy))
-        out = jax.tree.map(lambda *xs: np.concatenate(xs), *results)
-        outs.append(_slice(_take(out, undeal), 0, size))
-    return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+        pending.append((fn.each(shares, [devices[d] for d in busy], **static), size))
+
+    def collect() -> Any:
+        outs = []
+        for on_devices, size in pending:
+            results = jax.device_get(on_devices)
+            results += [results[0]] * (len(devices) - len(results))
+            out = jax.tree.map(lambda *xs: np.concatenate(xs), *results)
+            outs.append(_slice(_take(out, undeal), 0, size))
+        return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+
+    return collect
 
 
 def step_thresholds(
@@ -245,14 +259,35 @@ def step_thresholds(
         >>> p = stack([to_groups(cart, h) for h in (0.008, 0.016)])
         >>> step_thresholds(p).torque * cart.units.torque  # N m
     """
-    horizon = np.asarray(thresholds.step_horizon_for(p))
-    search = thresholds.search()
     if not pool:
+        horizon = np.asarray(thresholds.step_horizon_for(p))
         return _blocks(
-            "step_thresholds_vmap", (p, horizon), block, solver=settings, thresholds=search
+            "step_thresholds_vmap",
+            (p, horizon),
+            block,
+            solver=settings,
+            thresholds=thresholds.search(),
         )
-    return _blocks(
-        "step_thresholds", (p, horizon), block, solver=settings, thresholds=search, lanes=lanes
+    return step_thresholds_later(p, settings, thresholds, block, lanes)()
+
+
+def step_thresholds_later(
+    p: Groups,
+    settings: SolverSettings = SolverSettings(),
+    thresholds: ThresholdSettings = ThresholdSettings(),
+    block: int = 16,
+    lanes: int = 16,
+) -> Callable[[], Threshold]:
+    """`step_thresholds` (through the pool) dispatched: returns the function that awaits
+    its result, so that the caller can dispatch more work first."""
+    horizon = np.asarray(thresholds.step_horizon_for(p))
+    return _dispatch(
+        "step_thresholds",
+        (p, horizon),
+        block,
+        solver=settings,
+        thresholds=thresholds.search(),
+        lanes=lanes,
     )
 
 
@@ -267,15 +302,26 @@ def ramp_thresholds(
     """The ramp threshold of every design of `p`, each at its ramp rate `rate` (shape (N,),
     over m g b per time unit), from one run each, through the lane pool. Arguments and
     returns as for `step_thresholds`."""
+    return ramp_thresholds_later(p, rate, settings, thresholds, block, lanes)()
+
+
+def ramp_thresholds_later(
+    p: Groups,
+    rate: Batch,
+    settings: SolverSettings = SolverSettings(),
+    thresholds: ThresholdSettings = ThresholdSettings(),
+    block: int = 16,
+    lanes: int = 16,
+) -> Callable[[], Threshold]:
+    """`ramp_thresholds` dispatched: returns the function that awaits its result."""
     rate = np.broadcast_to(np.asarray(rate, dtype=np.float64), (batch_size(p),))
     horizon = np.asarray(thresholds.ramp_horizon_for(p, rate))
-    search = thresholds.search()
-    return _blocks(
+    return _dispatch(
         "ramp_thresholds",
         (p, rate, horizon),
         block,
         solver=settings,
-        thresholds=search,
+        thresholds=thresholds.search(),
         lanes=lanes,
     )
 

@@ -6,8 +6,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ..errors import UserError
 from ..schema import ANY, NON_NEGATIVE, POSITIVE, REQUIRED, Key, check, schema, validate
@@ -180,16 +183,29 @@ def check_step_height(cart: Cart, step_height: float) -> None:
         )
 
 
-def to_groups(cart: Cart, step_height: float, clamp_floor: bool = False) -> Groups:
-    """The non-dimensional groups of a cart on a step of height `step_height` [m]."""
+def group_values(cart: Cart, step_height: float, clamp_floor: bool = False) -> dict[str, float]:
+    """The non-dimensional groups of a cart on a step of height `step_height` [m], as
+    plain numbers by group name (`to_groups` makes them a `Groups`)."""
     check_step_height(cart, step_height)
     u = cart.units
-    return Groups(
+    return dict(
         h_r=step_height / cart.wheel_radius,
         b_r=cart.wheelbase / cart.wheel_radius,
         **{g: u.to_nd(getattr(cart, key), kind) for key, (g, kind) in CART_GROUPS.items()},
         clamp_floor=1.0 if clamp_floor else 0.0,
     )
+
+
+def to_groups(cart: Cart, step_height: float, clamp_floor: bool = False) -> Groups:
+    """The non-dimensional groups of a cart on a step of height `step_height` [m]."""
+    return Groups(**group_values(cart, step_height, clamp_floor))
+
+
+def batch_groups(values: Sequence[dict[str, float]]) -> Groups:
+    """One batched `Groups` of many designs' `group_values`: the same numbers as stacking
+    their `to_groups`, made with one array per group instead of one per design and group
+    (a fit's round has hundreds of designs)."""
+    return Groups(**{k: np.array([v[k] for v in values], dtype=np.float64) for k in values[0]})
 
 
 def from_groups(
