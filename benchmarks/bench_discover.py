@@ -33,27 +33,23 @@ import pandas as pd
 
 import ndsweep
 from ndsweep.calibration.plan import candidate_conditions, experiment_settings
-from ndsweep.calibration.synthetic import measure, synthetic_campaign
+from ndsweep.calibration.synthetic import (
+    PAPER_WHEEL_INERTIA,
+    SMALL,
+    WEAK,
+    measure,
+    synthetic_campaign,
+)
 from ndsweep.model.effects import EFFECTS
 
 ROOT = Path(__file__).resolve().parents[1]
-SLIP_INERTIA = 8e-4  # the paper wheel's spin inertia [kg m^2], for the slip cases
+SLIP_INERTIA = PAPER_WHEEL_INERTIA  # for the slip cases
 SIZES = {
-    "small": dict(heights_r=(0.08, 0.16, 0.28), rates=(1.0,)),
+    "small": SMALL,
     "rich": dict(),  # synthetic_campaign's defaults: 12 rows
 }
 PAIRS = ("drivetrain_friction+motor_lag", "drivetrain_efficiency+tire_stiffening")
 OUTSIDE = "corner_slip (outside)"
-#: (magnitude, seed) of a weak effect whose small campaign at sd 0.03 is ambiguous: the
-#: loop's starting point. (Found by trying magnitudes: a little weaker and the baseline is
-#: consistent with the noise, a little stronger and the effect is named at once.)
-WEAK = {
-    "drivetrain_friction": (0.12, 11),
-    "drivetrain_efficiency": (0.97, 11),
-    "motor_lag": (0.022, 13),
-    "tire_stiffening": (12.5, 11),
-    "corner_slip": (2.5, 11),
-}
 MAX_ADDED = 6
 UNDECIDED = ("ambiguous", "unexplained")
 

@@ -19,13 +19,18 @@ from ndsweep.calibration.fitting import Fit
 from ndsweep.calibration.lockstep import Lockstep
 from ndsweep.calibration.params import make_param
 from ndsweep.calibration.predict import Condition, thresholds_of
-from ndsweep.calibration.synthetic import measure, synthetic_campaign
+from ndsweep.calibration.synthetic import (
+    PAPER_WHEEL_INERTIA,
+    SMALL,
+    WEAK,
+    measure,
+    synthetic_campaign,
+)
 from ndsweep.cli import main
 from ndsweep.model.effects import EFFECTS
 
 from .helpers import PAPER_CART, one_line_error
 
-SMALL = dict(heights_r=(0.08, 0.16, 0.28), rates=(1.0,))  # 6 rows: three heights, step + ramp
 
 
 # ----------------------------------------------------------------------------- pure logic
@@ -201,20 +206,25 @@ def test_an_effect_outside_the_library_is_unexplained(cart):
     assert rep.next_experiments and len(rep.leaders) >= 2
 
 
-@pytest.mark.parametrize("hidden, value", [("drivetrain_friction", 0.12)])
-def test_the_proposed_experiment_settles_an_ambiguous_campaign(cart, hidden, value):
-    """The lab's loop: a small campaign (6 rows) with a weak hidden effect is ambiguous;
-    measure the first proposed experiment (the generator, with noise), rerun; within three
-    added rows the hidden effect is named. Each proposal's predictions are the engine's
-    thresholds for the leaders' fitted carts, checked through the single-design search."""
-    df, truth = synthetic_campaign(cart, hidden, 11, 0.03, value, **SMALL)
-    rng = np.random.default_rng(5)
+@pytest.mark.parametrize("hidden", list(EFFECTS))
+def test_the_proposed_experiment_settles_an_ambiguous_campaign(cart, hidden):
+    """The lab's loop, for every effect of the library: a small campaign (6 rows) with a
+    weak hidden effect is ambiguous; measure the first proposed experiment (the generator,
+    with noise), rerun; within three added rows the hidden effect is named. (The same loop
+    as `make bench-discover`'s, seeds included.) The drive-friction proposal's predictions
+    are checked against the engine's single-design searches for the leaders' fitted carts."""
+    value, seed = WEAK[hidden]
+    if hidden == "corner_slip":
+        cart = cart.replace(wheel_inertia=PAPER_WHEEL_INERTIA)
+    df, truth = synthetic_campaign(cart, hidden, seed, 0.03, value, **SMALL)
+    rng = np.random.default_rng(seed + 1)
     rep = ndsweep.discover(_rows(df, cart), cart)
     assert rep.named_effect == "ambiguous", rep.reason  # the premise
     for added in range(1, 4):  # noqa: B007 (reported on failure)
         best = rep.next_experiments[0]
         assert best["separation_sd"] > 1
-        _check_prediction(rep, best)
+        if hidden == "drivetrain_friction":
+            _check_prediction(rep, best)
         df = pd.concat([df, pd.DataFrame([measure(cart, truth, best, rng, 0.03)])])
         rep = ndsweep.discover(_rows(df, cart), cart)
         if rep.named_effect not in ("ambiguous", "unexplained"):

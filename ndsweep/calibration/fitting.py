@@ -168,9 +168,16 @@ class _Problem:
         return self.z(u), self.jacobian(u)
 
     def solve(self, u0: np.ndarray, nfev: int) -> optimize.OptimizeResult:
+        # A start on a bound (an effect at its neutral value, which is one) is moved one
+        # difference step inside: the trust region's scaling shrinks a variable's steps
+        # with its distance to the bound it sits on, so from the bound itself it cannot
+        # move (a weak motor lag stayed at 0 through all ten evaluations).
+        x0 = np.clip(u0, self.lo, self.hi)
+        x0 = np.where(x0 <= self.lo, self.lo + self.steps, x0)
+        x0 = np.where(x0 >= self.hi, self.hi - self.steps, x0)
         return optimize.least_squares(
             self.z,
-            np.clip(u0, self.lo, self.hi),
+            x0,
             jac=lambda u, *_: self.jacobian(u),
             bounds=(self.lo, self.hi),
             x_scale=self.steps,

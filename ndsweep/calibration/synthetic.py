@@ -14,6 +14,23 @@ from .predict import FIT_SETTINGS, Condition, predict, thresholds_of
 HEIGHTS_R = (0.05, 0.12, 0.2, 0.3)  # step heights over the wheel radius
 RAMP_RATES = (1.0, 3.0)  # N m/s
 
+#: A small campaign: three heights, a step and a 1 N m/s ramp each (6 rows).
+SMALL = dict(heights_r=(0.08, 0.16, 0.28), rates=(1.0,))
+#: The spin inertia [kg m^2] of the paper's wheel, for campaigns of the friction model.
+PAPER_WHEEL_INERTIA = 8e-4
+#: (magnitude, seed) of a weak effect whose SMALL campaign of the paper cart at sd 0.03 N m
+#: is ambiguous: the lab loop's start (`make bench-discover`, tests/test_plan.py). Found by
+#: trying magnitudes: a little weaker and the baseline is consistent with the noise, a
+#: little stronger and the effect is named at once. corner_slip's campaign has the paper
+#: wheel's spin inertia.
+WEAK = {
+    "drivetrain_friction": (0.12, 11),
+    "drivetrain_efficiency": (0.97, 11),
+    "motor_lag": (0.022, 13),
+    "tire_stiffening": (12.5, 11),
+    "corner_slip": (2.5, 11),
+}
+
 
 def _label(h: float, kind: str, rate: float) -> str:
     """A row's label: "8.4 mm step", "8.4 mm ramp 1 N m/s"."""
