@@ -32,7 +32,6 @@ from ndsweep.model.effects import EFFECTS
 from .helpers import PAPER_CART, one_line_error
 
 
-
 # ----------------------------------------------------------------------------- pure logic
 def _fake(cart, name, keys, chi2, n, cv=None):
     """A Fit with a given chi2 over n rows (and cv error), for the decision's logic."""
