@@ -13,11 +13,14 @@ with `plan` against rows added at random (not part of the tests).
    the verdict is ambiguous or unexplained, "measure" (the generator, with noise) the first
    proposed experiment and rerun, up to MAX_ADDED rows; the same with rows at random
    conditions of the planner's search space. How many added rows each needed.
+3. Speed: warm `discover` on 16-row campaigns (eight heights, a step and a 1 N m/s ramp
+   each) with a single effect and with a pair (the pairs' stage runs), and `plan` on the
+   paper's Table II, each the second call of the same work in this process.
 
 Writes results/discover_confusion.json.
 
     .venv/bin/python -m benchmarks.bench_discover [--seeds N] [--noise 0.03,0.06]
-        [--only confusion|loop]
+        [--only confusion|loop|speed]
 """
 
 from __future__ import annotations
@@ -188,13 +191,90 @@ def closing_the_loop(cart, sd, tmp, effects=tuple(EFFECTS)) -> list[dict]:
     return out
 
 
+#: The speed cases: (name, hidden effect or pair, its magnitude(s)); 16 rows each.
+SPEED_ROWS = dict(heights_r=tuple(np.linspace(0.06, 0.34, 8)), rates=(1.0,))
+SPEED_CASES = (
+    ("single effect (motor lag 0.12 s)", "motor_lag", 0.12),
+    (
+        "pair (drive friction 0.3 N m + motor lag 0.12 s)",
+        "drivetrain_friction+motor_lag",
+        dict(drivetrain_friction=0.3, motor_lag=0.12),
+    ),
+)
+
+
+def speed(cart, tmp) -> list[dict]:
+    """Warm wall times of `discover` on 16-row campaigns, and of its experiment search on
+    Table II: each work done twice in this process and the second timed (the compiled
+    programs carry over from the first; the thresholds a run computed do not)."""
+    import os
+
+    import ndsweep.calibration.plan as plan_module
+
+    out = []
+    for name, effect, value in SPEED_CASES:
+        df, _ = synthetic_campaign(cart, effect, 7, 0.03, value, **SPEED_ROWS)
+        rows = _rows(df, cart, tmp)
+        for _ in range(2):
+            t = time.perf_counter()
+            rep = ndsweep.discover(rows, cart)
+            seconds = time.perf_counter() - t
+        out.append(
+            dict(
+                case=name,
+                rows=len(rows),
+                verdict=rep.named_effect,
+                pairs_fitted=len(rep.pairs),
+                seconds=seconds,
+                cpus=os.cpu_count(),
+            )
+        )
+        print(
+            f"speed: discover, {name}, {len(rows)} rows: {seconds:.1f} s "
+            f"({rep.named_effect}, {len(rep.pairs)} pairs fitted)"
+        )
+    # the experiment search's own time, inside discover (which imports it when it plans)
+    search = plan_module.plan_experiments
+    spent: list[float] = []
+
+    def timed(*args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return search(*args, **kwargs)
+        finally:
+            spent.append(time.perf_counter() - t)
+
+    table2 = ROOT / "studies" / "data" / "table2.csv"
+    slip = cart.replace(wheel_inertia=PAPER_WHEEL_INERTIA)
+    plan_module.plan_experiments = timed
+    try:
+        for _ in range(2):
+            t = time.perf_counter()
+            rep = ndsweep.discover(table2, slip)
+            total = time.perf_counter() - t
+    finally:
+        plan_module.plan_experiments = search
+    out.append(
+        dict(
+            case="Table II: the experiment search inside discover",
+            rows=len(rep.rows),
+            leaders=rep.leaders,
+            seconds=spent[-1],
+            discover_seconds=total,
+            cpus=os.cpu_count(),
+        )
+    )
+    print(f"speed: Table II discover {total:.1f} s, of which the search {spent[-1]:.1f} s")
+    return out
+
+
 def main():
     import tempfile
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--noise", default="0.03,0.06")
-    ap.add_argument("--only", choices=("confusion", "loop", "regrade"))
+    ap.add_argument("--only", choices=("confusion", "loop", "regrade", "speed"))
     ap.add_argument("--loop-effects", help="comma-separated effects whose loop is run again")
     args = ap.parse_args()
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml")
@@ -209,10 +289,12 @@ def main():
             for r in runs:
                 r["grade"] = _grade(r["hidden"], r["named"])
             result["confusion"]["rates"] = _rates(runs, CASES)
-        elif args.only != "loop":
+        elif args.only not in ("loop", "speed"):
             result["confusion"] = dict(
                 noise_sd_Nm=noises, seeds=args.seeds, **confusion(cart, noises, args.seeds, tmp)
             )
+        if args.only in (None, "speed"):
+            result["speed"] = speed(cart, tmp)
         if args.only in (None, "loop"):
             chosen = args.loop_effects.split(",") if args.loop_effects else list(EFFECTS)
             runs = closing_the_loop(cart, noises[0], tmp, chosen)
@@ -222,7 +304,7 @@ def main():
             result["closing_the_loop"] = dict(
                 sd_Nm=noises[0], weak=WEAK, max_added=MAX_ADDED, runs=runs
             )
-    if args.only != "regrade":
+    if args.only in (None, "confusion", "loop"):
         result["seconds"] = time.perf_counter() - t0
     out.write_text(json.dumps(result, indent=2, default=float))
     if "confusion" in result:

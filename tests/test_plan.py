@@ -16,7 +16,7 @@ from ndsweep.calibration.decision import (
     residual_patterns,
 )
 from ndsweep.calibration.fitting import Fit
-from ndsweep.calibration.lockstep import Lockstep
+from ndsweep.calibration.lockstep import Lockstep, Memo
 from ndsweep.calibration.params import make_param
 from ndsweep.calibration.predict import Condition, thresholds_of
 from ndsweep.calibration.synthetic import (
@@ -152,7 +152,7 @@ def test_lockstep_answers_each_task_as_if_alone(cart):
     alone = thresholds_of(conds)
     for answers, sizes in zip(got, ([8, 2], [3], [5, 1, 4]), strict=True):
         for a, s in zip(answers, sizes, strict=True):
-            np.testing.assert_allclose(a, alone[:s], rtol=1e-9)
+            np.testing.assert_array_equal(a, alone[:s])  # bit for bit: see the next test
 
     def broken(ask):
         ask(conds[:1])
@@ -160,6 +160,28 @@ def test_lockstep_answers_each_task_as_if_alone(cart):
 
     with pytest.raises(RuntimeError, match="task failed"):
         Lockstep().run([task([2, 2, 2]), broken])
+
+
+def test_a_threshold_does_not_depend_on_its_batch_mates(cart):
+    """What lets a run's fits share one memo of thresholds: each condition's threshold,
+    computed alone, equals the one computed among others (steps and ramps, with and without
+    drive friction, in one request), bit for bit; a `Memo` answers a repeated condition
+    with that same number and sends each distinct one to the engine once."""
+    conds = [
+        Condition(cart.replace(friction_torque=f), h, kind, r)
+        for h in (0.008, 0.02)
+        for kind, r in (("step", math.nan), ("ramp", 2.0))
+        for f in (0.0, 0.2)
+    ]
+    together = thresholds_of(conds)
+    assert np.isfinite(together).all()
+    np.testing.assert_array_equal(together, [thresholds_of([c])[0] for c in conds])
+    memo = Memo()
+    first = memo(conds[:5])
+    again = memo([conds[6], conds[2], conds[7], conds[6]])
+    np.testing.assert_array_equal(first, together[:5])
+    np.testing.assert_array_equal(again, together[[6, 2, 7, 6]])
+    assert memo.computed == 7  # conds[2] was known; conds[6] is asked twice
 
 
 # ----------------------------------------------------------------------------- the workflow

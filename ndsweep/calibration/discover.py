@@ -303,7 +303,8 @@ def discover(
     **Returns:** a `DiscoveryReport`.
 
     The candidates' fits run side by side (`Lockstep`): each of their requests for
-    thresholds joins one batched engine call per round.
+    thresholds joins one batched request per round, and one `Memo` serves every fit of the
+    run, so a condition asked for twice is computed once.
 
     Example:
         >>> rep = ndsweep.discover("studies/data/table2.csv", "studies/paper_cart.toml")

@@ -168,13 +168,16 @@ class _Problem:
         return self.z(u), self.jacobian(u)
 
     def solve(self, u0: np.ndarray, nfev: int) -> optimize.OptimizeResult:
-        # A start on a bound (an effect at its neutral value, which is one) is moved one
-        # difference step inside: the trust region's scaling shrinks a variable's steps
-        # with its distance to the bound it sits on, so from the bound itself it cannot
-        # move (a weak motor lag stayed at 0 through all ten evaluations).
+        # A start on a bound (an effect at its neutral value is one; so is a fit that
+        # ended there, a hair inside) moves one difference step inside: where the
+        # gradient points out of the bounds, the trust region scales a variable's steps by
+        # its distance to the bound, so from (almost) on it, it barely moves (a weak motor
+        # lag stayed at 0 through all ten evaluations). `fit` keeps the start where the
+        # fit ends no better.
+        near = 1e-6 * (self.hi - self.lo)
         x0 = np.clip(u0, self.lo, self.hi)
-        x0 = np.where(x0 <= self.lo, self.lo + self.steps, x0)
-        x0 = np.where(x0 >= self.hi, self.hi - self.steps, x0)
+        x0 = np.where(x0 - self.lo < near, self.lo + self.steps, x0)
+        x0 = np.where(self.hi - x0 < near, self.hi - self.steps, x0)
         return optimize.least_squares(
             self.z,
             x0,
@@ -265,8 +268,8 @@ def fit(
         name: the fit's name in reports.
         settings: the engine's settings.
         around: earlier fits of some of `keys`, whose values join the starting grid.
-        ask: where thresholds come from (a `Lockstep`'s, to batch this fit with others;
-            default: the engine, directly).
+        ask: where thresholds come from (a `Lockstep`'s, to batch this fit with others,
+            or a `Memo`; default: the engine, directly).
 
     **Returns:** a `Fit`.
     """
@@ -278,6 +281,8 @@ def fit(
     if ask is None:
         ask = lambda conds: thresholds_of(conds, settings)  # noqa: E731
     problem = _Problem(rows, params, ask)
-    sol = problem.solve(problem.grid_start([around] if isinstance(around, Fit) else around), 10)
-    sol = problem.refine_first(sol)
-    return problem.result(sol.x, name)
+    start = problem.grid_start([around] if isinstance(around, Fit) else around)
+    sol = problem.refine_first(problem.solve(start, 10))
+    # (the solve starts inside the bounds; an effect that is absent is best at the start)
+    best = sol.x if np.sum(sol.fun**2) <= np.sum(problem.z(start) ** 2) else start
+    return problem.result(best, name)

@@ -1,15 +1,16 @@
-"""Several fits side by side, their threshold requests batched into one engine call.
+"""Several fits side by side, their threshold requests batched into one request a round.
 
 A least-squares fit asks for thresholds one small batch at a time (a point and its
 forward-difference neighbours), far too few designs to fill the engine's lanes. `Lockstep`
 runs each fit in a thread of its own; every request waits until each running fit has made
-its next one, and the round's requests then go to `thresholds_of` as one batch. The rounds
-are deterministic: round r holds the r-th request of every fit that makes one, in the
-fits' order, so the results do not depend on thread timing.
+its next one, and the round's requests then go to the engine (`thresholds_of`, or a
+`Memo` of it) as one batch. The rounds are deterministic: round r holds the r-th request
+of every fit that makes one, in the fits' order, so the results do not depend on thread
+timing.
 
 `Memo` answers a condition asked before (by any fit of the run) from what it got then:
-the engine is deterministic, and a design's threshold does not depend on its batch-mates,
-so this changes no result.
+the engine is deterministic, and every request goes to it in blocks of the same shape
+(`predict.BLOCK`), where a design's threshold does not depend on its batch-mates (tested).
 """
 
 from __future__ import annotations
@@ -56,17 +57,18 @@ class Memo:
 class Lockstep(Generic[T]):
     """Run `tasks` (each a callable of an `Ask`) side by side; returns their results in
     order. The first task's exception, if any, is raised once every task has ended. Each
-    round's batch goes to `ask` (default: `thresholds_of` with `settings`)."""
+    round's batch goes to `ask` (default: `thresholds_of` with `settings`; with `ask`
+    given, `settings` is not used)."""
 
     def __init__(self, settings: SolverSettings = FIT_SETTINGS, ask: Ask | None = None):
         self.settings = settings
-        self._engine: Ask = ask or (lambda conds: thresholds_of(conds, settings))
+        self._engine: Ask = ask if ask is not None else lambda c: thresholds_of(c, settings)
         self._cv = threading.Condition()
         self._live = 0
         self._pending: dict[int, Sequence[Condition]] = {}
         self._answers: dict[int, np.ndarray | BaseException] = {}
         self._round = 0
-        self.rounds = 0  # engine calls made (for reports and benchmarks)
+        self.rounds = 0  # batched requests made (for reports and benchmarks)
         self.designs = 0  # conditions predicted
 
     def run(self, tasks: Sequence[Callable[[Ask], T]]) -> list[T]:
@@ -119,7 +121,7 @@ class Lockstep(Generic[T]):
                 self._flush()
 
     def _flush(self) -> None:
-        """Answer the round's requests with one engine call (under the lock: every other
+        """Answer the round's requests with one batched request (under the lock: every other
         task is waiting for it)."""
         order = sorted(self._pending)
         batch = [c for i in order for c in self._pending[i]]

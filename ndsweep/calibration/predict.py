@@ -62,15 +62,19 @@ def thresholds_of(
         # each design's own contact model: a rolling design never runs the friction model
         # because a batch-mate needs it
         batches.setdefault((c.input, settings.for_groups(g)), []).append(i)
-    pending = []
-    for (kind, settings_k), idx in batches.items():
+    stacked = {}
+    for key, idx in batches.items():  # every check before any work is dispatched
         p = batch_groups([groups[i] for i in idx])
-        if settings_k.friction and np.any(np.asarray(p.Jw_mb2) <= 0):
+        if key[1].friction and np.any(np.asarray(p.Jw_mb2) <= 0):
             raise UserError(
                 "rows with corner_friction, floor_friction or approach_speed need the "
                 "cart's wheel_inertia > 0 (a massless wheel would spin up at once when it "
                 "slips; the paper cart's wheel has about 8e-4 kg m^2)"
             )
+        stacked[key] = p
+    pending = []
+    for (kind, settings_k), idx in batches.items():
+        p = stacked[kind, settings_k]
         # every batch is dispatched before any is awaited: they queue on the devices
         if kind == "step":
             later = step_thresholds_later(p, settings_k, thresholds, block=BLOCK)
