@@ -43,8 +43,8 @@ bench: $(BENCH_STAMP)
 	$(PY) -m benchmarks.bench_sweep
 	$(PY) -m benchmarks.bench_scale
 
-# Confusion matrix of `ndsweep discover` on synthetic campaigns; writes
-# results/discover_confusion.json, and the lab's loop closed with `plan` (about 25 minutes).
+# Confusion matrix of `ndsweep discover` on synthetic campaigns, the lab's loop closed with
+# `plan`, and warm speed cases; writes results/discover_confusion.json (about 16 minutes).
 bench-discover: $(STAMP)
 	$(PY) -m benchmarks.bench_discover
 
