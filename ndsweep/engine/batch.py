@@ -259,16 +259,7 @@ def step_thresholds(
         >>> p = stack([to_groups(cart, h) for h in (0.008, 0.016)])
         >>> step_thresholds(p).torque * cart.units.torque  # N m
     """
-    if not pool:
-        horizon = np.asarray(thresholds.step_horizon_for(p))
-        return _blocks(
-            "step_thresholds_vmap",
-            (p, horizon),
-            block,
-            solver=settings,
-            thresholds=thresholds.search(),
-        )
-    return step_thresholds_later(p, settings, thresholds, block, lanes)()
+    return step_thresholds_later(p, settings, thresholds, block, lanes, pool)()
 
 
 def step_thresholds_later(
@@ -277,17 +268,14 @@ def step_thresholds_later(
     thresholds: ThresholdSettings = ThresholdSettings(),
     block: int = 16,
     lanes: int = 16,
+    pool: bool = True,
 ) -> Callable[[], Threshold]:
-    """`step_thresholds` (through the pool) dispatched: returns the function that awaits
-    its result, so that the caller can dispatch more work first."""
+    """`step_thresholds` dispatched: returns the function that awaits its result, so that
+    the caller can dispatch more work first."""
     horizon = np.asarray(thresholds.step_horizon_for(p))
+    job, static = ("step_thresholds", dict(lanes=lanes)) if pool else ("step_thresholds_vmap", {})
     return _dispatch(
-        "step_thresholds",
-        (p, horizon),
-        block,
-        solver=settings,
-        thresholds=thresholds.search(),
-        lanes=lanes,
+        job, (p, horizon), block, solver=settings, thresholds=thresholds.search(), **static
     )
 
 
