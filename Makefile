@@ -44,7 +44,7 @@ bench: $(BENCH_STAMP)
 	$(PY) -m benchmarks.bench_scale
 
 # Confusion matrix of `ndsweep discover` on synthetic campaigns, the lab's loop closed with
-# `plan`, and warm speed cases; writes results/discover_confusion.json (about 16 minutes).
+# `plan`, and warm speed cases; writes results/discover_confusion.json (about 18 minutes).
 bench-discover: $(STAMP)
 	$(PY) -m benchmarks.bench_discover
 

@@ -15,7 +15,8 @@ with `plan` against rows added at random (not part of the tests).
    conditions of the planner's search space. How many added rows each needed.
 3. Speed: warm `discover` on 16-row campaigns (eight heights, a step and a 1 N m/s ramp
    each) with a single effect and with a pair (the pairs' stage runs), and `plan` on the
-   paper's Table II, each the second call of the same work in this process.
+   paper's Table II, each timed SPEED_REPEATS times after a warm-up call in this process
+   (the median reported).
 
 Writes results/discover_confusion.json.
 
@@ -203,10 +204,16 @@ SPEED_CASES = (
 )
 
 
+#: Timed repeats of each speed case after its warm-up call (this machine's wall times of
+#: the same work vary by up to 20 % from run to run, and drift up under sustained load).
+SPEED_REPEATS = 3
+
+
 def speed(cart, tmp) -> list[dict]:
     """Warm wall times of `discover` on 16-row campaigns, and of its experiment search on
-    Table II: each work done twice in this process and the second timed (the compiled
-    programs carry over from the first; the thresholds a run computed do not)."""
+    Table II: each work done once to warm up in this process and then SPEED_REPEATS times,
+    timed (the compiled programs carry over from the first call; the thresholds a run
+    computed do not); `seconds` is the median, `all_seconds` every timed repeat."""
     import os
 
     import ndsweep.calibration.plan as plan_module
@@ -215,23 +222,27 @@ def speed(cart, tmp) -> list[dict]:
     for name, effect, value in SPEED_CASES:
         df, _ = synthetic_campaign(cart, effect, 7, 0.03, value, **SPEED_ROWS)
         rows = _rows(df, cart, tmp)
-        for _ in range(2):
+        ndsweep.discover(rows, cart)
+        times = []
+        for _ in range(SPEED_REPEATS):
             t = time.perf_counter()
             rep = ndsweep.discover(rows, cart)
-            seconds = time.perf_counter() - t
+            times.append(time.perf_counter() - t)
         out.append(
             dict(
                 case=name,
                 rows=len(rows),
                 verdict=rep.named_effect,
                 pairs_fitted=len(rep.pairs),
-                seconds=seconds,
+                seconds=float(np.median(times)),
+                all_seconds=times,
                 cpus=os.cpu_count(),
             )
         )
         print(
-            f"speed: discover, {name}, {len(rows)} rows: {seconds:.1f} s "
-            f"({rep.named_effect}, {len(rep.pairs)} pairs fitted)"
+            f"speed: discover, {name}, {len(rows)} rows: median {np.median(times):.1f} s of "
+            f"{', '.join(f'{x:.1f}' for x in times)} ({rep.named_effect}, "
+            f"{len(rep.pairs)} pairs fitted)"
         )
     # the experiment search's own time, inside discover (which imports it when it plans)
     search = plan_module.plan_experiments
@@ -247,24 +258,30 @@ def speed(cart, tmp) -> list[dict]:
     table2 = ROOT / "studies" / "data" / "table2.csv"
     slip = cart.replace(wheel_inertia=PAPER_WHEEL_INERTIA)
     plan_module.plan_experiments = timed
+    totals = []
     try:
-        for _ in range(2):
+        for _ in range(1 + SPEED_REPEATS):
             t = time.perf_counter()
             rep = ndsweep.discover(table2, slip)
-            total = time.perf_counter() - t
+            totals.append(time.perf_counter() - t)
     finally:
         plan_module.plan_experiments = search
+    searches, totals = spent[1:], totals[1:]
     out.append(
         dict(
             case="Table II: the experiment search inside discover",
             rows=len(rep.rows),
             leaders=rep.leaders,
-            seconds=spent[-1],
-            discover_seconds=total,
+            seconds=float(np.median(searches)),
+            all_seconds=searches,
+            discover_seconds=float(np.median(totals)),
             cpus=os.cpu_count(),
         )
     )
-    print(f"speed: Table II discover {total:.1f} s, of which the search {spent[-1]:.1f} s")
+    print(
+        f"speed: Table II discover median {np.median(totals):.1f} s, of which the search "
+        f"median {np.median(searches):.1f} s of {', '.join(f'{x:.1f}' for x in searches)}"
+    )
     return out
 
 

@@ -26,9 +26,12 @@ from .lockstep import Ask
 from .params import Param, make_param
 from .predict import FIT_SETTINGS, conditions, thresholds_of
 
-#: A starting grid larger than this is replaced by the combinations of the earlier fits'
-#: values (a pair of effects: each from neutral to its single fit, k_v from each fit).
-GRID_CAP = 64
+#: The polish's evaluations of z, at most: a single effect's (and the baseline's), and a
+#: pair's, which starts from the best of points built from three fits already polished
+#: (`_Problem.pair_grid`); its last three evaluations had moved chi2 by at most 0.1 in the
+#: campaigns measured.
+NFEV = 10
+PAIR_NFEV = 7
 
 MISS_Z = 50.0  # the residual of a row that does not climb within the bracket
 
@@ -192,26 +195,46 @@ class _Problem:
         """The best point of the coarse grid over every parameter; the values of the
         earlier fits `around` (fits of some of the parameters) join their grids. (A
         narrower grid around them is not enough: the thresholds have several local minima
-        in k_v.) For a pair of effects fitted singly before, where that grid would exceed
-        GRID_CAP points, it is the combinations of the earlier fits' values instead: each
-        parameter at every earlier fit's value, and an effect also at its neutral value and
-        half-way."""
+        in k_v.) A pair of effects fitted singly before starts from `pair_grid` instead."""
         fitted: dict[str, list[float]] = {}
         for f in around:
             for key, u in zip(f.values, f.u, strict=True):
                 fitted.setdefault(key, []).append(float(u))
-        axes = [tuple(p.grid) + tuple(fitted.get(p.key, ())) for p in self.params]
-        pair = sum(p.effect and p.key in fitted for p in self.params) >= 2
-        if pair and math.prod(len(a) for a in axes) > GRID_CAP:
-            axes = []
-            for p in self.params:
-                us = fitted.get(p.key, [p.neutral_u])
-                if p.effect:
-                    us = [p.neutral_u, *(0.5 * (p.neutral_u + u) for u in us), *us]
-                axes.append(tuple(dict.fromkeys(us)))
-        grid = [np.array(u) for u in itertools.product(*axes)]
+        effects = [p for p in self.params if p.effect]
+        if len(effects) >= 2 and all(p.key in fitted for p in effects):
+            grid = self.pair_grid(around)
+        else:
+            axes = [tuple(p.grid) + tuple(fitted.get(p.key, ())) for p in self.params]
+            grid = [np.array(u) for u in itertools.product(*axes)]
         zs = self.residuals(grid)
         return grid[int(np.argsort([np.sum(z**2) for z in zs])[0])]
+
+    def pair_grid(self, around: Sequence[Fit]) -> list[np.ndarray]:
+        """The starts of a pair of effects: every earlier fit's own point (the parameters
+        it did not fit at their neutral values: the baseline's and the single effects'
+        optima, which the run's memo already holds), and both effects on, each at its
+        single fit's value and half-way to it from neutral (a single effect absorbs part of
+        its partner's), with the other parameters (k_v) at each single fit's values: 8
+        new points for two singles, where every combination of the earlier fits' values
+        was 27 and cost a quarter of the pair stage."""
+
+        def at(f: Fit) -> dict[str, float]:
+            return dict(zip(f.values, (float(u) for u in f.u), strict=True))
+
+        points = [[at(f).get(p.key, p.neutral_u) for p in self.params] for f in around]
+        singles = [at(f) for f in around if any(p.effect for p in f.params)]
+        on = {
+            p.key: [
+                u for s in singles if p.key in s for u in (0.5 * (p.neutral_u + s[p.key]), s[p.key])
+            ]
+            for p in self.params
+            if p.effect
+        }
+        for s in singles:
+            axes = [on[p.key] if p.effect else [s.get(p.key, p.neutral_u)] for p in self.params]
+            points += [list(u) for u in itertools.product(*axes)]
+        unique = {self._key(np.array(u)): np.array(u) for u in points}
+        return list(unique.values())
 
     def refine_first(self, sol: optimize.OptimizeResult) -> optimize.OptimizeResult:
         """The thresholds are rugged in the first parameter (k_v, docs/model.md): scan it on
@@ -282,7 +305,11 @@ def fit(
         ask = lambda conds: thresholds_of(conds, settings)  # noqa: E731
     problem = _Problem(rows, params, ask)
     start = problem.grid_start([around] if isinstance(around, Fit) else around)
-    sol = problem.refine_first(problem.solve(start, 10))
+    if sum(p.effect for p in params) >= 2:
+        # a pair: its starts hold the k_v of three fits that each scanned k_v's line
+        sol = problem.solve(start, PAIR_NFEV)
+    else:
+        sol = problem.refine_first(problem.solve(start, NFEV))
     # (the solve starts inside the bounds; an effect that is absent is best at the start)
     best = sol.x if np.sum(sol.fun**2) <= np.sum(problem.z(start) ** 2) else start
     return problem.result(best, name)
