@@ -126,3 +126,55 @@ def test_lane_pool_equals_vmapped_runs(groups, horizon):
             getattr(pooled, field), getattr(lanes, field), rtol=1e-8, err_msg=field
         )
     assert bool(pooled.climbed.any()) and not bool(pooled.climbed.all())
+
+
+def _lag_bound(df, level_wheel):
+    """The lagged run's bound F = E under the torque of the moment + (3 pi / 2) g, and the
+    energy under the final torque, from a trajectory's columns (docs/model.md)."""
+    e_other = (df.E_kinetic + df.E_spring + df.E_gravity).to_numpy()
+    phi = (df.alpha - df.theta).to_numpy()
+    torque = df.torque.to_numpy()
+    gap = level_wheel - torque
+    naive = e_other - torque * phi
+    return naive + 1.5 * np.pi * gap, e_other - level_wheel * phi, naive, gap
+
+
+def test_lagged_bound_never_grows(cart, groups, horizon):
+    """The premise of the lagged stop: along a lagged run to the horizon, F never grows and
+    bounds the energy under the final torque, while the energy under the torque of the
+    moment does grow (the lag feeds it)."""
+    p = groups[H_HIGH].replace(lag=0.12 / cart.units.time)
+    level = 3.3 / cart.units.torque
+    df, run = ndsweep.trajectory(p, step_input(level), horizon)
+    assert not bool(run.climbed) and float(run.t_end) == pytest.approx(horizon)
+    bound, final, naive, gap = _lag_bound(df, float(p.efficiency) * level)
+    assert gap[0] > 0.01 and np.all(gap >= 0) and gap[-1] < 1e-3 * gap[0]
+    assert np.all(np.diff(bound) < 1e-9)
+    assert np.all(final <= bound + 1e-12)
+    assert np.max(np.diff(naive)) > 1e-6
+
+
+def test_lagged_stop_agrees_with_runs_to_the_horizon(cart, groups, horizon):
+    """Random lagged designs (tau 0.01 to 0.4 s), step levels around the threshold and a
+    capped ramp: the same climbed flag with and without the stop, and the stop saves steps."""
+    rng = np.random.default_rng(11)
+    stopped = 0
+    for k in range(16):
+        h = rng.choice([H_LOW, H_HIGH])
+        tau = float(rng.uniform(0.01, 0.4)) / cart.units.time
+        p = groups[h].replace(K=float(rng.uniform(40.0, 600.0)), lag=tau)
+        t_static = float(ndsweep.static_torque(p.h_r, p.b_r, p.cx_b))
+        level = float(rng.uniform(0.6, 1.1)) * t_static
+        if k % 4 == 3:  # a fast ramp capped at the level
+            torque_input = ndsweep.TorqueInput(p.preload_mgb, 0.5, level)
+        else:
+            torque_input = step_input(level)
+        fast = simulate_jit(p, torque_input, horizon)
+        full = simulate_jit(p, torque_input, horizon, FULL)
+        assert bool(fast.climbed) == bool(full.climbed)
+        if bool(fast.energy_stop):
+            stopped += 1
+            assert not bool(full.climbed) and int(fast.steps) < int(full.steps)
+        else:
+            assert int(fast.steps) == int(full.steps)
+    assert stopped >= 5

@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from ..model.energy import energy, radial_spring_energy
+from ..model.energy import energy, potential, radial_spring_energy
 from ..model.groups import Groups
-from ..model.inputs import TorqueInput
+from ..model.inputs import TorqueInput, lagged
 from ..types import Contact, Coords, Scalar, State
 
 # (numpy, not a jax array: a jax array made at import is a constant that a traced program
@@ -84,14 +84,23 @@ def barrier(
 
 
 class EnergyStop(eqx.Module):
-    """What the energy-stop test of one run needs: from time `const_from` the torque on the
-    wheel is `const_torque`, and a run with theta > walls_theta[i] and energy below
-    walls[i] cannot climb."""
+    """What the energy-stop test of one run needs: from time `const_from` the command is
+    constant, and the torque on the wheel is `const_torque` less the lag's gap, `gap` at
+    `const_from` decaying as exp(-(t - const_from)/tau) (none without lag); a run with
+    theta > walls_theta[i] and its energy bound below walls[i] (and, with a lag, below
+    `back_wall`) cannot climb (docs/model.md, "Energy stop")."""
 
     const_from: jax.Array
     const_torque: jax.Array
     walls_theta: jax.Array
     walls: jax.Array
+    gap: jax.Array
+    back_wall: jax.Array
+
+
+#: -min(alpha - theta) over every state before the top: alpha >= -pi/2 (the platform's
+#: pitch, cos alpha > 0) and theta < pi (`back_wall` keeps a stopped run there).
+PHI_DROP = 1.5 * np.pi
 
 
 def _constant_torque(torque_input: Callable) -> tuple[jax.Array, jax.Array]:
@@ -110,21 +119,43 @@ def _constant_torque(torque_input: Callable) -> tuple[jax.Array, jax.Array]:
 
 def energy_stop_setup(p: Groups, torque_input: Callable, q0: Coords, enabled: bool) -> EnergyStop:
     """The energy-stop test of a run from rest at q0 (walls at -inf when not `enabled`)."""
-    const_from, const_torque = _constant_torque(torque_input)
-    # what the wheel gets; a lagged torque is never constant
-    const_from = jnp.where(p.lag > 0, jnp.inf, const_from)
-    const_torque = p.efficiency * const_torque
+    const_from, level = _constant_torque(torque_input)
+    const_torque = p.efficiency * level  # what the wheel gets once the lag has settled
+    lagged_input = isinstance(torque_input, TorqueInput) & (p.lag > 0)
+    if isinstance(torque_input, TorqueInput):
+        # the lagged command where the input turns constant (as `applied_torque` has it)
+        start = jnp.where(p.v0_gb > 0, 0.0, p.preload_mgb)
+        t_c = jnp.where(jnp.isfinite(const_from), const_from, 0.0)
+        gap = p.efficiency * (level - lagged(torque_input, p.lag, start, t_c))
+        gap = jnp.where(lagged_input, gap, 0.0)
+        # a lag that falls towards the level is not covered: no stop
+        const_from = jnp.where(lagged_input & (gap < 0), jnp.inf, const_from)
+    else:
+        gap = jnp.array(0.0)
     if enabled:
         walls_theta, walls = barrier(p, const_torque, q0)
+        # the lowest potential on the line theta = pi (only the radial spring depends on c
+        # there, least at c = 0): a run whose energy bound is below it never gets there
+        back_wall = potential(jnp.stack([jnp.asarray(np.pi), jnp.asarray(0.0)]), p, const_torque)
     else:
         walls_theta = walls = jnp.full(1, -jnp.inf)
-    return EnergyStop(const_from, const_torque, walls_theta, walls)
+        back_wall = jnp.array(-jnp.inf)
+    return EnergyStop(const_from, const_torque, walls_theta, walls, gap, back_wall)
 
 
 def cannot_climb(
     stop: EnergyStop, t: Scalar, y: State, contact: Contact, p: Groups, margin: float
 ) -> jax.Array:
-    """True where the run at (t, y) provably cannot climb any more."""
-    e = energy(y, p, stop.const_torque, contact)
+    """True where the run at (t, y) provably cannot climb any more.
+
+    Without a lag the bound is the energy under the constant torque. With a lag the torque
+    on the wheel is const_torque - g(t), g decaying from `gap`, and the bound is the energy
+    under that torque plus PHI_DROP g(t): it never grows while alpha - theta > -PHI_DROP,
+    and it bounds the energy under the constant torque (docs/model.md)."""
+    lagged_run = p.lag > 0
+    running = jnp.maximum(t - stop.const_from, 0.0) / jnp.where(lagged_run, p.lag, 1.0)
+    g = jnp.where(lagged_run, stop.gap * jnp.exp(-running), 0.0)
+    e = energy(y, p, stop.const_torque - g, contact) + PHI_DROP * g
     barrier_ahead = jnp.max(jnp.where(stop.walls_theta < y[0], stop.walls, -jnp.inf))
-    return (t >= stop.const_from) & (e < barrier_ahead - margin)
+    behind = ~lagged_run | (e < stop.back_wall - margin)
+    return (t >= stop.const_from) & (e < barrier_ahead - margin) & behind

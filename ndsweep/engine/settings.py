@@ -37,7 +37,9 @@ class SolverSettings:
         energy_stop: end a run early, as not climbed, once it provably cannot climb: its
             energy (non-increasing while the torque is constant) is below the lowest
             potential on a line theta = const that it would have to cross (see
-            `ndsweep.engine.energy_stop.barrier`). Only for step inputs (and ramps past their cap).
+            `ndsweep.engine.energy_stop.barrier`). Only for step inputs (and ramps past their
+            cap); with a motor lag, a bound on the energy takes its place
+            (`ndsweep.engine.energy_stop.cannot_climb`).
         energy_margin: how far below that barrier the energy must be (over m g b), to
             cover the integration error in the energy and the barrier's minimisation.
         contact: the contact model: "rolling" (the corner cannot slip, the floor is
