@@ -158,7 +158,7 @@ def test_lagged_stop_agrees_with_runs_to_the_horizon(cart, groups, horizon):
     """Random lagged designs (tau 0.01 to 0.4 s), step levels around the threshold and a
     capped ramp: the same climbed flag with and without the stop, and the stop saves steps."""
     rng = np.random.default_rng(11)
-    stopped = 0
+    stopped = climbed = 0
     for k in range(16):
         h = rng.choice([H_LOW, H_HIGH])
         tau = float(rng.uniform(0.01, 0.4)) / cart.units.time
@@ -172,9 +172,39 @@ def test_lagged_stop_agrees_with_runs_to_the_horizon(cart, groups, horizon):
         fast = simulate_jit(p, torque_input, horizon)
         full = simulate_jit(p, torque_input, horizon, FULL)
         assert bool(fast.climbed) == bool(full.climbed)
+        climbed += bool(full.climbed)
         if bool(fast.energy_stop):
             stopped += 1
             assert not bool(full.climbed) and int(fast.steps) < int(full.steps)
         else:
             assert int(fast.steps) == int(full.steps)
-    assert stopped >= 5
+    assert stopped >= 5 and climbed >= 3
+
+
+@pytest.mark.parametrize("kind", ["step", "capped ramp", "lag falls"])
+def test_lagged_stop_setup_is_the_applied_torque(cart, groups, kind):
+    """The stop's gap at t_const is the level less the torque the wheel gets then (from
+    `applied_torque`, the model's own lagged torque); a lag falling to its level gets no
+    stop; the back wall is the potential on theta = pi at c = 0, below it at other c."""
+    from ndsweep.engine.energy_stop import energy_stop_setup
+    from ndsweep.model.inputs import applied_torque
+
+    p = groups[H_HIGH].replace(lag=0.1 / cart.units.time, efficiency=0.8)
+    q0, _ = equilibrium(p, p.preload_mgb)
+    level = 3.0 / cart.units.torque
+    torque_input = {
+        "step": step_input(level),
+        "capped ramp": ndsweep.TorqueInput(p.preload_mgb, 0.05, level),
+        "lag falls": step_input(0.5 * float(p.preload_mgb)),
+    }[kind]
+    stop = energy_stop_setup(p, torque_input, q0, True)
+    if kind == "lag falls":
+        assert float(stop.const_from) == np.inf
+        return
+    t_c = float(stop.const_from)
+    assert t_c == pytest.approx(0.0 if kind == "step" else (level - float(p.preload_mgb)) / 0.05)
+    wheel = float(applied_torque(p, torque_input, t_c))
+    assert float(stop.gap) == pytest.approx(0.8 * level - wheel, rel=1e-12)
+    assert float(stop.gap) > 0
+    at_pi = [float(potential(jnp.array([np.pi, c]), p, 0.8 * level)) for c in (-0.1, 0.05, 0.2)]
+    assert float(stop.back_wall) < min(at_pi)

@@ -134,6 +134,7 @@ class _Problem:
         self.steps = np.array([p.step for p in params])
         self._z: dict[tuple, np.ndarray] = {}
         self._jac: dict[tuple, np.ndarray] = {}
+        self.paired = False  # whether `grid_start` used `pair_grid`
 
     def variant(self, u: np.ndarray) -> dict[str, float]:
         return {p.key: p.value(x) for p, x in zip(self.params, u, strict=True)}
@@ -201,7 +202,8 @@ class _Problem:
             for key, u in zip(f.values, f.u, strict=True):
                 fitted.setdefault(key, []).append(float(u))
         effects = [p for p in self.params if p.effect]
-        if len(effects) >= 2 and all(p.key in fitted for p in effects):
+        self.paired = len(effects) >= 2 and all(p.key in fitted for p in effects)
+        if self.paired:
             grid = self.pair_grid(around)
         else:
             axes = [tuple(p.grid) + tuple(fitted.get(p.key, ())) for p in self.params]
@@ -290,7 +292,8 @@ def fit(
         keys: the cart keys to free (an effect's key frees that effect).
         name: the fit's name in reports.
         settings: the engine's settings.
-        around: earlier fits of some of `keys`, whose values join the starting grid.
+        around: earlier fits of some of `keys`, whose values join the starting grid (for
+            a pair of effects each fitted singly in `around`: `_Problem.pair_grid`).
         ask: where thresholds come from (a `Lockstep`'s, to batch this fit with others,
             or a `Memo`; default: the engine, directly).
 
@@ -305,8 +308,9 @@ def fit(
         ask = lambda conds: thresholds_of(conds, settings)  # noqa: E731
     problem = _Problem(rows, params, ask)
     start = problem.grid_start([around] if isinstance(around, Fit) else around)
-    if sum(p.effect for p in params) >= 2:
-        # a pair: its starts hold the k_v of three fits that each scanned k_v's line
+    if problem.paired:
+        # a pair of effects fitted singly before: its starts hold the k_v of three fits
+        # that each scanned k_v's line
         sol = problem.solve(start, PAIR_NFEV)
     else:
         sol = problem.refine_first(problem.solve(start, NFEV))

@@ -1,6 +1,7 @@
 """The energy stop (docs/model.md, "Energy stop"): under a constant torque the energy
 never grows, so a run whose energy is below the lowest potential on a line theta = const
-still ahead of it can never climb."""
+still ahead of it can never climb; under a lagged torque rising to its level, a bound on
+the energy takes its place."""
 
 from __future__ import annotations
 
@@ -157,5 +158,6 @@ def cannot_climb(
     g = jnp.where(lagged_run, stop.gap * jnp.exp(-running), 0.0)
     e = energy(y, p, stop.const_torque - g, contact) + PHI_DROP * g
     barrier_ahead = jnp.max(jnp.where(stop.walls_theta < y[0], stop.walls, -jnp.inf))
-    behind = ~lagged_run | (e < stop.back_wall - margin)
+    # (theta < pi now, and the back wall keeps it so)
+    behind = ~lagged_run | ((e < stop.back_wall - margin) & (y[0] < jnp.pi))
     return (t >= stop.const_from) & (e < barrier_ahead - margin) & behind
