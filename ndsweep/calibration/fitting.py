@@ -134,7 +134,6 @@ class _Problem:
         self.steps = np.array([p.step for p in params])
         self._z: dict[tuple, np.ndarray] = {}
         self._jac: dict[tuple, np.ndarray] = {}
-        self.paired = False  # whether `grid_start` used `pair_grid`
 
     def variant(self, u: np.ndarray) -> dict[str, float]:
         return {p.key: p.value(x) for p, x in zip(self.params, u, strict=True)}
@@ -201,15 +200,20 @@ class _Problem:
         for f in around:
             for key, u in zip(f.values, f.u, strict=True):
                 fitted.setdefault(key, []).append(float(u))
-        effects = [p for p in self.params if p.effect]
-        self.paired = len(effects) >= 2 and all(p.key in fitted for p in effects)
-        if self.paired:
+        if self.is_pair(around):
             grid = self.pair_grid(around)
         else:
             axes = [tuple(p.grid) + tuple(fitted.get(p.key, ())) for p in self.params]
             grid = [np.array(u) for u in itertools.product(*axes)]
         zs = self.residuals(grid)
         return grid[int(np.argsort([np.sum(z**2) for z in zs])[0])]
+
+    def is_pair(self, around: Sequence[Fit]) -> bool:
+        """Whether this fit is a pair of effects that `around` fitted singly (it starts
+        from `pair_grid`)."""
+        fitted = {key for f in around for key in f.values}
+        effects = [p for p in self.params if p.effect]
+        return len(effects) >= 2 and all(p.key in fitted for p in effects)
 
     def pair_grid(self, around: Sequence[Fit]) -> list[np.ndarray]:
         """The starts of a pair of effects: every earlier fit's own point (the parameters
@@ -307,8 +311,9 @@ def fit(
     if ask is None:
         ask = lambda conds: thresholds_of(conds, settings)  # noqa: E731
     problem = _Problem(rows, params, ask)
-    start = problem.grid_start([around] if isinstance(around, Fit) else around)
-    if problem.paired:
+    earlier = [around] if isinstance(around, Fit) else around
+    start = problem.grid_start(earlier)
+    if problem.is_pair(earlier):
         # a pair of effects fitted singly before: its starts hold the k_v of three fits
         # that each scanned k_v's line
         sol = problem.solve(start, PAIR_NFEV)

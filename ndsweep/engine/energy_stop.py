@@ -122,15 +122,14 @@ def energy_stop_setup(p: Groups, torque_input: Callable, q0: Coords, enabled: bo
     """The energy-stop test of a run from rest at q0 (walls at -inf when not `enabled`)."""
     const_from, level = _constant_torque(torque_input)
     const_torque = p.efficiency * level  # what the wheel gets once the lag has settled
-    lagged_input = isinstance(torque_input, TorqueInput) & (p.lag > 0)
     if isinstance(torque_input, TorqueInput):
         # the lagged command where the input turns constant (as `applied_torque` has it)
         start = jnp.where(p.v0_gb > 0, 0.0, p.preload_mgb)
         t_c = jnp.where(jnp.isfinite(const_from), const_from, 0.0)
         gap = p.efficiency * (level - lagged(torque_input, p.lag, start, t_c))
-        gap = jnp.where(lagged_input, gap, 0.0)
+        gap = jnp.where(p.lag > 0, gap, 0.0)
         # a lag that falls towards the level is not covered: no stop
-        const_from = jnp.where(lagged_input & (gap < 0), jnp.inf, const_from)
+        const_from = jnp.where((p.lag > 0) & (gap < 0), jnp.inf, const_from)
     else:
         gap = jnp.array(0.0)
     if enabled:
