@@ -99,21 +99,19 @@ CASES = {
 }
 
 
+def _case_run(cart, c, settings):
+    """ndsweep's run of one case of CASES."""
+    u = cart.units
+    p = _groups(
+        cart, c["h"], mu_corner=c["mu_c"], mu_floor=c["mu_f"], v0_gb=u.to_nd(c["v0"], "velocity")
+    )
+    return simulate_jit(p, step_input(u.to_nd(c["torque"], "torque")), HORIZON, settings)
+
+
 @pytest.fixture(scope="module")
 def runs(wheel_cart):
     """ndsweep's run of each case."""
-    u = wheel_cart.units
-    out = {}
-    for name, c in CASES.items():
-        p = _groups(
-            wheel_cart,
-            c["h"],
-            mu_corner=c["mu_c"],
-            mu_floor=c["mu_f"],
-            v0_gb=u.to_nd(c["v0"], "velocity"),
-        )
-        out[name] = simulate_jit(p, step_input(u.to_nd(c["torque"], "torque")), HORIZON, FRICTION)
-    return out
+    return {name: _case_run(wheel_cart, c, FRICTION) for name, c in CASES.items()}
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -150,6 +148,78 @@ def test_energy_balance_closes(runs):
         assert abs(float(r.energy_residual)) < 1e-6, name
         assert float(r.slip_work) >= 0, name
         assert int(r.n_masked_events) == 0, name
+
+
+def _same_result(a, b) -> bool:
+    """Every field of two `RunResult`s equal, bit for bit (NaN equal to NaN)."""
+    return all(
+        np.array_equal(np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name)), True)
+        for f in dataclasses.fields(a)
+    )
+
+
+def test_chunking_does_not_change_a_run(wheel_cart, runs):
+    """A run is a loop of diffrax solves of at most `chunk_steps` steps each: cutting it
+    into chunks of 2 steps instead of 16 gives every output bit for bit, in both contact
+    models. (Chunks that short end on rejected steps and right after restarts, where a
+    chunk used to go on with the last accepted step instead of its controller's proposal,
+    or from the state past the event when no step of it was accepted; then a friction run
+    could get stuck for good.)"""
+    short = dataclasses.replace(FRICTION, chunk_steps=2)
+    for name, c in CASES.items():
+        assert _same_result(_case_run(wheel_cart, c, short), runs[name]), name
+    u = wheel_cart.units
+    p = ndsweep.to_groups(wheel_cart, H_HIGH)
+    for torque in (3.0, 4.5):  # the rolling model: one that fails, one that climbs
+        ti = step_input(u.to_nd(torque, "torque"))
+        a = simulate_jit(p, ti, HORIZON, ROLLING)
+        b = simulate_jit(p, ti, HORIZON, dataclasses.replace(ROLLING, chunk_steps=2))
+        assert _same_result(a, b), torque
+
+
+def test_event_search_ends_on_a_steep_event_function():
+    """optimistix's bisection asks for |f| < atol at the root as well as a short bracket;
+    for f = -1e4 (t - a) - 1e4 ulp(a)/2 with a = 4.3, whose root lies half-way between two
+    floats, |f| is 4.4e-12 at both, so it runs to its step limit. The event search ends
+    once the bracket holds no float inside, at one of those two floats (closed form)."""
+    import optimistix as optx
+
+    from ndsweep.engine.integrate import _EventBisection
+
+    a = 4.3
+    half = 0.5 * 1e4 * np.spacing(a)  # the root, a - spacing/2, lies between two floats
+
+    def fn(t, _):
+        return -(1e4 * (t - a) + half)  # falls through 0, as the events do (flip=True)
+
+    opts = dict(lower=4.2, upper=4.4)
+    plain = optx.root_find(fn, optx.Bisection(rtol=1e-13, atol=1e-13, flip=True), 4.4,
+                           options=opts, throw=False)  # fmt: skip
+    assert plain.result != optx.RESULTS.successful
+    ours = optx.root_find(fn, _EventBisection(rtol=1e-13, atol=1e-13, flip=True), 4.4,
+                          options=opts, throw=False)  # fmt: skip
+    assert ours.result == optx.RESULTS.successful
+    assert float(ours.value) in (a - np.spacing(a), a)  # the two floats around the root
+
+
+def test_stiff_tire_run_with_many_contact_events_climbs_as_the_reference(wheel_cart):
+    """A stiff tire (K = 2000) on a 29.5 mm step at mu = 0.8 under 6.2 N m: the wheel
+    leaves and touches the corner 49 times before it climbs. Its corner-force events are
+    steep; before the event search's fix this run ended at 0.94 s as solver_failure (not
+    climbed), where the independent reference climbs at 1.009 s."""
+    cart = wheel_cart
+    cart = cart.replace(k_radial=2000.0 * cart.mass * cart.gravity / cart.wheelbase)
+    h, mu, torque = 0.02952, 0.8, 6.2
+    p = _groups(cart, h, mu_corner=mu, mu_floor=mu)
+    assert float(p.K) == pytest.approx(2000.0)
+    u = cart.units
+    r = simulate_jit(p, step_input(u.to_nd(torque, "torque")), HORIZON, FRICTION)
+    out = rs.simulate(_slip_cart(cart, mu, mu), h, lambda t: torque, _standing_start(cart, h),
+                      3.0, rtol=1e-10, atol=1e-12)  # fmt: skip
+    assert STATUS_NAMES[int(r.status)] == "ok" and bool(r.climbed)
+    assert out["t_top"] is not None
+    # 49 contact events amplify the default tolerances' error (1e-7): 5e-4 here
+    assert float(r.t_top) * u.time == pytest.approx(out["t_top"], rel=2e-3)
 
 
 def test_energy_balance_when_the_corner_touches_again_compressed(wheel_cart):

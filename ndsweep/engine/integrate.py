@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import diffrax as dfx
 import equinox as eqx
@@ -214,9 +214,49 @@ def _event_value(y, p, contact, hysteresis):
     return jnp.minimum(_floor_value(y, p, contact) + hysteresis, _top_value(y))
 
 
-def _controller(p: Groups, settings: SolverSettings) -> dfx.PIDController:
+class _CarryingController(dfx.AbstractAdaptiveStepSizeController):
+    """A PID controller whose state also holds the end of the step it proposes next, so
+    that a run cut into chunks (one `diffeqsolve` each) goes on with the step the
+    controller chose, not with the last accepted one: the steps do not depend on where the
+    chunks end. (Restarting a chunk with the last accepted step size instead makes a
+    different step sequence, and where that step is too long it is rejected again at every
+    chunk of a few steps: the run never moves on.)"""
+
+    pid: dfx.PIDController
+    rtol: Any  # the PID's own (diffrax reads them off an adaptive controller)
+    atol: Any
+    norm: Callable
+
+    def __init__(self, pid: dfx.PIDController):
+        self.pid, self.rtol, self.atol, self.norm = pid, pid.rtol, pid.atol, pid.norm
+
+    def wrap(self, direction):
+        return _CarryingController(self.pid.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        t_next, state = self.pid.init(terms, t0, t1, y0, dt0, args, func, error_order)
+        return t_next, (state, jnp.asarray(t_next))
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, state):
+        keep, t_start, t_next, jump, inner, result = self.pid.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, state[0]
+        )
+        return keep, t_start, t_next, jump, (inner, jnp.asarray(t_next)), result
+
+
+def _controller(p: Groups, settings: SolverSettings) -> _CarryingController:
     dtmax = settings.dtmax_fraction * 2 * jnp.pi / jnp.sqrt(jnp.maximum(p.K, p.K_v))
-    return dfx.PIDController(rtol=settings.rtol, atol=settings.atol, dtmax=dtmax)
+    return _CarryingController(
+        dfx.PIDController(rtol=settings.rtol, atol=settings.atol, dtmax=dtmax)
+    )
+
+
+def _step_to(t: jax.Array, t_next: jax.Array) -> jax.Array:
+    """A step size dt with t + dt == t_next in floating point (diffeqsolve starts its
+    first step at t + dt0), where t_next - t alone may round to a neighbour."""
+    dt = t_next - t
+    up, down = jnp.nextafter(dt, jnp.inf), jnp.nextafter(dt, -jnp.inf)
+    return jnp.where(t + dt == t_next, dt, jnp.where(t + up == t_next, up, down))
 
 
 _SOLVER = _TrackingSolver(dfx.Tsit5(scan_kind="lax"))
@@ -229,6 +269,23 @@ def _fresh_controller_state(p, settings, t0, y0, args):
         _TERM, t0, t0 + _DT_FIRST, y0, _DT_FIRST, args, _SOLVER.func, _SOLVER.order(_TERM)
     )
     return jax.tree.map(jnp.asarray, cs)
+
+
+class _EventBisection(optx.Bisection):
+    """optimistix's bisection, which also ends once no float lies strictly inside the
+    bracket. Its own test asks for |f| < atol as well as a short bracket; where an event's
+    function is steep (a stiff tire's corner force, dF/dt ~ K c_dot), |f| at the two floats
+    around the root can stay above atol, the bisection runs to its step limit and the run
+    failed (status solver_failure) at a perfectly regular event. It then returns one of
+    the two floats around the root (the contact hysteresis absorbs which). Where the
+    bracket still has room, the test and the steps are optimistix's, bit for bit."""
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = super().terminate(fn, y, args, options, state, tags)
+        low, high = jnp.minimum(state.lower, state.upper), jnp.maximum(state.lower, state.upper)
+        # (a NaN event function still fails, as with optimistix's own test)
+        collapsed = (jnp.nextafter(low, high) >= high) & jnp.isfinite(state.error)
+        return done | collapsed, result
 
 
 class _Segment(eqx.Module):
@@ -258,10 +315,12 @@ def _chunk(
 ) -> _Segment:
     """Integrate the current regime for at most `settings.chunk_steps` steps.
 
-    The solver's and the step-size controller's states and the step size are carried from
-    one chunk to the next, so chunking does not change the steps taken; it only bounds how
-    long the lanes of a vmapped batch wait for each other (a batch resynchronises at every
-    chunk, not at every lane's floor-contact switch).
+    The solver's and the step-size controller's states and the step the controller
+    proposed are carried from one chunk to the next, so chunking does not change the steps
+    taken (docs/model.md, "Chunked solves"); it only bounds how long the lanes of a vmapped
+    batch wait for each other (a batch resynchronises at every chunk, not at every lane's
+    floor-contact switch). The checks made between chunks (the energy stop, the step limit)
+    act at chunk ends.
     """
     args = Args(
         p, torque_input, s.contact, s.corner, s.floor_mode, s.event_mask, settings.drive_friction
@@ -281,7 +340,7 @@ def _chunk(
         # wander off the bracket and fail; the bracket always holds the sign change. The
         # crossing is always downward (flip=True), which also spares optimistix's bracket
         # check, that fails on the lanes of a batch that had no event.
-        root_finder=optx.Bisection(  # type: ignore[call-arg]  # norm has a default
+        root_finder=_EventBisection(  # type: ignore[call-arg]  # norm has a default
             rtol=settings.event_tol, atol=settings.event_tol, flip=True
         ),
         direction=False,
@@ -298,12 +357,20 @@ def _chunk(
         _fresh_controller_state(p, settings, s.t, s.y, args),
         s.controller_state,
     )
+    # A restart (a new regime) begins with the last accepted step size; a chunk that goes
+    # on in the same regime, with the step its controller proposed.
+    dt0 = jnp.where(s.restart, s.dt, _step_to(s.t, s.controller_state[1]))
+    # The track starts at the chunk's start: after an event, the last accepted step it
+    # holds ends past the event, in the old regime, and a chunk whose every step is
+    # rejected must end where it began, not there.
+    inner, track = s.solver_state
+    solver_state = (inner, dataclasses.replace(track, t=s.t, y=s.y))
     sol = dfx.diffeqsolve(
         _TERM,
         _SOLVER,
         s.t,
         t1,
-        s.dt,
+        dt0,
         s.y,
         args,
         saveat=saveat,
@@ -312,7 +379,7 @@ def _chunk(
         max_steps=settings.chunk_steps,
         throw=False,
         adjoint=dfx.ForwardMode(),
-        solver_state=s.solver_state,
+        solver_state=solver_state,
         controller_state=controller_state,
         made_jump=s.restart,
     )
@@ -339,15 +406,18 @@ def _chunk(
         floor_hit, top_hit = hit & ~top_first, hit & top_first
         which = jnp.where(floor_hit, 0, jnp.where(top_hit, 1, -1)).astype(jnp.int32)
     extremes = track.extremes
+    # The solver keeps its first-same-as-last stage only from an accepted step: after a
+    # restart whose every step was rejected it still holds the one from before the
+    # restart, so the next chunk must evaluate its first stage again.
+    (first_step, f0), _ = sol.solver_state
+    first_step = first_step | (s.restart & (sol.stats["num_accepted_steps"] == 0))
     if settings.friction:
         # The step that holds the event ends past it, in modes that no longer hold there:
         # its extremes are those before it and at the event.
         at_event = track.before.merge(_diagnostics(t_end, y_end, args))
         extremes = jax.tree.map(lambda a, b: jnp.where(hit, a, b), at_event, extremes)
-        inner, _ = sol.solver_state
-        solver_state = (inner, dataclasses.replace(track, extremes=extremes, before=extremes))
-    else:
-        solver_state = sol.solver_state
+        track = dataclasses.replace(track, extremes=extremes, before=extremes)
+    solver_state = ((first_step, f0), track)
     return _Segment(
         t=t_end,
         y=y_end,

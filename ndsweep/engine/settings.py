@@ -26,7 +26,9 @@ class SolverSettings:
         rtol, atol: tolerances of the adaptive Tsit5 step (on the non-dimensional state).
         max_steps: step budget of one regime (between two floor-contact switches).
         chunk_steps: steps per diffrax solve; the run is a loop of such solves, so that the
-            lanes of a batch wait for each other at most this many steps.
+            lanes of a batch wait for each other at most this many steps. The steps taken
+            do not depend on it; the energy stop and the step limit are checked at chunk
+            ends (docs/model.md, "Chunked solves").
         max_switches: floor-contact switches allowed before the run is abandoned.
         dtmax_fraction: step cap as a fraction of the shortest natural period
             2 pi / sqrt(max(K, K_v)), so that a bounce cannot hide inside one step.

@@ -121,7 +121,8 @@ def plot_curves(
         _draw_curves(ax, sub, x, hue, y)
         if facet is not None:
             name = LABELS.get(facet, facet)
-            ax.set_title(f"{name} = {fv:g}" + (" (no slip)" if np.isinf(fv) else ""), fontsize=10)
+            no_slip = " (no slip)" if isinstance(fv, (float, np.floating)) and np.isinf(fv) else ""
+            ax.set_title(f"{name} = {fv:g}{no_slip}", fontsize=10)
     fixed = _fixed_title(meta, {x, hue, facet})
     if facet is None:
         axes[0].set_title(fixed, fontsize=9)
