@@ -3,6 +3,7 @@ from each other)."""
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 import numpy as np
@@ -77,3 +78,11 @@ def data_lines(ax, marker=None):
         for ln in ax.get_lines()
         if len(ln.get_xdata()) and (marker is None or ln.get_marker() == marker)
     ]
+
+
+def assert_same_run(a, b, label: object = "") -> None:
+    """Every field of two `RunResult`s equal, bit for bit (NaN equal to NaN)."""
+    for f in dataclasses.fields(a):
+        np.testing.assert_array_equal(
+            getattr(a, f.name), getattr(b, f.name), err_msg=f"{label} {f.name}"
+        )

@@ -1,8 +1,6 @@
 """The library of effects: neutral values give the baseline exactly, and each effect does
 what its physics says (closed forms, an independent integration, energy)."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +13,7 @@ from ndsweep.model.effects import EFFECTS
 from ndsweep.model.inputs import lagged
 from ndsweep.model.physics import accelerations, accelerations_lagrange
 
-from .helpers import H_HIGH
+from .helpers import H_HIGH, assert_same_run
 
 
 def test_neutral_effects_are_the_baseline(cart, groups, horizon):
@@ -26,8 +24,7 @@ def test_neutral_effects_are_the_baseline(cart, groups, horizon):
     for level in (3.5, 4.2):
         a = simulate_jit(p, step_input(level / cart.units.torque), horizon)
         b = simulate_jit(explicit, step_input(level / cart.units.torque), horizon)
-        for f in dataclasses.fields(a):
-            np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name), err_msg=f.name)
+        assert_same_run(a, b, level)
 
 
 def test_closed_form_equations_with_effects_match_lagrange(groups):

@@ -27,7 +27,7 @@ from ndsweep.model.static import rigid_min_friction, static_torque
 
 from . import reference as ref
 from . import reference_slip as rs
-from .helpers import H_HIGH, H_LOW, PAPER_CART, one_line_error
+from .helpers import H_HIGH, H_LOW, PAPER_CART, assert_same_run, one_line_error
 
 JW = 8e-4  # kg m^2, the paper cart's wheel (studies/wheel_inertia.py)
 FRICTION = SolverSettings(contact="friction", energy_stop=False)
@@ -150,14 +150,6 @@ def test_energy_balance_closes(runs):
         assert int(r.n_masked_events) == 0, name
 
 
-def _same_result(a, b) -> bool:
-    """Every field of two `RunResult`s equal, bit for bit (NaN equal to NaN)."""
-    return all(
-        np.array_equal(np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name)), True)
-        for f in dataclasses.fields(a)
-    )
-
-
 def test_chunking_does_not_change_a_run(wheel_cart, runs):
     """A run is a loop of diffrax solves of at most `chunk_steps` steps each: cutting it
     into chunks of 2 steps instead of 16 gives every output bit for bit, in both contact
@@ -167,14 +159,14 @@ def test_chunking_does_not_change_a_run(wheel_cart, runs):
     could get stuck for good.)"""
     short = dataclasses.replace(FRICTION, chunk_steps=2)
     for name, c in CASES.items():
-        assert _same_result(_case_run(wheel_cart, c, short), runs[name]), name
+        assert_same_run(_case_run(wheel_cart, c, short), runs[name], name)
     u = wheel_cart.units
     p = ndsweep.to_groups(wheel_cart, H_HIGH)
     for torque in (3.0, 4.5):  # the rolling model: one that fails, one that climbs
         ti = step_input(u.to_nd(torque, "torque"))
         a = simulate_jit(p, ti, HORIZON, ROLLING)
         b = simulate_jit(p, ti, HORIZON, dataclasses.replace(ROLLING, chunk_steps=2))
-        assert _same_result(a, b), torque
+        assert_same_run(a, b, torque)
 
 
 def test_event_search_ends_on_a_steep_event_function():
