@@ -258,9 +258,12 @@ def test_one_device_gives_the_frame_of_two(study_files, local, tmp_path):
     """A climb map over 1 of this process's 2 devices and over both: the same rows, bit for
     bit (chunks of 16: each device's share is whole vectors, 8 or 16 lanes; chunks of 4: one
     device's share of 4 either way, a block under 16 never being split); and the
-    friction model's thresholds (the model whose round-off grows fastest) in blocks of 80
-    over 1 and 2 devices (shares of 80 and 40: the 40 shared with
-    tests/test_shipped_results.py's fig7_friction points)."""
+    friction model's thresholds (the model whose round-off grows fastest) of 12 designs
+    dealt to 2 devices (a block of 80, 6 designs in each device's share of 40) and all on
+    1 device (a block of 40): one compiled share size, that of
+    tests/test_shipped_results.py's fig7_friction points, so the friction search is not
+    compiled again here, and each design's threshold must not depend on the device, nor
+    on the designs beside it."""
     f = tmp_path / "map16.toml"
     f.write_text(study_files["map"].read_text().replace("chunk_size = 4", "chunk_size = 16"))
     study = load_study(ROOT / "studies" / "fig7_friction.toml")
@@ -275,7 +278,7 @@ def test_one_device_gives_the_frame_of_two(study_files, local, tmp_path):
         assert len(ndsweep.config.sweep_devices()) == 1
         one = run_study(f, None, progress=False)
         tiny = run_study(study_files["map"], None, progress=False)  # chunks of 4: one device
-        friction_one = step_thresholds(p, study.settings, study.thresholds, block=80)
+        friction_one = step_thresholds(p, study.settings, study.thresholds, block=40)
     finally:
         configure(**applied)
     same(one, two)
