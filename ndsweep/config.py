@@ -87,7 +87,8 @@ def configure(
         compile_cache: folder of JAX's persistent compilation cache, so that a second run
             does not compile again; the default is the user cache folder (the environment
             variable NDSWEEP_CACHE_DIR moves it, NDSWEEP_NO_CACHE=1 turns it off); None
-            turns it off.
+            turns it off. Its entries are keyed without the device, so a program compiled
+            for one device is loaded, not compiled again, for the others.
         on_error: what equinox's runtime checks inside diffrax do: "nan" makes a failed
             lane a NaN row with a status (failure is data) and keeps host callbacks out of
             the executables, so they can be cached. Takes effect only before equinox is
@@ -128,6 +129,7 @@ def configure(
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        _one_executable_for_all_devices()
     elif _applied is not None and _applied["compile_cache"] is not None:
         from jax.experimental.compilation_cache import compilation_cache
 
@@ -136,6 +138,34 @@ def configure(
     _applied = dict(
         x64=x64, cpu_devices=cpu_devices, compile_cache=path, on_error=on_error, devices=devices
     )
+
+
+def _one_executable_for_all_devices() -> None:
+    """Key JAX's persistent compilation cache without the devices a program was compiled
+    for, as JAX itself does on GPU. A sweep runs one plain program per device
+    (`ndsweep.engine.batch`), and XLA's CPU executable is the same code whichever CPU
+    device runs it: keyed with the device, a cold start compiled each program once per
+    device; keyed without it, the first device's compile is loaded from the cache for the
+    others (JAX loads a cached executable for the devices that ask for it). A JAX without
+    this hook (a private one: `jax._src.cache_key`) keeps its own key, and each device
+    compiles its program as before; results are the same either way."""
+    import inspect
+
+    try:
+        from jax._src import cache_key
+    except ImportError:  # pragma: no cover - a JAX that moved its internals
+        return
+    hook = getattr(cache_key, "_hash_serialized_compile_options", None)
+    if hook is None or getattr(hook, "ndsweep", False):
+        return
+    if "strip_device_assignment" not in inspect.signature(hook).parameters:
+        return  # pragma: no cover
+
+    def without_devices(hash_obj, compile_options, strip_device_assignment=False):
+        return hook(hash_obj, compile_options, strip_device_assignment=True)
+
+    without_devices.ndsweep = True  # type: ignore[attr-defined]
+    cache_key._hash_serialized_compile_options = without_devices
 
 
 def ensure_configured(devices: int | None = None) -> None:
