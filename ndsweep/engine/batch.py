@@ -191,9 +191,9 @@ def _dispatch(job: str, args: tuple, block: int, **static: Any) -> Callable[[], 
     A block is dealt to the devices like cards (device d gets entries d, d + D, ...), so
     that a block's designs, which are neighbours on a grid and alike in cost, and its
     padding are shared evenly. Each device runs its share with the same plain program
-    (compiled once per share size and device), all dispatched before any result is
-    awaited, so the devices compute side by side and a slow lane holds up only its own
-    device. (One SPMD
+    (compiled once per share size; the compile cache loads it for the other devices,
+    `ndsweep.config`), all dispatched before any result is awaited, so the devices
+    compute side by side and a slow lane holds up only its own device. (One SPMD
     program over all the devices, `shard_map`, would be compiled differently for each
     device count, and the friction model's results would then depend on it in the last
     bits; the plain program's do not depend on the share size.)"""
