@@ -104,3 +104,88 @@ def test_bad_lanes_or_block_are_refused(cart, bad):
     name = next(iter(bad))
     with pytest.raises(ValueError, match=f"{name} must be a positive integer"):
         step_thresholds(p, SOLVER, SEARCH, **bad)
+
+
+def _searched(search, p, level_climbs, hints, tags):
+    """Drive `search` on design p against a made-up monotone climb (`level >= T`): per
+    (T, hint, tag), the threshold, its lower end, the status, the kept run's level (held in
+    its t_top) and the runs made."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from ndsweep.engine.results import empty_result
+
+    def one(T, hint, tag):
+        def body(c):
+            s, n = c
+            lv = search.level(s)
+            # a run "fails" (a status code) by its tag, so that the kept run is checked too
+            r = dataclasses.replace(
+                empty_result(), climbed=lv >= T, t_top=lv, status=jnp.asarray(tag, jnp.int32)
+            )
+            return search.update(s, r), n + 1
+
+        start = (search.start(p, hint), jnp.array(0))
+        s, n = jax.lax.while_loop(lambda c: ~search.done(c[0]), body, start)
+        res = search.result(s)
+        return res.torque, res.lower, res.status, res.run.t_top, n
+
+    return [np.asarray(x) for x in jax.jit(jax.vmap(one))(level_climbs, hints, tags)]
+
+
+def test_hinted_search_is_the_plain_search_with_fewer_runs(cart):
+    """Where climbing is monotone in the level, a hinted search finds the plain search's
+    threshold, lower end, status and kept run, bit for bit, whatever the hint (close, far,
+    beyond either end of the bracket, none), and from fewer runs when the hint is close.
+    The climb is made up (`level >= T`), so every level's outcome is known exactly."""
+    from ndsweep.engine.thresholds import StepSearch
+
+    p = ndsweep.to_groups(cart, 0.016)
+    plain = StepSearch(SOLVER, ndsweep.ThresholdSettings())
+    hinted = StepSearch(SOLVER, ndsweep.ThresholdSettings(), hinted=True)
+    s0 = plain.start(p)
+    base, top = float(s0.base), float(s0.top)
+    spacing = (top - base) / 2 ** ndsweep.ThresholdSettings().iterations
+    rng = np.random.default_rng(3)
+    n = 600
+    T = rng.uniform(base, top, n)
+    T[:20], T[20:40], T[40:60] = top, top * 1.01, base  # the top, above it, all climb
+    # in bisection spacings: every other one within 4, the rest 1 to 10^4 off
+    size = np.where(np.arange(n) % 2, rng.uniform(0, 4, n), 10 ** rng.uniform(0, 4, n))
+    shift = rng.choice([-1, 1], n) * size
+    hint = T + shift * spacing
+    hint[60:80], hint[80:100], hint[100:120] = np.nan, 2 * top, base - 1.0
+    tags = np.arange(n) % 5
+    a = _searched(plain, p, T, hint, tags)
+    b = _searched(hinted, p, T, hint, tags)
+    for x, y in zip(a[:4], b[:4], strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert np.isnan(a[0][20:40]).all() and np.isfinite(a[0][40:]).all()  # both outcomes seen
+    plain_runs, hinted_runs = a[4], b[4]
+    inside = np.arange(n) >= 120
+    close = inside & (np.abs(shift) <= 4)
+    assert (plain_runs[inside] == ndsweep.ThresholdSettings().iterations + 1).all()
+    # within 4 spacings: 2 probes and the few halvings between them
+    assert hinted_runs[close].mean() < 7 and hinted_runs[close].max() <= 8
+    # no hint: the plain search's runs exactly
+    np.testing.assert_array_equal(hinted_runs[60:80], plain_runs[60:80])
+
+
+def test_hinted_pool_finds_the_plain_thresholds(rolling):
+    """The engine's hinted searches (real runs) find the plain searches' thresholds, bit
+    for bit, for hints close to, far from, and without a threshold, climbing or not."""
+    p, pooled, _ = rolling
+    t_static = np.asarray(static_torque(p.h_r, p.b_r, p.cx_b))
+    spacing = (NARROW.bracket * t_static - np.asarray(p.preload_mgb)) / 2**NARROW.iterations
+    guess = np.where(np.isfinite(pooled.torque), pooled.torque, NARROW.bracket * t_static)
+    offsets = [0.0, 3.0, -2.5, 300.0, np.nan]
+    hints = np.concatenate([guess + o * spacing for o in offsets])
+    many = jax.tree.map(lambda x: np.tile(x, len(offsets)), p)
+    hinted = step_thresholds(many, SOLVER, NARROW, block=8, lanes=8, hint=hints)
+    for field in ("torque", "lower", "status"):
+        np.testing.assert_array_equal(
+            getattr(hinted, field), np.tile(getattr(pooled, field), len(offsets))
+        )
+    np.testing.assert_array_equal(hinted.run.climbed, np.tile(pooled.run.climbed, len(offsets)))
+    np.testing.assert_allclose(hinted.run.t_top, np.tile(pooled.run.t_top, len(offsets)), rtol=1e-5)

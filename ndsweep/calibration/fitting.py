@@ -22,9 +22,9 @@ from scipy import optimize, stats
 from ..engine.settings import SolverSettings
 from ..errors import UserError
 from ..model.cart import Cart
-from .lockstep import Ask
+from .lockstep import Ask, EngineAsk
 from .params import Param, make_param
-from .predict import FIT_SETTINGS, conditions, thresholds_of
+from .predict import FIT_SETTINGS, conditions
 
 #: The polish's evaluations of z, at most: a single effect's (and the baseline's), and a
 #: pair's, which starts from the best of points built from three fits already polished
@@ -34,6 +34,12 @@ NFEV = 10
 PAIR_NFEV = 7
 
 MISS_Z = 50.0  # the residual of a row that does not climb within the bracket
+#: A point's step searches start around the thresholds of the nearest point already known
+#: if it lies within this many difference steps (scaled by each parameter's step): a
+#: forward difference's neighbours, an optimiser's trial points. Their thresholds lie
+#: within a few bisection spacings of each other, where a guess saves half the runs; a
+#: start grid's points lie further apart, where it would save none.
+HINT_STEPS = 3.0
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -142,11 +148,29 @@ class _Problem:
     def _key(u: np.ndarray) -> tuple:
         return tuple(np.round(u, 12))
 
+    def _hints(self, u: np.ndarray) -> np.ndarray:
+        """A guess of each row's threshold [N m] at u: the simulated thresholds of the
+        nearest point known (within HINT_STEPS steps; NaN where none, or where that point's
+        row did not climb)."""
+        none = np.full(len(self.rows), np.nan)
+        if not self._z:
+            return none
+        known = np.array(list(self._z))
+        dist = np.sqrt(np.sum(((known - u) / self.steps) ** 2, axis=1))
+        j = int(np.argmin(dist))
+        if dist[j] > HINT_STEPS:
+            return none
+        z = self._z[tuple(known[j])]
+        sim = self.rows.torque_Nm.to_numpy() + z * self.rows.torque_sd_Nm.to_numpy()
+        return np.where(z == MISS_Z, np.nan, sim)
+
     def residuals(self, us: list[np.ndarray]) -> list[np.ndarray]:
-        """z at each point of `us`, those not known yet in one batch."""
+        """z at each point of `us`, those not known yet in one batch (each row's step
+        search starting around the nearest known point's threshold, `_hints`)."""
         new = list({self._key(u): u for u in us if self._key(u) not in self._z}.items())
         if new:
-            sims = self.ask(conditions(self.rows, [self.variant(u) for _, u in new]))
+            hints = np.concatenate([self._hints(u) for _, u in new])
+            sims = self.ask(conditions(self.rows, [self.variant(u) for _, u in new]), hints)
             for (key, _), s in zip(new, sims.reshape(len(new), len(self.rows)), strict=True):
                 self._z[key] = _z(self.rows, s)
         return [self._z[self._key(u)] for u in us]
@@ -309,7 +333,7 @@ def fit(
             f"fewer data rows ({len(rows)}) than free parameters ({len(params)}: {', '.join(keys)})"
         )
     if ask is None:
-        ask = lambda conds: thresholds_of(conds, settings)  # noqa: E731
+        ask = EngineAsk(settings)
     problem = _Problem(rows, params, ask)
     earlier = [around] if isinstance(around, Fit) else around
     start = problem.grid_start(earlier)

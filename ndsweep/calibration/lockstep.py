@@ -11,6 +11,9 @@ timing.
 `Memo` answers a condition asked before (by any fit of the run) from what it got then:
 the engine is deterministic, and every request goes to it in blocks of the same shape
 (`predict.BLOCK`), where a design's threshold does not depend on its batch-mates (tested).
+A condition's first request may carry a guess of its threshold (`thresholds_of`'s
+`hints`); where the climb is not monotone in the torque the threshold can depend on it, and
+the memo keeps the first answer, so a run stays deterministic.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable, Hashable, Sequence
-from typing import Generic, TypeVar
+from typing import Generic, Protocol, TypeVar
 
 import numpy as np
 
@@ -26,8 +29,19 @@ from ..engine.settings import SolverSettings
 from .predict import FIT_SETTINGS, Condition, thresholds_of
 
 T = TypeVar("T")
-#: What a task gets to ask for thresholds: conditions -> thresholds [N m].
-Ask = Callable[[Sequence[Condition]], np.ndarray]
+
+
+class Ask(Protocol):
+    """What a task gets to ask for thresholds: conditions (and, optionally, a guess of
+    each one's threshold [N m], NaN: none, `thresholds_of`'s `hints`) -> thresholds [N m]."""
+
+    def __call__(
+        self, conds: Sequence[Condition], hints: np.ndarray | None = None
+    ) -> np.ndarray: ...
+
+
+def _hints(conds: Sequence[Condition], hints: np.ndarray | None) -> np.ndarray:
+    return np.full(len(conds), np.nan) if hints is None else np.asarray(hints, dtype=float)
 
 
 def _key(c: Condition) -> Hashable:
@@ -44,14 +58,30 @@ class Memo:
         self._known: dict[Hashable, float] = {}
         self.computed = 0  # conditions sent to the engine
 
-    def __call__(self, conds: Sequence[Condition]) -> np.ndarray:
+    def __call__(self, conds: Sequence[Condition], hints: np.ndarray | None = None) -> np.ndarray:
         keys = [_key(c) for c in conds]
-        new = {k: c for k, c in zip(keys, conds, strict=True) if k not in self._known}
+        guess = _hints(conds, hints)
+        new: dict[Hashable, tuple[Condition, float]] = {}
+        for k, c, g in zip(keys, conds, guess, strict=True):
+            if k not in self._known and k not in new:
+                new[k] = (c, g)
         if new:
-            sims = thresholds_of(list(new.values()), self.settings)
+            sims = thresholds_of(
+                [c for c, _ in new.values()], self.settings, hints=[g for _, g in new.values()]
+            )
             self._known.update(zip(new, sims.tolist(), strict=True))
             self.computed += len(new)
         return np.array([self._known[k] for k in keys], dtype=float)
+
+
+class EngineAsk:
+    """The engine as an `Ask`: `thresholds_of` with fixed settings."""
+
+    def __init__(self, settings: SolverSettings):
+        self.settings = settings
+
+    def __call__(self, conds: Sequence[Condition], hints: np.ndarray | None = None) -> np.ndarray:
+        return thresholds_of(conds, self.settings, hints=hints)
 
 
 class Lockstep(Generic[T]):
@@ -62,10 +92,10 @@ class Lockstep(Generic[T]):
 
     def __init__(self, settings: SolverSettings = FIT_SETTINGS, ask: Ask | None = None):
         self.settings = settings
-        self._engine: Ask = ask if ask is not None else lambda c: thresholds_of(c, settings)
+        self._engine: Ask = ask if ask is not None else EngineAsk(settings)
         self._cv = threading.Condition()
         self._live = 0
-        self._pending: dict[int, Sequence[Condition]] = {}
+        self._pending: dict[int, tuple[Sequence[Condition], np.ndarray]] = {}
         self._answers: dict[int, np.ndarray | BaseException] = {}
         self._round = 0
         self.rounds = 0  # batched requests made (for reports and benchmarks)
@@ -80,7 +110,7 @@ class Lockstep(Generic[T]):
 
         def body(i: int) -> None:
             try:
-                results[i] = tasks[i](lambda conds: self._ask(i, conds))
+                results[i] = tasks[i](lambda conds, hints=None: self._ask(i, conds, hints))
             except BaseException as e:  # re-raised by run, in task order
                 errors[i] = e
             finally:
@@ -96,14 +126,14 @@ class Lockstep(Generic[T]):
                 raise e
         return results  # type: ignore[return-value]
 
-    def _direct(self, conds: Sequence[Condition]) -> np.ndarray:
+    def _direct(self, conds: Sequence[Condition], hints: np.ndarray | None = None) -> np.ndarray:
         self.rounds += 1
         self.designs += len(conds)
-        return self._engine(conds)
+        return self._engine(conds, hints)
 
-    def _ask(self, i: int, conds: Sequence[Condition]) -> np.ndarray:
+    def _ask(self, i: int, conds: Sequence[Condition], hints: np.ndarray | None) -> np.ndarray:
         with self._cv:
-            self._pending[i] = conds
+            self._pending[i] = (conds, _hints(conds, hints))
             mine = self._round
             if len(self._pending) == self._live:
                 self._flush()
@@ -124,14 +154,15 @@ class Lockstep(Generic[T]):
         """Answer the round's requests with one batched request (under the lock: every other
         task is waiting for it)."""
         order = sorted(self._pending)
-        batch = [c for i in order for c in self._pending[i]]
+        batch = [c for i in order for c in self._pending[i][0]]
+        hints = np.concatenate([self._pending[i][1] for i in order])
         try:
-            sims: np.ndarray | BaseException = self._direct(batch)
+            sims: np.ndarray | BaseException = self._direct(batch, hints)
         except BaseException as e:  # every task of the round gets it
             sims = e
         start = 0
         for i in order:
-            n = len(self._pending[i])
+            n = len(self._pending[i][0])
             self._answers[i] = sims if isinstance(sims, BaseException) else sims[start : start + n]
             start += n
         self._pending.clear()

@@ -51,10 +51,14 @@ def thresholds_of(
     conds: Sequence[Condition],
     settings: SolverSettings = FIT_SETTINGS,
     thresholds: ThresholdSettings = ThresholdSettings(),
+    hints: Sequence[float] | np.ndarray | None = None,
 ) -> np.ndarray:
     """The simulated commanded threshold [N m] of every condition, NaN where it did not
     climb: one batched search per input type and contact model (each condition runs the
-    model it needs, `SolverSettings.for_groups`, whatever else is in the batch)."""
+    model it needs, `SolverSettings.for_groups`, whatever else is in the batch). `hints`
+    [N m] (NaN: none), a guess of each condition's threshold, starts its step search
+    around it (`ndsweep.engine.batch.step_thresholds`, `hint`: the same result where
+    climbing is monotone in the torque, from fewer runs)."""
     out = np.full(len(conds), np.nan)
     groups = [group_values(c.cart, c.step_height_m) for c in conds]
     batches: dict[tuple[str, SolverSettings], list[int]] = {}
@@ -77,7 +81,10 @@ def thresholds_of(
         p = stacked[kind, settings_k]
         # every batch is dispatched before any is awaited: they queue on the devices
         if kind == "step":
-            later = step_thresholds_later(p, settings_k, thresholds, block=BLOCK)
+            hint = None
+            if hints is not None:
+                hint = np.array([conds[i].cart.units.to_nd(hints[i], "torque") for i in idx])
+            later = step_thresholds_later(p, settings_k, thresholds, block=BLOCK, hint=hint)
         else:
             rate = np.array(
                 [conds[i].cart.units.to_nd(conds[i].ramp_rate_Nm_s, "torque_rate") for i in idx]

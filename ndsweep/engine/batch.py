@@ -1,6 +1,7 @@
 """The batched engine: one function per job, over a batch of designs.
 
-- `step_thresholds`: the minimum step torque of each design (bisection, lane by lane);
+- `step_thresholds`: the minimum step torque of each design (bisection, lane by lane;
+  with `hint`, a search that starts around a guess of each threshold);
 - `ramp_thresholds`: the ramp threshold of each design;
 - `run_batch`: one step-input run per design, through the lane pool.
 
@@ -105,6 +106,28 @@ def _step(
     return pool(p, horizon, valid)
 
 
+def _step_hinted(
+    p: Groups,
+    horizon: Batch,
+    hint: Batch,
+    valid: Batch,
+    solver: SolverSettings,
+    thresholds: ThresholdSettings,
+    lanes: int,
+) -> Threshold:
+    from .pool import search_pool
+    from .thresholds import StepSearch
+
+    def pool(p, horizon, hint, valid):
+        TRACE_COUNT["step_thresholds_hinted"] += 1
+        search = StepSearch(solver, thresholds, hinted=True)
+        return search_pool(
+            p, horizon, jnp.sum(valid), search, solver, lanes, max(1, lanes // 4), hint
+        )
+
+    return pool(p, horizon, hint, valid)
+
+
 def _step_vmap(
     p: Groups, horizon: Batch, valid: Batch, solver: SolverSettings, thresholds: ThresholdSettings
 ) -> Threshold:
@@ -161,6 +184,7 @@ _JOBS = {
     name: StoredJit(name, fn, needs=_NEEDS)
     for name, fn in (
         ("step_thresholds", _step),
+        ("step_thresholds_hinted", _step_hinted),
         ("step_thresholds_vmap", _step_vmap),
         ("ramp_thresholds", _ramp),
         ("run_batch", _run),
@@ -237,6 +261,7 @@ def step_thresholds(
     block: int = 16,
     lanes: int = 16,
     pool: bool = True,
+    hint: Batch | None = None,
 ) -> Threshold:
     """The minimum step torque of every design of the batched groups `p`.
 
@@ -252,6 +277,13 @@ def step_thresholds(
         pool: False runs one design per lane, each lane's search waiting for the block's
             slowest run at every level (the engine before the pool; same results, bit for
             bit, kept for comparison).
+        hint: a guess of each design's threshold (shape (N,), over m g b; NaN: none), for
+            a hinted search in the pool (rolling model; `StepSearch(hinted=True)`): it
+            probes around the guess first and runs only the bisection's levels those
+            probes leave open. Where climbing is monotone in the level, the results are
+            those of the plain search, bit for bit, from fewer runs when the guesses are
+            close (a discovery fit's forward differences: about 7 runs instead of 15).
+            The friction model's search ignores it.
 
     **Returns:** a batched `Threshold` (numpy leaves of leading size N).
 
@@ -259,7 +291,7 @@ def step_thresholds(
         >>> p = stack([to_groups(cart, h) for h in (0.008, 0.016)])
         >>> step_thresholds(p).torque * cart.units.torque  # N m
     """
-    return step_thresholds_later(p, settings, thresholds, block, lanes, pool)()
+    return step_thresholds_later(p, settings, thresholds, block, lanes, pool, hint)()
 
 
 def step_thresholds_later(
@@ -269,14 +301,20 @@ def step_thresholds_later(
     block: int = 16,
     lanes: int = 16,
     pool: bool = True,
+    hint: Batch | None = None,
 ) -> Callable[[], Threshold]:
     """`step_thresholds` dispatched: returns the function that awaits its result, so that
     the caller can dispatch more work first."""
     horizon = np.asarray(thresholds.step_horizon_for(p))
-    job, static = ("step_thresholds", dict(lanes=lanes)) if pool else ("step_thresholds_vmap", {})
-    return _dispatch(
-        job, (p, horizon), block, solver=settings, thresholds=thresholds.search(), **static
-    )
+    args: tuple = (p, horizon)
+    if not pool:
+        job, static = "step_thresholds_vmap", {}
+    elif hint is None or settings.friction:
+        job, static = "step_thresholds", dict(lanes=lanes)
+    else:
+        hint = np.broadcast_to(np.asarray(hint, dtype=np.float64), (batch_size(p),))
+        job, static, args = "step_thresholds_hinted", dict(lanes=lanes), (p, horizon, hint)
+    return _dispatch(job, args, block, solver=settings, thresholds=thresholds.search(), **static)
 
 
 def ramp_thresholds(
@@ -342,7 +380,8 @@ def run_batch(
 
 def clear_compiled(job: str | None = None) -> None:
     """Forget the compiled block functions of `job` ("step_thresholds",
-    "step_thresholds_vmap", "ramp_thresholds" or "run_batch"; None: all), here and in the
+    "step_thresholds_hinted", "step_thresholds_vmap", "ramp_thresholds" or "run_batch";
+    None: all), here and in the
     store, so that its next call traces again."""
     for name in _JOBS:
         if job is None or job == name:

@@ -114,10 +114,12 @@ def search_pool(
     settings: SolverSettings = SolverSettings(),
     lanes: int = 16,
     starts: int = 4,
+    hint: Batch | None = None,
 ) -> Any:
     """A threshold search (e.g. `ndsweep.engine.thresholds.StepSearch`) for each of N
     designs (every leaf of p and horizon has a leading axis N; only the first `n_valid`
-    are searched, the rest are padding) on a pool of `lanes` vmapped lanes.
+    are searched, the rest are padding) on a pool of `lanes` vmapped lanes. `hint`, shape
+    (N,), is each design's guess of its threshold for a hinted search (`search.start`'s).
 
     Each lane carries one design's search: when its run ends, the lane updates the search
     and starts the search's next run, or, when the search is done, writes its result and
@@ -134,6 +136,10 @@ def search_pool(
     n = jax.tree.leaves(p)[0].shape[0]
     lanes = min(lanes, n)
     starts = min(starts, lanes)
+    hint = jnp.full(n, jnp.nan) if hint is None else hint
+
+    def start(i):  # the search of design i (an index array, one per lane)
+        return jax.vmap(search.start)(_take(p, i), hint[i])
 
     def run_input(s):
         return step_input(search.level(s))
@@ -144,7 +150,7 @@ def search_pool(
     starts_of = jax.vmap(initial)
     advance_all = jax.vmap(lambda r, p, s, h: advance(r, p, run_input(s), h, settings, False)[0])
     first = jnp.arange(lanes)
-    search0 = jax.vmap(search.start)(_take(p, first))
+    search0 = start(first)
     results = jax.vmap(lambda i: search.result(search.start(_take(p, i))))(jnp.arange(n))
 
     def start_runs(carry: _SearchPool) -> _SearchPool:
@@ -168,7 +174,7 @@ def search_pool(
         new_task = queued + jnp.cumsum(finished) - 1
         refill = finished & (new_task < n_valid)
         task = jnp.where(refill, new_task, task)
-        s = _where(refill, jax.vmap(search.start)(_take(p, jnp.minimum(task, n - 1))), s)
+        s = _where(refill, start(jnp.minimum(task, n - 1)), s)
         active = jnp.where(finished, refill, active)
         pending = pending | (ended & ~finished) | refill  # (lanes still waiting wait on)
         return _SearchPool(run, s, task, active, pending, results, queued + jnp.sum(finished))
