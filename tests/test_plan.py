@@ -162,6 +162,79 @@ def test_lockstep_answers_each_task_as_if_alone(cart):
         Lockstep().run([task([2, 2, 2]), broken])
 
 
+def _echo_engine(monkeypatch):
+    """Make the engine answer each step search with its own guess (and each ramp with
+    NaN), so that where every guess ends up can be read off the answers."""
+    import types
+
+    import ndsweep.calibration.predict as predict
+
+    def steps(p, settings, thresholds, block, hint=None):
+        n = len(np.asarray(p.h_r))
+        guess = np.full(n, np.nan) if hint is None else np.asarray(hint)
+        return lambda: types.SimpleNamespace(torque=guess)
+
+    def ramps(p, rate, settings, thresholds, block):
+        return lambda: types.SimpleNamespace(torque=np.full(len(rate), np.nan))
+
+    monkeypatch.setattr(predict, "step_thresholds_later", steps)
+    monkeypatch.setattr(predict, "ramp_thresholds_later", ramps)
+
+
+def test_guesses_reach_each_conditions_own_search(cart, monkeypatch):
+    """A guess of a threshold goes to its own condition's step search, in SI units
+    converted once each way, through `thresholds_of`'s split by input, through `Memo`
+    (the first guess of a condition is the one used) and through `Lockstep`'s rounds; a
+    ramp takes none, and guesses of the wrong count are refused."""
+    _echo_engine(monkeypatch)
+    conds = [
+        Condition(cart.replace(k_vertical=k), h, kind, r)
+        for k in (9e4, 1.2e5)
+        for h in (0.008, 0.016, 0.02)
+        for kind, r in (("step", math.nan), ("ramp", 2.0))
+    ]
+    step = np.array([c.input == "step" for c in conds])
+    guess = 1.0 + np.arange(len(conds)) / 10
+    got = thresholds_of(conds, hints=guess)
+    np.testing.assert_allclose(got[step], guess[step], rtol=1e-13)
+    assert np.isnan(got[~step]).all()
+    assert np.isnan(thresholds_of(conds)).all()  # no guess: none passed on
+    with pytest.raises(ValueError, match="hints for"):
+        thresholds_of(conds, hints=guess[:-1])
+
+    memo = Memo()
+    first = memo(conds[:4], guess[:4])
+    again = memo(conds[2:8], guess[2:8] + 5.0)  # conds[2:4] known: their first guesses
+    np.testing.assert_allclose(first[step[:4]], guess[:4][step[:4]], rtol=1e-13)
+    expect = np.where(np.arange(2, 8) < 4, guess[2:8], guess[2:8] + 5.0)
+    np.testing.assert_allclose(again[step[2:8]], expect[step[2:8]], rtol=1e-13)
+
+    def task(lo, hi, shift):
+        return lambda ask: ask(conds[lo:hi], guess[lo:hi] + shift)
+
+    answers = Lockstep().run([task(0, 5, 0.0), task(3, 12, 2.0), task(6, 9, 4.0)])
+    for (lo, hi, shift), a in zip([(0, 5, 0.0), (3, 12, 2.0), (6, 9, 4.0)], answers, strict=True):
+        np.testing.assert_allclose(a[step[lo:hi]], (guess[lo:hi] + shift)[step[lo:hi]], rtol=1e-13)
+
+
+def test_a_fits_guesses_are_the_nearest_known_points_thresholds(cart):
+    """A fit guesses each row's threshold at a new point from the nearest point it knows,
+    within HINT_STEPS difference steps, and makes no guess beyond them, for rows that did
+    not climb there, or before it knows any point."""
+    from ndsweep.calibration.fitting import HINT_STEPS, MISS_Z, _Problem
+
+    rows = pd.DataFrame(dict(torque_Nm=[2.0, 3.0, 4.0], torque_sd_Nm=[0.1, 0.2, 0.1], input="step"))
+    params = [make_param(cart, "k_vertical")]
+    problem = _Problem(rows, params, ask=None)
+    u0 = np.array([0.1])  # (log of k_v over the cart's)
+    assert np.isnan(problem._hints(u0)).all()
+    problem._z[problem._key(u0)] = np.array([1.0, -2.0, MISS_Z])
+    near = problem._hints(u0 + 0.5 * problem.steps)
+    np.testing.assert_allclose(near[:2], [2.0 + 0.1, 3.0 - 0.4])
+    assert np.isnan(near[2])
+    assert np.isnan(problem._hints(u0 + (HINT_STEPS + 0.5) * problem.steps)).all()
+
+
 def test_a_threshold_does_not_depend_on_its_batch_mates(cart):
     """What lets a run's fits share one memo of thresholds: each condition's threshold,
     computed alone, equals the one computed among others (steps and ramps, with and without

@@ -33,7 +33,8 @@ T = TypeVar("T")
 
 class Ask(Protocol):
     """What a task gets to ask for thresholds: conditions (and, optionally, a guess of
-    each one's threshold [N m], NaN: none, `thresholds_of`'s `hints`) -> thresholds [N m]."""
+    each one's threshold [N m], NaN: none, `thresholds_of`'s `hints`) -> thresholds [N m].
+    An `Ask` given to `fit` or `Lockstep` must take the guesses (a fit passes them)."""
 
     def __call__(
         self, conds: Sequence[Condition], hints: np.ndarray | None = None
@@ -41,7 +42,12 @@ class Ask(Protocol):
 
 
 def _hints(conds: Sequence[Condition], hints: np.ndarray | None) -> np.ndarray:
-    return np.full(len(conds), np.nan) if hints is None else np.asarray(hints, dtype=float)
+    if hints is None:
+        return np.full(len(conds), np.nan)
+    hints = np.asarray(hints, dtype=float)
+    if hints.shape != (len(conds),):
+        raise ValueError(f"{hints.shape} hints for {len(conds)} conditions")
+    return hints
 
 
 def _key(c: Condition) -> Hashable:

@@ -60,6 +60,8 @@ def thresholds_of(
     around it (`ndsweep.engine.batch.step_thresholds`, `hint`: the same result where
     climbing is monotone in the torque, from fewer runs)."""
     out = np.full(len(conds), np.nan)
+    if hints is not None and len(hints) != len(conds):
+        raise ValueError(f"{len(hints)} hints for {len(conds)} conditions")
     groups = [group_values(c.cart, c.step_height_m) for c in conds]
     batches: dict[tuple[str, SolverSettings], list[int]] = {}
     for i, (c, g) in enumerate(zip(conds, groups, strict=True)):

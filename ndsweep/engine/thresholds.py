@@ -153,13 +153,16 @@ class StepSearch:
 
     def start(self, p: Groups, hint: Scalar = math.nan) -> SearchState:
         """The search of design `p` before its first run; `hint`, a guess of its threshold
-        (over m g b, NaN: none), is used by a hinted search only."""
+        (over m g b; NaN or infinite: none), is used by a hinted search only."""
         t_static = static_torque(p.h_r, p.b_r, p.cx_b)
         # A rolling approach holds no preload before the touch: its search starts from 0.
         base = jnp.where(p.v0_gb > 0, 0.0, p.preload_mgb) if self.friction else p.preload_mgb
         top = self.thresholds.bracket * t_static
         none = empty_result()
         hint = jnp.asarray(hint, jnp.float64) if self.hinted else jnp.array(jnp.nan)
+        # a guess outside the bracket is taken at its end (the probes beyond it would all
+        # be the same level); one that is not finite is none
+        hint = jnp.where(jnp.isfinite(hint), jnp.clip(hint, base, top), jnp.nan)
         s = SearchState(
             k=jnp.array(0, jnp.int32),
             lo=jnp.asarray(base, jnp.float64),
