@@ -320,8 +320,10 @@ def startup(tmp):
 def threshold_pool():
     """Threshold searches in the lane pool against one design per lane (the engine before
     the pool, `step_thresholds(pool=False)`), on the same designs in this run: the fig7 and
-    design_map studies' grids, and a discover fit (`calibrate` of k_vertical to Table II).
-    Both must find the same thresholds and statuses first. Seconds: the best of 3, warm."""
+    design_map studies' grids, and a discover fit (`calibrate` of k_vertical to Table II,
+    its step searches hinted as discover runs them, and in the pool without guesses).
+    Both must find the same thresholds and statuses first (the fit: the same fitted value).
+    Seconds: the best of 3, warm (the fit: one, after a warm-up)."""
     import functools
 
     from ndsweep.calibration import predict
@@ -355,20 +357,32 @@ def threshold_pool():
         rows.append(dict(job=f"{name} ({index.size} designs)", pool_seconds=best(lambda: job(True)),
                          plain_seconds=best(lambda: job(False)), same_thresholds=same))  # fmt: skip
     data, cart = ROOT / "studies" / "data" / "table2.csv", ROOT / "studies" / "paper_cart.toml"
-    plain = functools.partial(step_thresholds, pool=False)
+    later = predict.step_thresholds_later
+
+    def unhinted(*args, hint=None, **kwargs):
+        return later(*args, **kwargs)
+
+    # the fit's step searches: hinted in the pool (what discover runs), in the pool without
+    # guesses, and one design per lane (which takes no guess)
+    variants = {
+        "hinted": later,
+        "pool": unhinted,
+        "plain": functools.partial(unhinted, pool=False),
+    }
     fits = {}
-    for pool in (True, False):
-        original = predict.step_thresholds
-        predict.step_thresholds = step_thresholds if pool else plain
+    for name, fn in variants.items():
+        predict.step_thresholds_later = fn
         try:
-            fits[pool] = best(lambda: ndsweep.calibrate(data, cart, ["k_vertical"]), reps=1)
-            value = ndsweep.calibrate(data, cart, ["k_vertical"]).fit.values["k_vertical"]
+            fits[name] = best(lambda: ndsweep.calibrate(data, cart, ["k_vertical"]), reps=1)
+            fits[f"value_{name}"] = ndsweep.calibrate(data, cart, ["k_vertical"]).fit.values[
+                "k_vertical"
+            ]
         finally:
-            predict.step_thresholds = original
-        fits[f"value_{pool}"] = value
-    rows.append(dict(job="discover fit (calibrate k_vertical to Table II)",
-                     pool_seconds=fits[True], plain_seconds=fits[False],
-                     same_thresholds=fits["value_True"] == fits["value_False"]))  # fmt: skip
+            predict.step_thresholds_later = later
+    for name in ("hinted", "pool"):
+        rows.append(dict(job=f"discover fit (calibrate k_vertical to Table II), {name}",
+                         pool_seconds=fits[name], plain_seconds=fits["plain"],
+                         same_thresholds=fits[f"value_{name}"] == fits["value_plain"]))  # fmt: skip
     for r in rows:
         r["speedup"] = r["plain_seconds"] / r["pool_seconds"]
         print(f"{r['job']:50s}: pool {r['pool_seconds']:.3f} s, one design per lane "

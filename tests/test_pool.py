@@ -172,20 +172,25 @@ def test_hinted_search_is_the_plain_search_with_fewer_runs(cart):
     np.testing.assert_array_equal(hinted_runs[60:80], plain_runs[60:80])
 
 
-def test_hinted_pool_finds_the_plain_thresholds(rolling):
+def test_hinted_pool_finds_the_plain_thresholds(cart):
     """The engine's hinted searches (real runs) find the plain searches' thresholds, bit
-    for bit, for hints close to, far from, and without a threshold, climbing or not."""
-    p, pooled, _ = rolling
+    for bit, for hints close to, far from, and without a threshold. (Discovery's settings
+    and block: the programs its tests compile serve here too.)"""
+    from ndsweep.calibration.predict import BLOCK, FIT_SETTINGS
+
+    p = _designs(cart, [0.004, 0.008, 0.012, 0.016, 0.02, 0.03, 0.06])
+    search = ndsweep.ThresholdSettings()
+    plain = step_thresholds(p, FIT_SETTINGS, search, block=BLOCK)
+    assert np.isfinite(plain.torque).all()
     t_static = np.asarray(static_torque(p.h_r, p.b_r, p.cx_b))
-    spacing = (NARROW.bracket * t_static - np.asarray(p.preload_mgb)) / 2**NARROW.iterations
-    guess = np.where(np.isfinite(pooled.torque), pooled.torque, NARROW.bracket * t_static)
+    spacing = (search.bracket * t_static - np.asarray(p.preload_mgb)) / 2**search.iterations
     offsets = [0.0, 3.0, -2.5, 300.0, np.nan]
-    hints = np.concatenate([guess + o * spacing for o in offsets])
+    hints = np.concatenate([plain.torque + o * spacing for o in offsets])
     many = jax.tree.map(lambda x: np.tile(x, len(offsets)), p)
-    hinted = step_thresholds(many, SOLVER, NARROW, block=8, lanes=8, hint=hints)
+    hinted = step_thresholds(many, FIT_SETTINGS, search, block=BLOCK, hint=hints)
     for field in ("torque", "lower", "status"):
         np.testing.assert_array_equal(
-            getattr(hinted, field), np.tile(getattr(pooled, field), len(offsets))
+            getattr(hinted, field), np.tile(getattr(plain, field), len(offsets))
         )
-    np.testing.assert_array_equal(hinted.run.climbed, np.tile(pooled.run.climbed, len(offsets)))
-    np.testing.assert_allclose(hinted.run.t_top, np.tile(pooled.run.t_top, len(offsets)), rtol=1e-5)
+    np.testing.assert_array_equal(hinted.run.climbed, np.tile(plain.run.climbed, len(offsets)))
+    np.testing.assert_allclose(hinted.run.t_top, np.tile(plain.run.t_top, len(offsets)), rtol=1e-5)
