@@ -324,8 +324,6 @@ def threshold_pool():
     its step searches hinted as discover runs them, and in the pool without guesses).
     Both must find the same thresholds and statuses first (the fit: the same fitted value).
     Seconds: the best of 3, warm (the fit: one, after a warm-up)."""
-    import functools
-
     from ndsweep.calibration import predict
     from ndsweep.engine.batch import step_thresholds
 
@@ -362,13 +360,14 @@ def threshold_pool():
     def unhinted(*args, hint=None, **kwargs):
         return later(*args, **kwargs)
 
+    def one_per_lane(*args, hint=None, block=None, **kwargs):
+        # in blocks of 16, its best (the engine's before the pool): in discover's blocks of
+        # 256 every lane of a round that asks for a few designs would run padding
+        return later(*args, block=16, pool=False, **kwargs)
+
     # the fit's step searches: hinted in the pool (what discover runs), in the pool without
     # guesses, and one design per lane (which takes no guess)
-    variants = {
-        "hinted": later,
-        "pool": unhinted,
-        "plain": functools.partial(unhinted, pool=False),
-    }
+    variants = {"hinted": later, "pool": unhinted, "plain": one_per_lane}
     fits = {}
     for name, fn in variants.items():
         predict.step_thresholds_later = fn
