@@ -95,15 +95,8 @@ def _step(
     thresholds: ThresholdSettings,
     lanes: int,
 ) -> Threshold:
-    from .pool import search_pool
-    from .thresholds import StepSearch
-
-    def pool(p, horizon, valid):
-        TRACE_COUNT["step_thresholds"] += 1  # Python side effect: once per trace
-        search = StepSearch(solver, thresholds)
-        return search_pool(p, horizon, jnp.sum(valid), search, solver, lanes, max(1, lanes // 4))
-
-    return pool(p, horizon, valid)
+    TRACE_COUNT["step_thresholds"] += 1  # Python side effect: once per trace
+    return _search(p, horizon, None, valid, solver, thresholds, lanes)
 
 
 def _step_hinted(
@@ -115,17 +108,26 @@ def _step_hinted(
     thresholds: ThresholdSettings,
     lanes: int,
 ) -> Threshold:
+    TRACE_COUNT["step_thresholds_hinted"] += 1
+    return _search(p, horizon, hint, valid, solver, thresholds, lanes)
+
+
+def _search(
+    p: Groups,
+    horizon: Batch,
+    hint: Batch | None,
+    valid: Batch,
+    solver: SolverSettings,
+    thresholds: ThresholdSettings,
+    lanes: int,
+) -> Threshold:
+    """A share's step searches in the lane pool (hinted where `hint` is given)."""
     from .pool import search_pool
     from .thresholds import StepSearch
 
-    def pool(p, horizon, hint, valid):
-        TRACE_COUNT["step_thresholds_hinted"] += 1
-        search = StepSearch(solver, thresholds, hinted=True)
-        return search_pool(
-            p, horizon, jnp.sum(valid), search, solver, lanes, max(1, lanes // 4), hint
-        )
-
-    return pool(p, horizon, hint, valid)
+    search = StepSearch(solver, thresholds, hinted=hint is not None)
+    n_valid = jnp.sum(valid)
+    return search_pool(p, horizon, n_valid, search, solver, lanes, max(1, lanes // 4), hint)
 
 
 def _step_vmap(

@@ -281,28 +281,19 @@ class StepSearch:
 
     def level(self, s: SearchState) -> jax.Array:
         """The step level of the next run (over m g b)."""
-        mid = 0.5 * (s.lo + s.hi)
         if self.friction:
-            return jnp.where(s.k < SCAN_LEVELS, self._scan_level(s, s.k), mid)
+            return jnp.where(s.k < SCAN_LEVELS, self._scan_level(s, s.k), 0.5 * (s.lo + s.hi))
         if self.hinted:
             return jnp.where(s.probe < 2, self._probe_level(s), self._plain_level(s))
-        return jnp.where(s.k == 0, s.hi, mid)
+        return self._plain_level(s)
 
     def update(self, s: SearchState, r: RunResult) -> SearchState:
         """The search after the run `r` at `level(s)`."""
-        m = self.level(s)
         if self.hinted:
             return self._hinted_update(s, r)
         if not self.friction:
-            first, up = s.k == 0, r.climbed
-            return dataclasses.replace(
-                s,
-                k=s.k + 1,
-                lo=jnp.where(up | first, s.lo, m),
-                hi=jnp.where(up, m, s.hi),
-                found=jnp.where(first, up, s.found),
-                best=pick(up | first, r, s.best),
-            )
+            return self._plain_update(s, r.climbed, r)
+        m = self.level(s)
         scanning = s.k < SCAN_LEVELS
         take = scanning & r.climbed  # the scan's first climb: it bisects from here
         up = ~scanning & r.climbed
