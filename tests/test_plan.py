@@ -235,6 +235,60 @@ def test_a_fits_guesses_are_the_nearest_known_points_thresholds(cart):
     assert np.isnan(problem._hints(u0 + (HINT_STEPS + 0.5) * problem.steps)).all()
 
 
+def test_a_fits_guesses_follow_its_last_jacobian_to_first_order(cart):
+    """With a Jacobian known near the nearest known point, a fit's guess is that point's
+    thresholds carried to first order: exact for thresholds linear in the parameter, where
+    the plain nearest point's would be off by the slope times the distance. A row whose
+    Jacobian was made from a point where it did not climb keeps the plain guess, and a
+    Jacobian beyond JAC_HINT_STEPS is not used."""
+    from ndsweep.calibration.fitting import HINT_STEPS, JAC_HINT_STEPS, _Problem
+
+    measured = np.array([2.0, 3.0, 4.0])
+    sd = np.array([0.1, 0.2, 0.1])
+    rows = pd.DataFrame(
+        dict(
+            torque_Nm=measured,
+            torque_sd_Nm=sd,
+            input="step",
+            cart=[cart] * 3,
+            step_height_m=[0.008, 0.016, 0.024],
+            ramp_rate_Nm_s=math.nan,
+        )
+    )
+    slope = np.array([0.8, -0.5, 0.3])  # N m per unit of u (u = log of k_v over the cart's)
+    u0 = np.array([0.1])
+    problem = _Problem(rows, [make_param(cart, "k_vertical")], ask=None)
+    step = problem.steps[0]
+
+    def linear(conds, hints=None):  # an engine whose thresholds are linear in u
+        u = np.array([math.log(c.cart.k_vertical / cart.k_vertical) for c in conds])
+        row = np.array([int(round(c.step_height_m / 0.008)) - 1 for c in conds])
+        sim = measured[row] + 0.05 + slope[row] * u
+        return np.where((row == 2) & (u > u0[0] + 0.5 * step), np.nan, sim)  # row 3 stops
+
+    def exact(u):
+        return measured + 0.05 + slope * u
+
+    problem.ask = linear
+    problem.jacobian(u0)  # z at u0 and at u0 + one step; row 3 does not climb at the second
+    # beyond the last known point: rows 1 and 2 carried exactly, row 3 (no climb there) none
+    guess = problem._hints(u0 + 2.0 * step)
+    assert 2.0 < HINT_STEPS
+    np.testing.assert_allclose(guess[:2], exact(u0[0] + 2.0 * step)[:2], rtol=1e-12)
+    assert np.isnan(guess[2])
+    # (the plain guess, the nearest point's thresholds, would be off by the slope x step)
+    assert np.all(np.abs(exact(u0[0] + step) - exact(u0[0] + 2.0 * step))[:2] > 0.1 * step)
+    # below u0: row 3 climbed at u0, but its Jacobian came from a point where it did not
+    guess = problem._hints(u0 - 0.4 * step)
+    np.testing.assert_allclose(guess[:2], exact(u0[0] - 0.4 * step)[:2], rtol=1e-12)
+    np.testing.assert_allclose(guess[2], exact(u0[0])[2], rtol=1e-12)
+    # a Jacobian further than JAC_HINT_STEPS from the nearest known point is not used
+    far = u0 + (JAC_HINT_STEPS + 1.0) * step
+    problem._z[problem._key(far)] = problem._z[problem._key(u0)]
+    guess = problem._hints(far + 0.4 * step)
+    np.testing.assert_allclose(guess, exact(u0[0]), rtol=1e-12)
+
+
 def test_a_threshold_does_not_depend_on_its_batch_mates(cart):
     """What lets a run's fits share one memo of thresholds: each condition's threshold,
     computed alone, equals the one computed among others (steps and ramps, with and without

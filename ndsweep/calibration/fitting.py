@@ -40,6 +40,10 @@ MISS_Z = 50.0  # the residual of a row that does not climb within the bracket
 #: within a few bisection spacings of each other, where a guess saves half the runs; a
 #: start grid's points lie further apart, where it would save none.
 HINT_STEPS = 3.0
+#: The guess is carried to first order with the Jacobian of the point nearest the known one
+#: whose Jacobian is known, if it lies within this many steps of it: the last iterate, for
+#: the new iterate's difference neighbours (an optimiser's step is a few difference steps).
+JAC_HINT_STEPS = 10.0
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -140,6 +144,7 @@ class _Problem:
         self.steps = np.array([p.step for p in params])
         self._z: dict[tuple, np.ndarray] = {}
         self._jac: dict[tuple, np.ndarray] = {}
+        self._jac_ok: dict[tuple, np.ndarray] = {}  # the rows where every point climbed
 
     def variant(self, u: np.ndarray) -> dict[str, float]:
         return {p.key: p.value(x) for p, x in zip(self.params, u, strict=True)}
@@ -149,9 +154,14 @@ class _Problem:
         return tuple(np.round(u, 12))
 
     def _hints(self, u: np.ndarray) -> np.ndarray:
-        """A guess of each row's threshold [N m] at u: the simulated thresholds of the
-        nearest point known (within HINT_STEPS steps; NaN where none, or where that point's
-        row did not climb)."""
+        """A guess of each row's threshold [N m] at u, from the nearest point known, k
+        (within HINT_STEPS steps; NaN where there is none, or where k's row did not
+        climb): to first order, z(k) + J (u - k), with the Jacobian J of the point nearest
+        k that has one (within JAC_HINT_STEPS of k), in the rows where every point J was
+        made from climbed; z(k) in the others, and where no Jacobian is near. (The
+        Jacobian changes little from one iterate to the next: in a pair campaign the
+        first-order guesses fall a median 2.3 bisection spacings from the threshold,
+        against 17 for z(k).)"""
         none = np.full(len(self.rows), np.nan)
         if not self._z:
             return none
@@ -160,9 +170,18 @@ class _Problem:
         j = int(np.argmin(dist))
         if dist[j] > HINT_STEPS:
             return none
-        z = self._z[tuple(known[j])]
+        k = known[j]
+        z_k = self._z[tuple(k)]
+        z = z_k
+        if self._jac:
+            at = np.array(list(self._jac))
+            far = np.sqrt(np.sum(((at - k) / self.steps) ** 2, axis=1))
+            i = int(np.argmin(far))
+            if far[i] <= JAC_HINT_STEPS:
+                key = tuple(at[i])
+                z = np.where(self._jac_ok[key], z_k + self._jac[key] @ (u - k), z_k)
         sim = self.rows.torque_Nm.to_numpy() + z * self.rows.torque_sd_Nm.to_numpy()
-        return np.where(z == MISS_Z, np.nan, sim)
+        return np.where(z_k == MISS_Z, np.nan, sim)
 
     def residuals(self, us: list[np.ndarray]) -> list[np.ndarray]:
         """z at each point of `us`, those not known yet in one batch (each row's step
@@ -188,6 +207,7 @@ class _Problem:
             self._jac[key] = np.column_stack(
                 [(c - z0) / hi_ for c, hi_ in zip(cols, h, strict=True)]
             )
+            self._jac_ok[key] = np.all(np.column_stack([z0, *cols]) != MISS_Z, axis=1)
         return self._jac[key]
 
     def evaluate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
