@@ -235,13 +235,13 @@ def test_a_fits_guesses_are_the_nearest_known_points_thresholds(cart):
     assert np.isnan(problem._hints(u0 + (HINT_STEPS + 0.5) * problem.steps)).all()
 
 
-def test_a_fits_guesses_follow_its_last_jacobian_to_first_order(cart):
+def test_a_fits_guesses_follow_the_nearest_jacobian_to_first_order(cart):
     """With a Jacobian known near the nearest known point, a fit's guess is that point's
     thresholds carried to first order: exact for thresholds linear in the parameter, where
     the plain nearest point's would be off by the slope times the distance. A row whose
     Jacobian was made from a point where it did not climb keeps the plain guess, and a
     Jacobian beyond JAC_HINT_STEPS is not used."""
-    from ndsweep.calibration.fitting import HINT_STEPS, JAC_HINT_STEPS, _Problem
+    from ndsweep.calibration.fitting import HINT_STEPS, JAC_HINT_STEPS, MISS_Z, _Problem
 
     measured = np.array([2.0, 3.0, 4.0])
     sd = np.array([0.1, 0.2, 0.1])
@@ -282,11 +282,33 @@ def test_a_fits_guesses_follow_its_last_jacobian_to_first_order(cart):
     guess = problem._hints(u0 - 0.4 * step)
     np.testing.assert_allclose(guess[:2], exact(u0[0] - 0.4 * step)[:2], rtol=1e-12)
     np.testing.assert_allclose(guess[2], exact(u0[0])[2], rtol=1e-12)
+    # a known point k whose nearest Jacobian (u0's) lies between HINT_STEPS and
+    # JAC_HINT_STEPS away: the guess is k's own z carried with it, not u0's, so an offset
+    # planted at k shows (row 3's Jacobian is not used)
+    assert HINT_STEPS < 5.0 <= JAC_HINT_STEPS
+    k = u0 + 5.0 * step
+    z_k = np.array([0.7, -0.3, 1.1])
+    problem._z[problem._key(k)] = z_k
+    J = problem._jac[problem._key(u0)][:, 0]
+    np.testing.assert_allclose(J[:2], slope[:2] / sd[:2], rtol=1e-9)  # (dz/du)
+    d = 0.4 * step
+    guess = problem._hints(k + d)
+    np.testing.assert_allclose(guess[:2], (measured + sd * (z_k + slope / sd * d))[:2], rtol=1e-9)
+    np.testing.assert_allclose(guess[2], measured[2] + sd[2] * z_k[2], rtol=1e-12)
+    # of two Jacobians, the one nearer k is used
+    problem._jac[problem._key(k - step)] = np.array([[2.0], [3.0], [-1.0]])
+    problem._jac_ok[problem._key(k - step)] = np.ones(3, bool)
+    guess = problem._hints(k + d)
+    np.testing.assert_allclose(guess, measured + sd * (z_k + np.array([2.0, 3.0, -1.0]) * d))
+    # a row that did not climb at k gets no guess, whatever the Jacobian's points did
+    problem._z[problem._key(k)] = np.array([MISS_Z, -0.3, 1.1])
+    guess = problem._hints(k + d)
+    assert np.isnan(guess[0]) and np.isfinite(guess[1:]).all()
     # a Jacobian further than JAC_HINT_STEPS from the nearest known point is not used
-    far = u0 + (JAC_HINT_STEPS + 1.0) * step
-    problem._z[problem._key(far)] = problem._z[problem._key(u0)]
-    guess = problem._hints(far + 0.4 * step)
-    np.testing.assert_allclose(guess, exact(u0[0]), rtol=1e-12)
+    far = k + (JAC_HINT_STEPS + 1.0) * step
+    problem._z[problem._key(far)] = z_k
+    guess = problem._hints(far + d)
+    np.testing.assert_allclose(guess, measured + sd * z_k, rtol=1e-12)
 
 
 def test_a_threshold_does_not_depend_on_its_batch_mates(cart):

@@ -204,10 +204,9 @@ class _Problem:
             h = np.where(u + self.steps <= self.hi, self.steps, -self.steps)
             pts = [u + np.eye(len(u))[i] * h[i] for i in range(len(u))]
             z0, *cols = self.residuals([u, *pts])
-            self._jac[key] = np.column_stack(
-                [(c - z0) / hi_ for c, hi_ in zip(cols, h, strict=True)]
-            )
+            jac = np.column_stack([(c - z0) / hi_ for c, hi_ in zip(cols, h, strict=True)])
             self._jac_ok[key] = np.all(np.column_stack([z0, *cols]) != MISS_Z, axis=1)
+            self._jac[key] = jac
         return self._jac[key]
 
     def evaluate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
