@@ -165,23 +165,24 @@ class _Problem:
         none = np.full(len(self.rows), np.nan)
         if not self._z:
             return none
-        known = np.array(list(self._z))
-        dist = np.sqrt(np.sum(((known - u) / self.steps) ** 2, axis=1))
-        j = int(np.argmin(dist))
-        if dist[j] > HINT_STEPS:
+        k, dist = self._nearest(list(self._z), u)
+        if dist > HINT_STEPS:
             return none
-        k = known[j]
-        z_k = self._z[tuple(k)]
+        z_k = self._z[k]
         z = z_k
         if self._jac:
-            at = np.array(list(self._jac))
-            far = np.sqrt(np.sum(((at - k) / self.steps) ** 2, axis=1))
-            i = int(np.argmin(far))
-            if far[i] <= JAC_HINT_STEPS:
-                key = tuple(at[i])
-                z = np.where(self._jac_ok[key], z_k + self._jac[key] @ (u - k), z_k)
+            at, far = self._nearest(list(self._jac), np.array(k))
+            if far <= JAC_HINT_STEPS:
+                z = np.where(self._jac_ok[at], z_k + self._jac[at] @ (u - np.array(k)), z_k)
         sim = self.rows.torque_Nm.to_numpy() + z * self.rows.torque_sd_Nm.to_numpy()
         return np.where(z_k == MISS_Z, np.nan, sim)
+
+    def _nearest(self, points: list[tuple], u: np.ndarray) -> tuple[tuple, float]:
+        """The point of `points` (keys of the caches) nearest u, and its distance in
+        difference steps."""
+        dist = np.sqrt(np.sum(((np.array(points) - u) / self.steps) ** 2, axis=1))
+        j = int(np.argmin(dist))
+        return points[j], float(dist[j])
 
     def residuals(self, us: list[np.ndarray]) -> list[np.ndarray]:
         """z at each point of `us`, those not known yet in one batch (each row's step
