@@ -368,22 +368,25 @@ def test_a_coarse_search_brackets_the_full_threshold(cart):
 
 
 def test_a_memo_keeps_coarse_thresholds_apart(cart):
-    """A coarse request is searched coarsely once; a full request for the same conditions
-    then gets the full thresholds (never the coarse ones), and answers the next coarse
-    request; a round of a `Lockstep` asking for one condition coarsely and in full searches
+    """A coarse request is searched coarsely once (a ramp and a friction-model design in
+    full); a full request for the same conditions then gets the full thresholds (never the
+    coarse ones), and answers the next coarse request; a round of a `Lockstep` asking for one condition coarsely and in full searches
     it once, in full."""
+    slips = cart.replace(wheel_inertia=PAPER_WHEEL_INERTIA, corner_friction=1.0)
     conds = [Condition(cart, h, "step") for h in (0.008, 0.016)]
-    conds.append(Condition(cart, 0.016, "ramp", 2.0))
+    conds += [Condition(cart, 0.016, "ramp", 2.0), Condition(slips, 0.016, "step")]
     rough = np.ones(len(conds), bool)
     full, mid = thresholds_of(conds), thresholds_of(conds, coarse=rough)
     assert np.all(full[:2] != mid[:2])  # (else this test could not tell them apart)
+    # a ramp's threshold is the same either way, and the friction model is searched in full
+    np.testing.assert_array_equal(mid[2:], full[2:])
     memo = Memo()
     np.testing.assert_array_equal(memo(conds, coarse=rough), mid)
-    assert memo.computed == 3  # (the ramp's is full: the same either way)
+    assert memo.computed == 4
     np.testing.assert_array_equal(memo(conds), full)
-    assert memo.computed == 5
+    assert memo.computed == 6  # (the ramp and the friction design were already full)
     np.testing.assert_array_equal(memo(conds, coarse=rough), full)
-    assert memo.computed == 5
+    assert memo.computed == 6
     memo = Memo()
     lock = Lockstep(ask=memo)
     got = lock.run([lambda ask: ask(conds[:2], coarse=rough[:2]), lambda ask: ask(conds[:2])])

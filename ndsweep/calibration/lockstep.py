@@ -29,7 +29,7 @@ from typing import Generic, Protocol, TypeVar
 import numpy as np
 
 from ..engine.settings import SolverSettings
-from .predict import FIT_SETTINGS, Condition, thresholds_of
+from .predict import FIT_SETTINGS, Condition, searched_coarsely, thresholds_of
 
 T = TypeVar("T")
 
@@ -74,8 +74,9 @@ def _key(c: Condition) -> Hashable:
 class Memo:
     """An `Ask` that computes each distinct condition once: the first time it is asked
     for, in one `thresholds_of` batch with the others then new; later, from memory. A
-    coarse request is answered with the full threshold where one is known (a ramp's is
-    always full); coarse thresholds are kept apart and never answer a full request."""
+    coarse request is answered with the full threshold where one is known (or where the
+    engine would search it in full anyway, `searched_coarsely`: a ramp, the friction
+    model); coarse thresholds are kept apart and never answer a full request."""
 
     def __init__(self, settings: SolverSettings = FIT_SETTINGS):
         self.settings = settings
@@ -91,7 +92,14 @@ class Memo:
     ) -> np.ndarray:
         keys = [_key(c) for c in conds]
         guess = _hints(conds, hints)
-        rough = _coarse(conds, coarse) & np.array([c.input == "step" for c in conds], bool)
+        asked = _coarse(conds, coarse)
+        rough = np.array(
+            [
+                bool(a) and searched_coarsely(c, self.settings)
+                for a, c in zip(asked, conds, strict=True)
+            ],
+            bool,
+        )
         new: dict[tuple[Hashable, bool], tuple[Condition, float]] = {}
         for k, c, g, r in zip(keys, conds, guess, rough, strict=True):
             if k not in self._known and not (r and k in self._rough) and (k, r) not in new:

@@ -61,6 +61,18 @@ def conditions(rows: pd.DataFrame, variants: Sequence[dict[str, float]]) -> list
     ]
 
 
+def _coarsely(c: Condition, groups: dict[str, float], settings: SolverSettings) -> bool:
+    # (the friction model is searched in full: its coarse program would be one more
+    # compile of the friction model, about two minutes on this machine)
+    return c.input == "step" and not settings.for_groups(groups).friction
+
+
+def searched_coarsely(c: Condition, settings: SolverSettings = FIT_SETTINGS) -> bool:
+    """Whether `thresholds_of` searches condition `c` coarsely when asked to: a step input
+    on the rolling model (a ramp's threshold comes from one run, the same either way)."""
+    return _coarsely(c, group_values(c.cart, c.step_height_m), settings)
+
+
 def thresholds_of(
     conds: Sequence[Condition],
     settings: SolverSettings = FIT_SETTINGS,
@@ -75,7 +87,8 @@ def thresholds_of(
     around it (`ndsweep.engine.batch.step_thresholds`, `hint`: the same result where
     climbing is monotone in the torque, from fewer runs). Where `coarse` is true, a step
     condition's search stops COARSE_HALVINGS halvings early and gives the midpoint of its
-    last bracket (a ramp's threshold, from one run, is the same either way)."""
+    last bracket (rolling model only; a ramp's threshold, from one run, is the same either
+    way, and so is the friction model's, searched in full)."""
     out = np.full(len(conds), np.nan)
     if hints is not None and len(hints) != len(conds):
         raise ValueError(f"{len(hints)} hints for {len(conds)} conditions")
@@ -86,7 +99,7 @@ def thresholds_of(
     for i, (c, g) in enumerate(zip(conds, groups, strict=True)):
         # each design's own contact model: a rolling design never runs the friction model
         # because a batch-mate needs it
-        rough = coarse is not None and bool(coarse[i]) and c.input == "step"
+        rough = coarse is not None and bool(coarse[i]) and _coarsely(c, g, settings)
         batches.setdefault((c.input, settings.for_groups(g), rough), []).append(i)
     stacked = {}
     for key, idx in batches.items():  # every check before any work is dispatched
