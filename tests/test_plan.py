@@ -370,8 +370,8 @@ def test_a_coarse_search_brackets_the_full_threshold(cart):
 def test_a_memo_keeps_coarse_thresholds_apart(cart):
     """A coarse request is searched coarsely once (a ramp and a friction-model design in
     full); a full request for the same conditions then gets the full thresholds (never the
-    coarse ones), and answers the next coarse request; a round of a `Lockstep` asking for one condition coarsely and in full searches
-    it once, in full."""
+    coarse ones), and answers the next coarse request; a round of a `Lockstep` asking for
+    one condition coarsely and in full searches it once, in full."""
     slips = cart.replace(wheel_inertia=PAPER_WHEEL_INERTIA, corner_friction=1.0)
     conds = [Condition(cart, h, "step") for h in (0.008, 0.016)]
     conds += [Condition(cart, 0.016, "ramp", 2.0), Condition(slips, 0.016, "step")]
