@@ -365,6 +365,9 @@ def test_a_coarse_search_brackets_the_full_threshold(cart):
     np.testing.assert_allclose(mid[:-1], 0.5 * (rough.lower + rough.torque) * to_si, rtol=1e-13)
     assert np.all(np.abs(mid[:-1] - exact[:-1]) <= 0.5 * span / 2.0**rough_s.iterations * to_si)
     assert mid[-1] == exact[-1]
+    # flags per condition: each gets its own kind of search, whatever its batch-mates get
+    mixed = np.arange(len(conds)) % 2 == 0
+    np.testing.assert_array_equal(thresholds_of(conds, coarse=mixed), np.where(mixed, mid, exact))
 
 
 def test_a_memo_keeps_coarse_thresholds_apart(cart):
@@ -377,11 +380,14 @@ def test_a_memo_keeps_coarse_thresholds_apart(cart):
     conds += [Condition(cart, 0.016, "ramp", 2.0), Condition(slips, 0.016, "step")]
     rough = np.ones(len(conds), bool)
     full, mid = thresholds_of(conds), thresholds_of(conds, coarse=rough)
+    assert np.isfinite(full).all()
     assert np.all(full[:2] != mid[:2])  # (else this test could not tell them apart)
     # a ramp's threshold is the same either way, and the friction model is searched in full
     np.testing.assert_array_equal(mid[2:], full[2:])
     memo = Memo()
     np.testing.assert_array_equal(memo(conds, coarse=rough), mid)
+    assert memo.computed == 4
+    np.testing.assert_array_equal(memo(conds, coarse=rough), mid)  # (from memory)
     assert memo.computed == 4
     np.testing.assert_array_equal(memo(conds), full)
     assert memo.computed == 6  # (the ramp and the friction design were already full)
@@ -397,10 +403,11 @@ def test_a_memo_keeps_coarse_thresholds_apart(cart):
 
 def test_a_fit_ranks_its_start_grid_on_coarse_thresholds_only(cart):
     """A fit asks for its start grid coarsely and for everything else in full; the start
-    and where the polish begins get full thresholds guessed from the start's coarse ones;
-    no coarse number reaches the fit (an engine whose coarse answers are off by a planted
-    0.3 sd would show in the fitted residuals), and the fit finds the least-squares
-    optimum of thresholds linear in log k_v (closed form)."""
+    is the best grid point on the coarse answers (an engine whose coarse answers make the
+    best full point look worst); it gets full thresholds guessed from its coarse ones; no
+    coarse number reaches the fit (coarse answers off by a planted 0.3 sd would show in the
+    fitted residuals), and the fit finds the least-squares optimum of thresholds linear in
+    log k_v (closed form)."""
     from ndsweep.calibration.fitting import fit
 
     measured = np.array([2.0, 3.0, 4.0, 3.5])
@@ -423,12 +430,19 @@ def test_a_fit_ranks_its_start_grid_on_coarse_thresholds_only(cart):
     def exact(u):
         return measured + offset + slope * u
 
+    grid = np.array(make_param(cart, "k_vertical").grid)
+    best_full = grid[np.argmin([np.sum((exact(u) - measured) ** 2) for u in grid])]
+
+    def planted(u):  # what the coarse answers add at u, per row: the best full point looks worst
+        return sd * (0.3 + 10.0 * np.isclose(u, best_full))
+
     def linear(conds, hints=None, coarse=None):
         u = np.array([math.log(c.cart.k_vertical / cart.k_vertical) for c in conds])
         row = np.array([heights.index(c.step_height_m) for c in conds])
         rough = np.zeros(len(conds), bool) if coarse is None else np.asarray(coarse)
         requests.append((u.reshape(-1, 4)[:, 0], rough, np.asarray(hints)))
-        return measured[row] + offset[row] + slope[row] * u + 0.3 * sd[row] * rough
+        bump = sd[row] * (0.3 + 10.0 * np.isclose(u, best_full))  # planted(u), per condition
+        return measured[row] + offset[row] + slope[row] * u + rough * bump
 
     f = fit(rows, cart, ["k_vertical"], ask=linear)
     # the grid (5 points), all coarse; then the start and the polish's start, in full,
@@ -437,9 +451,9 @@ def test_a_fit_ranks_its_start_grid_on_coarse_thresholds_only(cart):
     assert len(grid_u) == 5 and rough.all() and np.isnan(hints).all()
     u1, rough1, hints1 = requests[1]
     assert not rough1.any()
-    start = grid_u[np.argmin([np.sum((exact(u) - measured) ** 2) for u in grid_u])]
-    assert start in u1
-    guess = np.tile(exact(start) + 0.3 * sd, (len(u1), 1))
+    start = grid_u[np.argmin([np.sum((exact(u) + planted(u) - measured) ** 2) for u in grid_u])]
+    assert start != best_full and start in u1 and best_full not in u1
+    guess = np.tile(exact(start) + planted(start), (len(u1), 1))
     np.testing.assert_allclose(hints1.reshape(-1, 4), guess)
     assert not any(r.any() for _, r, _ in requests[1:])
     np.testing.assert_allclose(f.z, (exact(f.u[0]) - measured) / sd, rtol=1e-12)

@@ -256,7 +256,7 @@ class _Problem:
         narrower grid around them is not enough: the thresholds have several local minima
         in k_v.) A pair of effects fitted singly before starts from `pair_grid` instead.
         The grid is ranked on coarse thresholds (full ones where known): its points lie
-        many sd apart in chi2, and each coarse threshold is within a sixth of an sd or so
+        many sd apart in chi2, and each coarse threshold is within a fifth of an sd or so
         (`predict.COARSE_HALVINGS`); the chosen start, and where `solve` starts from it,
         then get full ones, in one request, each guessed from the start's coarse ones."""
         fitted: dict[str, list[float]] = {}
@@ -269,7 +269,7 @@ class _Problem:
             axes = [tuple(p.grid) + tuple(fitted.get(p.key, ())) for p in self.params]
             grid = [np.array(u) for u in itertools.product(*axes)]
         zs = self.residuals(grid, coarse=True)
-        start = grid[int(np.argsort([np.sum(z**2) for z in zs])[0])]
+        start = grid[int(np.argmin([np.sum(z**2) for z in zs]))]  # (ties: the first)
         self.residuals([self.inside(start), start])
         return start
 

@@ -27,8 +27,8 @@ FIT_SETTINGS = SolverSettings(rtol=1e-6)
 #: A coarse step search (what ranks a fit's start grid) stops this many halvings before
 #: the full one. It tests the same levels as the full search's first ones, so its final
 #: bracket holds the full search's threshold; that bracket is 2**5 = 32 of the full
-#: search's spacings wide, and its midpoint is within 16 of them (about 1.6e-3 of the
-#: static torque, a sixth of the 0.03 N m sd of a 16 mm step measured on the paper cart).
+#: search's spacings wide, and its midpoint is within 16 of them (1.46e-3 of the static
+#: torque, a fifth of the 0.03 N m sd of a 16 mm step measured on the paper cart).
 #: A discovery run's start grids (a third of its conditions) cost about half as much.
 COARSE_HALVINGS = 5
 
