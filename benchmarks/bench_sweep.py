@@ -317,6 +317,22 @@ def startup(tmp):
     return out
 
 
+def import_jax(reps=5):
+    """`import jax` in a fresh process (the median of `reps`), and the ml_dtypes it loads:
+    every command that computes pays it (ml_dtypes 0.7 alone took 0.6 to 0.9 s here)."""
+    code = "import time; t = time.perf_counter(); import jax; print(time.perf_counter() - t)"
+    walls = [
+        float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             check=True).stdout)
+        for _ in range(reps)
+    ]  # fmt: skip
+    import ml_dtypes
+
+    out = dict(seconds=float(np.median(walls)), ml_dtypes=ml_dtypes.__version__)
+    print(f"import jax: {out['seconds']:.2f} s (ml_dtypes {out['ml_dtypes']})")
+    return out
+
+
 def threshold_pool():
     """Threshold searches in the lane pool against one design per lane (the engine before
     the pool, `step_thresholds(pool=False)`), on the same designs in this run: the fig7 and
@@ -600,6 +616,7 @@ def main():
             ),
             numba_peer=numba_comparison(2048 if not quick else 64, 16 if not quick else 2),
             friction=friction_cost(2048 if not quick else 64),
+            import_jax=import_jax(),
             startup=startup(tmp),
             climb_map_16k=climb_map_16k(tmp) if not quick else None,
             threshold_pool=threshold_pool(),
