@@ -4,7 +4,8 @@
    a scipy `solve_ivp` (RK45) loop over the same equations (tests/reference.py, SI units,
    written separately in numpy), same tolerances, same events, same torques, in this run;
    and against a numba-compiled DOPRI5 peer (benchmarks/numba_peer.py) on the same work.
-2. Start-up: `--version`, `torque` and the fig7 study in fresh processes, cold, warm, and
+2. Start-up: `import jax` in a fresh process (and the ml_dtypes it loads); `--version`,
+   `torque` and the fig7 study in fresh processes, cold, warm, and
    warm with every process tracing (no stored executables); a 16k-point climb map's warm
    end-to-end time against the numba peer's computing time for the same map.
 3. Threshold searches in the lane pool against one design per lane (fig7, design_map, a
@@ -318,17 +319,21 @@ def startup(tmp):
 
 
 def import_jax(reps=5):
-    """`import jax` in a fresh process (the median of `reps`), and the ml_dtypes it loads:
-    every command that computes pays it (ml_dtypes 0.7 alone took 0.6 to 0.9 s here)."""
-    code = "import time; t = time.perf_counter(); import jax; print(time.perf_counter() - t)"
-    walls = [
-        float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                             check=True).stdout)
-        for _ in range(reps)
-    ]  # fmt: skip
-    import ml_dtypes
-
-    out = dict(seconds=float(np.median(walls)), ml_dtypes=ml_dtypes.__version__)
+    """`import jax` in a fresh process (the median of `reps`), and the ml_dtypes version
+    that process loaded: every command that computes pays it (ml_dtypes 0.7 alone took 0.6
+    to 0.9 s here)."""
+    code = (
+        "import time; t = time.perf_counter(); import jax; w = time.perf_counter() - t; "
+        "import ml_dtypes; print(w, ml_dtypes.__version__)"
+    )
+    walls, version = [], None
+    for _ in range(reps):
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(proc.stderr)
+        wall, version = proc.stdout.split()
+        walls.append(float(wall))
+    out = dict(seconds=float(np.median(walls)), ml_dtypes=version)
     print(f"import jax: {out['seconds']:.2f} s (ml_dtypes {out['ml_dtypes']})")
     return out
 
@@ -645,6 +650,8 @@ def main():
         without = r.get("warm_without_stored_seconds")
         print(f"| {name} | {r['cold_seconds']:.2f} s | {r['warm_seconds']:.2f} s | "
               + (f"{without:.2f} s |" if without is not None else "- |"))  # fmt: skip
+    imp = result["import_jax"]
+    print(f"\nimport jax in a fresh process: {imp['seconds']:.2f} s (ml_dtypes {imp['ml_dtypes']})")
     print("\n| threshold job | lane pool | one design per lane | speed-up | same |")
     print("|---|---|---|---|---|")
     for r in result["threshold_pool"]:
