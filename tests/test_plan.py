@@ -260,7 +260,7 @@ def test_a_fits_guesses_follow_the_nearest_jacobian_to_first_order(cart):
     problem = _Problem(rows, [make_param(cart, "k_vertical")], ask=None)
     step = problem.steps[0]
 
-    def linear(conds, hints=None):  # an engine whose thresholds are linear in u
+    def linear(conds, hints=None, coarse=None):  # an engine whose thresholds are linear in u
         u = np.array([math.log(c.cart.k_vertical / cart.k_vertical) for c in conds])
         row = np.array([int(round(c.step_height_m / 0.008)) - 1 for c in conds])
         sim = measured[row] + 0.05 + slope[row] * u
@@ -331,6 +331,135 @@ def test_a_threshold_does_not_depend_on_its_batch_mates(cart):
     np.testing.assert_array_equal(first, together[:5])
     np.testing.assert_array_equal(again, together[[6, 2, 7, 6]])
     assert memo.computed == 7  # conds[2] was known; conds[6] is asked twice
+
+
+def test_a_coarse_search_brackets_the_full_threshold(cart):
+    """A coarse step search tests the full search's first levels: its last bracket holds
+    the full one (exactly nested), is 2**COARSE_HALVINGS of the full search's spacings
+    wide, and `thresholds_of` gives its midpoint, within half that width of the full
+    threshold; a ramp's threshold is the same either way."""
+    from ndsweep.calibration.predict import COARSE_HALVINGS, FIT_SETTINGS, coarse_search
+    from ndsweep.engine.batch import step_thresholds
+    from ndsweep.engine.settings import ThresholdSettings
+    from ndsweep.model.cart import batch_groups, group_values
+    from ndsweep.model.static import static_torque
+
+    heights = [0.006, 0.012, 0.02]
+    carts = [cart, cart.replace(k_vertical=2.5 * cart.k_vertical)]
+    full_s = ThresholdSettings()
+    rough_s = coarse_search(full_s)
+    assert rough_s.iterations == full_s.iterations - COARSE_HALVINGS
+    p = batch_groups([group_values(c, h) for c in carts for h in heights])
+    full = step_thresholds(p, FIT_SETTINGS, full_s)
+    rough = step_thresholds(p, FIT_SETTINGS, rough_s)
+    assert np.isfinite(full.torque).all()
+    assert np.all(rough.lower <= full.lower) and np.all(full.torque <= rough.torque)
+    span = np.asarray(full_s.bracket * static_torque(p.h_r, p.b_r, p.cx_b) - p.preload_mgb)
+    np.testing.assert_allclose(rough.torque - rough.lower, span / 2.0**rough_s.iterations)
+    np.testing.assert_allclose(full.torque - full.lower, span / 2.0**full_s.iterations)
+    conds = [Condition(c, h, "step") for c in carts for h in heights]
+    conds += [Condition(cart, 0.012, "ramp", 2.0)]
+    mid = thresholds_of(conds, coarse=np.ones(len(conds), bool))
+    exact = thresholds_of(conds)
+    to_si = [c.cart.units.to_si(1.0, "torque") for c in conds[:-1]]
+    np.testing.assert_allclose(mid[:-1], 0.5 * (rough.lower + rough.torque) * to_si, rtol=1e-13)
+    assert np.all(np.abs(mid[:-1] - exact[:-1]) <= 0.5 * span / 2.0**rough_s.iterations * to_si)
+    assert mid[-1] == exact[-1]
+    # flags per condition: each gets its own kind of search, whatever its batch-mates get
+    mixed = np.arange(len(conds)) % 2 == 0
+    np.testing.assert_array_equal(thresholds_of(conds, coarse=mixed), np.where(mixed, mid, exact))
+
+
+def test_a_memo_keeps_coarse_thresholds_apart(cart):
+    """A coarse request is searched coarsely once (a ramp and a friction-model design in
+    full); a full request for the same conditions then gets the full thresholds (never the
+    coarse ones), and answers the next coarse request; a round of a `Lockstep` asking for
+    one condition coarsely and in full searches it once, in full."""
+    slips = cart.replace(wheel_inertia=PAPER_WHEEL_INERTIA, corner_friction=1.0)
+    conds = [Condition(cart, h, "step") for h in (0.008, 0.016)]
+    conds += [Condition(cart, 0.016, "ramp", 2.0), Condition(slips, 0.016, "step")]
+    rough = np.ones(len(conds), bool)
+    full, mid = thresholds_of(conds), thresholds_of(conds, coarse=rough)
+    assert np.isfinite(full).all()
+    assert np.all(full[:2] != mid[:2])  # (else this test could not tell them apart)
+    # a ramp's threshold is the same either way, and the friction model is searched in full
+    np.testing.assert_array_equal(mid[2:], full[2:])
+    memo = Memo()
+    np.testing.assert_array_equal(memo(conds, coarse=rough), mid)
+    assert memo.computed == 4
+    np.testing.assert_array_equal(memo(conds, coarse=rough), mid)  # (from memory)
+    assert memo.computed == 4
+    np.testing.assert_array_equal(memo(conds), full)
+    assert memo.computed == 6  # (the ramp and the friction design were already full)
+    np.testing.assert_array_equal(memo(conds, coarse=rough), full)
+    assert memo.computed == 6
+    memo = Memo()
+    lock = Lockstep(ask=memo)
+    got = lock.run([lambda ask: ask(conds[:2], coarse=rough[:2]), lambda ask: ask(conds[:2])])
+    np.testing.assert_array_equal(got[0], full[:2])
+    np.testing.assert_array_equal(got[1], full[:2])
+    assert memo.computed == 2 and lock.rounds == 1
+
+
+def test_a_fit_ranks_its_start_grid_on_coarse_thresholds_only(cart):
+    """A fit asks for its start grid coarsely and for everything else in full; the start
+    is the best grid point on the coarse answers (an engine whose coarse answers make the
+    best full point look worst); it gets full thresholds guessed from its coarse ones; no
+    coarse number reaches the fit (coarse answers off by a planted 0.3 sd would show in the
+    fitted residuals), and the fit finds the least-squares optimum of thresholds linear in
+    log k_v (closed form)."""
+    from ndsweep.calibration.fitting import fit
+
+    measured = np.array([2.0, 3.0, 4.0, 3.5])
+    sd = np.full(4, 0.05)
+    heights = [0.008, 0.012, 0.016, 0.02]
+    rows = pd.DataFrame(
+        dict(
+            torque_Nm=measured,
+            torque_sd_Nm=sd,
+            input="step",
+            cart=[cart] * 4,
+            step_height_m=heights,
+            ramp_rate_Nm_s=math.nan,
+        )
+    )
+    slope = np.array([0.4, -0.3, 0.2, 0.1])  # N m per unit of log k_v
+    offset = np.array([0.1, -0.05, 0.02, 0.03])
+    requests = []
+
+    def exact(u):
+        return measured + offset + slope * u
+
+    grid = np.array(make_param(cart, "k_vertical").grid)
+    best_full = grid[np.argmin([np.sum((exact(u) - measured) ** 2) for u in grid])]
+
+    def planted(u):  # what the coarse answers add at u, per row: the best full point looks worst
+        return sd * (0.3 + 10.0 * np.isclose(u, best_full))
+
+    def linear(conds, hints=None, coarse=None):
+        u = np.array([math.log(c.cart.k_vertical / cart.k_vertical) for c in conds])
+        row = np.array([heights.index(c.step_height_m) for c in conds])
+        rough = np.zeros(len(conds), bool) if coarse is None else np.asarray(coarse)
+        requests.append((u.reshape(-1, 4)[:, 0], rough, np.asarray(hints)))
+        bump = sd[row] * (0.3 + 10.0 * np.isclose(u, best_full))  # planted(u), per condition
+        return measured[row] + offset[row] + slope[row] * u + rough * bump
+
+    f = fit(rows, cart, ["k_vertical"], ask=linear)
+    # the grid (5 points), all coarse; then the start and the polish's start, in full,
+    # guessed from the start's coarse thresholds; then nothing coarse
+    grid_u, rough, hints = requests[0]
+    assert len(grid_u) == 5 and rough.all() and np.isnan(hints).all()
+    u1, rough1, hints1 = requests[1]
+    assert not rough1.any()
+    start = grid_u[np.argmin([np.sum((exact(u) + planted(u) - measured) ** 2) for u in grid_u])]
+    assert start != best_full and start in u1 and best_full not in u1
+    guess = np.tile(exact(start) + planted(start), (len(u1), 1))
+    np.testing.assert_allclose(hints1.reshape(-1, 4), guess)
+    assert not any(r.any() for _, r, _ in requests[1:])
+    np.testing.assert_allclose(f.z, (exact(f.u[0]) - measured) / sd, rtol=1e-12)
+    # linear least squares: u* = -sum(w s (offset)) / sum(w s^2), w = 1/sd^2
+    u_star = -np.sum(slope * offset / sd**2) / np.sum(slope**2 / sd**2)
+    assert f.u[0] == pytest.approx(u_star, abs=1e-6)
 
 
 # ----------------------------------------------------------------------------- the workflow

@@ -2,7 +2,8 @@
 
 Fits are in z-units, z = (simulated - measured)/sd, by scipy's trust-region reflective
 method, started from the best point of a coarse grid (the thresholds are not smooth in
-every parameter, docs/model.md), with Jacobians from batched forward differences.
+every parameter, docs/model.md), ranked on coarse thresholds (`predict.COARSE_HALVINGS`),
+with Jacobians from batched forward differences.
 Leave-one-condition-out prediction errors use the leverage of the linearised fit at the
 optimum (the PRESS residual z_i/(1 - h_ii), exact for a linear model), which costs no
 refits; the leverages carry a weak prior on the parameters.
@@ -143,6 +144,7 @@ class _Problem:
         self.hi = np.array([p.hi for p in params])
         self.steps = np.array([p.step for p in params])
         self._z: dict[tuple, np.ndarray] = {}
+        self._z_coarse: dict[tuple, np.ndarray] = {}  # z from coarse thresholds (start grids)
         self._jac: dict[tuple, np.ndarray] = {}
         self._jac_ok: dict[tuple, np.ndarray] = {}  # the rows where every point climbed
 
@@ -161,39 +163,50 @@ class _Problem:
         made from climbed; z(k) in the others, and where no Jacobian is near. (The
         Jacobian changes little from one iterate to the next: in a pair campaign the
         first-order guesses fall a median 2.3 bisection spacings from the threshold,
-        against 17 for z(k).)"""
-        none = np.full(len(self.rows), np.nan)
-        if not self._z:
-            return none
+        against 17 for z(k).) With no full point within HINT_STEPS, the nearest coarse one
+        (a start grid's) within them gives its coarse thresholds, zeroth order."""
         k, dist = self._nearest(list(self._z), u)
-        if dist > HINT_STEPS:
-            return none
-        z_k = self._z[k]
-        z = z_k
-        if self._jac:
-            at, far = self._nearest(list(self._jac), np.array(k))
-            if far <= JAC_HINT_STEPS:
-                z = np.where(self._jac_ok[at], z_k + self._jac[at] @ (u - np.array(k)), z_k)
+        if dist <= HINT_STEPS:
+            z_k = self._z[k]
+            z = z_k
+            if self._jac:
+                at, far = self._nearest(list(self._jac), np.array(k))
+                if far <= JAC_HINT_STEPS:
+                    z = np.where(self._jac_ok[at], z_k + self._jac[at] @ (u - np.array(k)), z_k)
+        else:
+            k, dist = self._nearest(list(self._z_coarse), u)
+            if dist > HINT_STEPS:
+                return np.full(len(self.rows), np.nan)
+            z_k = z = self._z_coarse[k]
         sim = self.rows.torque_Nm.to_numpy() + z * self.rows.torque_sd_Nm.to_numpy()
         return np.where(z_k == MISS_Z, np.nan, sim)
 
     def _nearest(self, points: list[tuple], u: np.ndarray) -> tuple[tuple, float]:
         """The point of `points` (keys of the caches) nearest u, and its distance in
-        difference steps."""
+        difference steps (infinite where there is none)."""
+        if not points:
+            return (), math.inf
         dist = np.sqrt(np.sum(((np.array(points) - u) / self.steps) ** 2, axis=1))
         j = int(np.argmin(dist))
         return points[j], float(dist[j])
 
-    def residuals(self, us: list[np.ndarray]) -> list[np.ndarray]:
+    def residuals(self, us: list[np.ndarray], coarse: bool = False) -> list[np.ndarray]:
         """z at each point of `us`, those not known yet in one batch (each row's step
-        search starting around the nearest known point's threshold, `_hints`)."""
-        new = list({self._key(u): u for u in us if self._key(u) not in self._z}.items())
+        search starting around the nearest known point's threshold, `_hints`). `coarse`:
+        z from coarse thresholds will do (full ones where known; for ranking a grid)."""
+        cache = self._z_coarse if coarse else self._z
+
+        def known(key: tuple) -> bool:
+            return key in self._z or key in cache
+
+        new = list({self._key(u): u for u in us if not known(self._key(u))}.items())
         if new:
             hints = np.concatenate([self._hints(u) for _, u in new])
-            sims = self.ask(conditions(self.rows, [self.variant(u) for _, u in new]), hints)
+            conds = conditions(self.rows, [self.variant(u) for _, u in new])
+            sims = self.ask(conds, hints, np.full(len(conds), coarse))
             for (key, _), s in zip(new, sims.reshape(len(new), len(self.rows)), strict=True):
-                self._z[key] = _z(self.rows, s)
-        return [self._z[self._key(u)] for u in us]
+                cache[key] = _z(self.rows, s)
+        return [self._z[k] if k in self._z else cache[k] for k in map(self._key, us)]
 
     def z(self, u: np.ndarray) -> np.ndarray:
         return self.residuals([u])[0]
@@ -214,20 +227,22 @@ class _Problem:
         """z at u and the Jacobian there."""
         return self.z(u), self.jacobian(u)
 
-    def solve(self, u0: np.ndarray, nfev: int) -> optimize.OptimizeResult:
-        # A start on a bound (an effect at its neutral value is one; so is a fit that
-        # ended there, a hair inside) moves one difference step inside: where the
-        # gradient points out of the bounds, the trust region scales a variable's steps by
-        # its distance to the bound, so from (almost) on it, it barely moves (a weak motor
-        # lag stayed at 0 through all ten evaluations). `fit` keeps the start where the
-        # fit ends no better.
+    def inside(self, u0: np.ndarray) -> np.ndarray:
+        """Where `solve` starts from u0. A start on a bound (an effect at its neutral value
+        is one; so is a fit that ended there, a hair inside) moves one difference step
+        inside: where the gradient points out of the bounds, the trust region scales a
+        variable's steps by its distance to the bound, so from (almost) on it, it barely
+        moves (a weak motor lag stayed at 0 through all ten evaluations). `fit` keeps the
+        start where the fit ends no better."""
         near = 1e-6 * (self.hi - self.lo)
         x0 = np.clip(u0, self.lo, self.hi)
         x0 = np.where(x0 - self.lo < near, self.lo + self.steps, x0)
-        x0 = np.where(self.hi - x0 < near, self.hi - self.steps, x0)
+        return np.where(self.hi - x0 < near, self.hi - self.steps, x0)
+
+    def solve(self, u0: np.ndarray, nfev: int) -> optimize.OptimizeResult:
         return optimize.least_squares(
             self.z,
-            x0,
+            self.inside(u0),
             jac=lambda u, *_: self.jacobian(u),
             bounds=(self.lo, self.hi),
             x_scale=self.steps,
@@ -239,7 +254,11 @@ class _Problem:
         """The best point of the coarse grid over every parameter; the values of the
         earlier fits `around` (fits of some of the parameters) join their grids. (A
         narrower grid around them is not enough: the thresholds have several local minima
-        in k_v.) A pair of effects fitted singly before starts from `pair_grid` instead."""
+        in k_v.) A pair of effects fitted singly before starts from `pair_grid` instead.
+        The grid is ranked on coarse thresholds (full ones where known): its points lie
+        many sd apart in chi2, and each coarse threshold is within a fifth of an sd or so
+        (`predict.COARSE_HALVINGS`); the chosen start, and where `solve` starts from it,
+        then get full ones, in one request, each guessed from the start's coarse ones."""
         fitted: dict[str, list[float]] = {}
         for f in around:
             for key, u in zip(f.values, f.u, strict=True):
@@ -249,8 +268,10 @@ class _Problem:
         else:
             axes = [tuple(p.grid) + tuple(fitted.get(p.key, ())) for p in self.params]
             grid = [np.array(u) for u in itertools.product(*axes)]
-        zs = self.residuals(grid)
-        return grid[int(np.argsort([np.sum(z**2) for z in zs])[0])]
+        zs = self.residuals(grid, coarse=True)
+        start = grid[int(np.argmin([np.sum(z**2) for z in zs]))]  # (ties: the first)
+        self.residuals([self.inside(start), start])
+        return start
 
     def is_pair(self, around: Sequence[Fit]) -> bool:
         """Whether this fit is a pair of effects that `around` fitted singly (it starts

@@ -13,7 +13,10 @@ the engine is deterministic, and every request goes to it in blocks of the same 
 (`predict.BLOCK`), where a design's threshold does not depend on its batch-mates (tested).
 A condition's first request may carry a guess of its threshold (`thresholds_of`'s
 `hints`); where the climb is not monotone in the torque the threshold can depend on it, and
-the memo keeps the first answer, so a run stays deterministic.
+the memo keeps the first answer, so a run stays deterministic. A request may ask for
+coarse thresholds (`thresholds_of`'s `coarse`: what ranks a fit's start grid): the memo
+answers them from the full answers where it has those, and keeps the coarse ones apart,
+so a full request never gets a coarse answer.
 """
 
 from __future__ import annotations
@@ -26,18 +29,22 @@ from typing import Generic, Protocol, TypeVar
 import numpy as np
 
 from ..engine.settings import SolverSettings
-from .predict import FIT_SETTINGS, Condition, thresholds_of
+from .predict import FIT_SETTINGS, Condition, searched_coarsely, thresholds_of
 
 T = TypeVar("T")
 
 
 class Ask(Protocol):
     """What a task gets to ask for thresholds: conditions (and, optionally, a guess of
-    each one's threshold [N m], NaN: none, `thresholds_of`'s `hints`) -> thresholds [N m].
-    An `Ask` given to `fit` or `Lockstep` must take the guesses (a fit passes them)."""
+    each one's threshold [N m], NaN: none, `thresholds_of`'s `hints`; and whether each
+    may be coarse, `thresholds_of`'s `coarse`) -> thresholds [N m]. An `Ask` given to
+    `fit` or `Lockstep` must take both (a fit passes them)."""
 
     def __call__(
-        self, conds: Sequence[Condition], hints: np.ndarray | None = None
+        self,
+        conds: Sequence[Condition],
+        hints: np.ndarray | None = None,
+        coarse: np.ndarray | None = None,
     ) -> np.ndarray: ...
 
 
@@ -50,6 +57,15 @@ def _hints(conds: Sequence[Condition], hints: np.ndarray | None) -> np.ndarray:
     return hints
 
 
+def _coarse(conds: Sequence[Condition], coarse: np.ndarray | None) -> np.ndarray:
+    if coarse is None:
+        return np.zeros(len(conds), bool)
+    coarse = np.asarray(coarse, dtype=bool)
+    if coarse.shape != (len(conds),):
+        raise ValueError(f"{coarse.shape} coarse flags for {len(conds)} conditions")
+    return coarse
+
+
 def _key(c: Condition) -> Hashable:
     rate = c.ramp_rate_Nm_s
     return (c.cart, c.step_height_m, c.input, None if math.isnan(rate) else rate)
@@ -57,27 +73,56 @@ def _key(c: Condition) -> Hashable:
 
 class Memo:
     """An `Ask` that computes each distinct condition once: the first time it is asked
-    for, in one `thresholds_of` batch with the others then new; later, from memory."""
+    for, in one `thresholds_of` batch with the others then new; later, from memory. A
+    coarse request is answered with the full threshold where one is known (or where the
+    engine would search it in full anyway, `searched_coarsely`: a ramp, the friction
+    model); coarse thresholds are kept apart and never answer a full request."""
 
     def __init__(self, settings: SolverSettings = FIT_SETTINGS):
         self.settings = settings
         self._known: dict[Hashable, float] = {}
-        self.computed = 0  # conditions sent to the engine
+        self._rough: dict[Hashable, float] = {}
+        self.computed = 0  # conditions sent to the engine (full or coarse)
 
-    def __call__(self, conds: Sequence[Condition], hints: np.ndarray | None = None) -> np.ndarray:
+    def __call__(
+        self,
+        conds: Sequence[Condition],
+        hints: np.ndarray | None = None,
+        coarse: np.ndarray | None = None,
+    ) -> np.ndarray:
         keys = [_key(c) for c in conds]
         guess = _hints(conds, hints)
-        new: dict[Hashable, tuple[Condition, float]] = {}
-        for k, c, g in zip(keys, conds, guess, strict=True):
-            if k not in self._known and k not in new:
-                new[k] = (c, g)
+        asked = _coarse(conds, coarse)
+        rough = np.array(
+            [
+                bool(a) and searched_coarsely(c, self.settings)
+                for a, c in zip(asked, conds, strict=True)
+            ],
+            bool,
+        )
+        new: dict[tuple[Hashable, bool], tuple[Condition, float]] = {}
+        for k, c, g, r in zip(keys, conds, guess, rough, strict=True):
+            if k not in self._known and not (r and k in self._rough) and (k, r) not in new:
+                new[k, bool(r)] = (c, g)
+        # (a condition asked for in full too is not also searched coarsely)
+        new = {(k, r): v for (k, r), v in new.items() if not (r and (k, False) in new)}
         if new:
             sims = thresholds_of(
-                [c for c, _ in new.values()], self.settings, hints=[g for _, g in new.values()]
+                [c for c, _ in new.values()],
+                self.settings,
+                hints=[g for _, g in new.values()],
+                coarse=[r for _, r in new],
             )
-            self._known.update(zip(new, sims.tolist(), strict=True))
+            for (k, r), sim in zip(new, sims.tolist(), strict=True):
+                (self._rough if r else self._known)[k] = sim
             self.computed += len(new)
-        return np.array([self._known[k] for k in keys], dtype=float)
+        return np.array(
+            [
+                self._known[k] if k in self._known or not r else self._rough[k]
+                for k, r in zip(keys, rough, strict=True)
+            ],
+            dtype=float,
+        )
 
 
 class EngineAsk:
@@ -86,8 +131,13 @@ class EngineAsk:
     def __init__(self, settings: SolverSettings):
         self.settings = settings
 
-    def __call__(self, conds: Sequence[Condition], hints: np.ndarray | None = None) -> np.ndarray:
-        return thresholds_of(conds, self.settings, hints=hints)
+    def __call__(
+        self,
+        conds: Sequence[Condition],
+        hints: np.ndarray | None = None,
+        coarse: np.ndarray | None = None,
+    ) -> np.ndarray:
+        return thresholds_of(conds, self.settings, hints=hints, coarse=coarse)
 
 
 class Lockstep(Generic[T]):
@@ -101,7 +151,7 @@ class Lockstep(Generic[T]):
         self._engine: Ask = ask if ask is not None else EngineAsk(settings)
         self._cv = threading.Condition()
         self._live = 0
-        self._pending: dict[int, tuple[Sequence[Condition], np.ndarray]] = {}
+        self._pending: dict[int, tuple[Sequence[Condition], np.ndarray, np.ndarray]] = {}
         self._answers: dict[int, np.ndarray | BaseException] = {}
         self._round = 0
         self.rounds = 0  # batched requests made (for reports and benchmarks)
@@ -116,7 +166,9 @@ class Lockstep(Generic[T]):
 
         def body(i: int) -> None:
             try:
-                results[i] = tasks[i](lambda conds, hints=None: self._ask(i, conds, hints))
+                results[i] = tasks[i](
+                    lambda conds, hints=None, coarse=None: self._ask(i, conds, hints, coarse)
+                )
             except BaseException as e:  # re-raised by run, in task order
                 errors[i] = e
             finally:
@@ -132,14 +184,25 @@ class Lockstep(Generic[T]):
                 raise e
         return results  # type: ignore[return-value]
 
-    def _direct(self, conds: Sequence[Condition], hints: np.ndarray | None = None) -> np.ndarray:
+    def _direct(
+        self,
+        conds: Sequence[Condition],
+        hints: np.ndarray | None = None,
+        coarse: np.ndarray | None = None,
+    ) -> np.ndarray:
         self.rounds += 1
         self.designs += len(conds)
-        return self._engine(conds, hints)
+        return self._engine(conds, hints, coarse)
 
-    def _ask(self, i: int, conds: Sequence[Condition], hints: np.ndarray | None) -> np.ndarray:
+    def _ask(
+        self,
+        i: int,
+        conds: Sequence[Condition],
+        hints: np.ndarray | None,
+        coarse: np.ndarray | None,
+    ) -> np.ndarray:
         with self._cv:
-            self._pending[i] = (conds, _hints(conds, hints))
+            self._pending[i] = (conds, _hints(conds, hints), _coarse(conds, coarse))
             mine = self._round
             if len(self._pending) == self._live:
                 self._flush()
@@ -162,8 +225,9 @@ class Lockstep(Generic[T]):
         order = sorted(self._pending)
         batch = [c for i in order for c in self._pending[i][0]]
         hints = np.concatenate([self._pending[i][1] for i in order])
+        coarse = np.concatenate([self._pending[i][2] for i in order])
         try:
-            sims: np.ndarray | BaseException = self._direct(batch, hints)
+            sims: np.ndarray | BaseException = self._direct(batch, hints, coarse)
         except BaseException as e:  # every task of the round gets it
             sims = e
         start = 0
