@@ -2,6 +2,8 @@
 functions are module-level jits (shared by every test in the session) and the costly
 results are session fixtures computed once."""
 
+from pathlib import Path
+
 import jax
 import pytest
 
@@ -36,3 +38,47 @@ def groups(cart):
 def min_torques(groups):
     """Minimum step torque (non-dimensional Threshold) at both Table II heights."""
     return {h: ndsweep.min_climb_torque_jit(p) for h, p in groups.items()}
+
+
+# Linux caps the memory mappings of one process (`vm.max_map_count`, 65530 here), and XLA's
+# CPU backend maps memory for every executable it keeps. The whole suite in one process
+# compiles enough programs to reach that cap, and the next compile then fails inside
+# XLA, where the C++ exception crashes the process (a segfault in the unwinder). So after
+# each test module, once the process holds more than half the cap, the compiled programs
+# are released; the next module that needs one reloads it from the stored modules and the
+# compilation cache. The peak is printed at the end of the run.
+_MAPS = Path("/proc/self/maps")
+_MAX_MAPS = Path("/proc/sys/vm/max_map_count")
+_peak = {"maps": 0, "growth": 0, "releases": 0}
+
+
+def _mappings() -> int:
+    with _MAPS.open("rb") as f:
+        return sum(1 for _ in f)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_near_the_mapping_cap():
+    if not (_MAPS.exists() and _MAX_MAPS.exists()):
+        yield
+        return
+    before = _mappings()
+    yield
+    count = _mappings()
+    _peak["maps"] = max(_peak["maps"], count)
+    _peak["growth"] = max(_peak["growth"], count - before)
+    if count > int(_MAX_MAPS.read_text()) // 2:
+        from ndsweep.engine import stored
+
+        stored.clear(stored=False)
+        jax.clear_caches()
+        _peak["releases"] += 1
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _peak["maps"]:
+        terminalreporter.write_line(
+            f"memory mappings: peak {_peak['maps']} after a module, at most "
+            f"{_peak['growth']} added by one module (cap {int(_MAX_MAPS.read_text())}); "
+            f"compiled programs released {_peak['releases']} times"
+        )
