@@ -41,12 +41,13 @@ def min_torques(groups):
 
 
 # Linux caps the memory mappings of one process (`vm.max_map_count`, 65530 here), and XLA's
-# CPU backend maps memory for every executable it keeps. The whole suite in one process
-# compiles enough programs to reach that cap, and the next compile then fails inside
-# XLA, where the C++ exception crashes the process (a segfault in the unwinder). So after
-# each test module, once the process holds more than half the cap, the compiled programs
-# are released; the next module that needs one reloads it from the stored modules and the
-# compilation cache. The peak is printed at the end of the run.
+# CPU backend maps memory for every executable it keeps (about 20 mappings each). The whole
+# suite in one process compiles enough programs to reach that cap, and the next compile
+# then fails inside XLA, where the C++ exception crashes the process (a segfault in the
+# unwinder). So after each test, once the process holds more than half the cap, the
+# compiled programs are released (one test adds at most a few thousand mappings, a whole
+# module up to 26,000); the next test that needs one loads it again from the stored modules
+# and the compilation cache. The peak is printed at the end of the run.
 _MAPS = Path("/proc/self/maps")
 _MAX_MAPS = Path("/proc/sys/vm/max_map_count")
 _peak = {"maps": 0, "growth": 0, "releases": 0}
@@ -57,7 +58,7 @@ def _mappings() -> int:
         return sum(1 for _ in f)
 
 
-@pytest.fixture(autouse=True, scope="module")
+@pytest.fixture(autouse=True)
 def _release_compiled_near_the_mapping_cap():
     if not (_MAPS.exists() and _MAX_MAPS.exists()):
         yield
@@ -78,7 +79,7 @@ def _release_compiled_near_the_mapping_cap():
 def pytest_terminal_summary(terminalreporter):
     if _peak["maps"]:
         terminalreporter.write_line(
-            f"memory mappings: peak {_peak['maps']} after a module, at most "
-            f"{_peak['growth']} added by one module (cap {int(_MAX_MAPS.read_text())}); "
+            f"memory mappings: peak {_peak['maps']} after a test, at most "
+            f"{_peak['growth']} added by one test (cap {int(_MAX_MAPS.read_text())}); "
             f"compiled programs released {_peak['releases']} times"
         )
