@@ -46,8 +46,8 @@ def min_torques(groups):
 # then fails inside XLA, where the C++ exception crashes the process (a segfault in the
 # unwinder). So after each test, once the process holds more than half the cap, the
 # compiled programs are released (on a clean clone one test added at most 13,200
-# mappings, a whole module up to 25,700); the next test that needs one loads it again
-# from the stored modules and the compilation cache. The peak is printed at the end.
+# mappings, not counting fixtures of wider scope); the next test that needs one loads it
+# again from the stored modules and the compilation cache. The peak is printed at the end.
 _MAPS = Path("/proc/self/maps")
 _MAX_MAPS = Path("/proc/sys/vm/max_map_count")
 _peak = {"maps": 0, "growth": 0, "releases": 0}
