@@ -48,8 +48,11 @@ bench: $(BENCH_STAMP)
 bench-discover: $(STAMP)
 	$(PY) -m benchmarks.bench_discover
 
+# The suite on pytest-xdist, one worker per core, each test file on one worker (its
+# module fixtures and compiled programs stay together); PYTEST_ARGS= runs one process.
+PYTEST_ARGS ?= -n auto --dist loadfile
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 # Lint and type-check (CI runs this before the tests).
 lint: $(STAMP)

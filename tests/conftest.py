@@ -2,6 +2,7 @@
 functions are module-level jits (shared by every test in the session) and the costly
 results are session fixtures computed once."""
 
+import os
 from pathlib import Path
 
 import jax
@@ -12,8 +13,17 @@ import ndsweep
 from .helpers import H_HIGH, H_LOW, PAPER_CART, ROOT
 
 # The suite keeps its compilation cache inside the checkout (git-ignored): a fresh clone,
-# like CI's, starts cold, and the user's own cache is left alone.
-ndsweep.configure(compile_cache=ROOT / ".jax_cache")
+# like CI's, starts cold, and the user's own cache is left alone. `make test` runs it on
+# pytest-xdist workers, one per core (`-n 2 --dist loadfile`): each worker's sweeps then
+# use one device, so that the two workers do not share the cores (while one compiles, on
+# one core, the other computes). The process still has a CPU device per core, for the
+# tests that split a block over two; results are the same, bit for bit, either way.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+ndsweep.configure(
+    compile_cache=ROOT / ".jax_cache",
+    cpu_devices=os.cpu_count() or 1,
+    devices=1 if _WORKER else None,
+)
 # Strict dtype promotion: no silent mixing of dtypes sneaks into the engine.
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
@@ -76,10 +86,26 @@ def _release_compiled_near_the_mapping_cap():
         _peak["releases"] += 1
 
 
+def pytest_sessionfinish(session):
+    # a pytest-xdist worker hands its counts to the controller, which prints them
+    out = getattr(session.config, "workeroutput", None)
+    if out is not None:
+        out["mappings"] = dict(_peak)
+
+
+@pytest.hookimpl(optionalhook=True)  # a pytest-xdist hook
+def pytest_testnodedown(node, error):
+    seen = getattr(node, "workeroutput", {}).get("mappings")
+    if seen:
+        _peak["maps"] = max(_peak["maps"], seen["maps"])
+        _peak["growth"] = max(_peak["growth"], seen["growth"])
+        _peak["releases"] += seen["releases"]
+
+
 def pytest_terminal_summary(terminalreporter):
     if _peak["maps"]:
         terminalreporter.write_line(
-            f"memory mappings: peak {_peak['maps']} after a test, at most "
+            f"memory mappings: peak {_peak['maps']} after a test (in one process), at most "
             f"{_peak['growth']} added by one test (cap {int(_MAX_MAPS.read_text())}); "
             f"compiled programs released {_peak['releases']} times"
         )

@@ -270,10 +270,13 @@ def test_one_device_gives_the_frame_of_two(study_files, local, tmp_path):
     index = np.arange(0, study.n_points, 11)  # 12 designs: mu_c 0.8, 1.2, inf; h/r ...
     p = study.groups_at(study.points(index), index.size)
     applied = configuration()
-    assert applied is not None and len(ndsweep.config.sweep_devices()) == 2
-    friction_two = step_thresholds(p, study.settings, study.thresholds, block=80)
-    two = run_study(f, None, progress=False)
+    assert applied is not None
     try:
+        # (the suite's own setting may be one device: a worker of `make test` on each core)
+        configure(**{**applied, "devices": 2})
+        assert len(ndsweep.config.sweep_devices()) == 2
+        friction_two = step_thresholds(p, study.settings, study.thresholds, block=80)
+        two = run_study(f, None, progress=False)
         configure(**{**applied, "devices": 1})
         assert len(ndsweep.config.sweep_devices()) == 1
         one = run_study(f, None, progress=False)

@@ -291,18 +291,18 @@ def test_quasi_static_rigid_limit(wheel_cart):
     assert STATUS_NAMES[int(below.status)] == "slips"
 
 
-def _run_from(p, y, corner_on, horizon, torque=0.0):
-    """Run the friction model from a given state, in floor contact, the modes chosen by the
-    engine (the engine's own loop)."""
+@jax.jit
+def _run_from_state(p, y, corner_on, horizon, torque):
+    """`_run_from`, as one program shared by every call (the groups, the state, the horizon
+    and the torque are its arguments, not constants baked into a program of their own)."""
     from ndsweep.engine.integrate import _settle
 
     ti = step_input(torque)
     s = initial_state(p, ti, FRICTION)
     on = jnp.array(True)
     y, corner, floor_mode, mask, lost = _settle(
-        jnp.asarray(y), p, jnp.asarray(torque), on, jnp.array(corner_on), jnp.array(False),
-        FRICTION.contact_hysteresis,
-    )  # fmt: skip
+        y, p, torque, on, corner_on, jnp.array(False), FRICTION.contact_hysteresis
+    )
     s = dataclasses.replace(
         s,
         y=y,
@@ -314,10 +314,20 @@ def _run_from(p, y, corner_on, horizon, torque=0.0):
         done=jnp.array(False),
         restart=jnp.array(True),
     )
-    step = jax.jit(lambda s: advance(s, p, ti, horizon, FRICTION, False)[0])
-    while not bool(s.done):
-        s = step(s)
+    s = jax.lax.while_loop(
+        lambda s: ~s.done, lambda s: advance(s, p, ti, horizon, FRICTION, False)[0], s
+    )
     return final_result(s, p)
+
+
+def _run_from(p, y, corner_on, horizon, torque=0.0):
+    """Run the friction model from a given state, in floor contact, the modes chosen by the
+    engine (the engine's own loop)."""
+    f64 = jnp.float64
+    return _run_from_state(
+        p, jnp.asarray(y, f64), jnp.array(corner_on), jnp.asarray(horizon, f64),
+        jnp.asarray(torque, f64),
+    )  # fmt: skip
 
 
 def _spun_wheel(cart, w0):
@@ -470,6 +480,12 @@ def _lagrange_accelerations(y, p, torque, floor_on, corner_on, F_T, F_x):
     return jnp.linalg.solve(mass, rhs)
 
 
+# one compiled program each, shared by every mode below (eager, each case's hundreds of
+# small operations compile one by one)
+_dynamics_jit = jax.jit(fm.contact_dynamics)
+_lagrange_jit = jax.jit(_lagrange_accelerations)
+
+
 def _tread_acceleration(y, p, acc):
     """The rate of the floor tread point's x velocity, d/dt (F_dot + omega x (P - F))_x,
     by autodiff along (q_dot, q_ddot), with P the contact point below F."""
@@ -509,10 +525,8 @@ def test_closed_form_equals_autodiff_lagrangian(wheel_cart, corner, floor, on):
     y = jnp.concatenate([jnp.stack([q0[0], c, thd, cd, om]), jnp.zeros(6)])
     floor_on = jnp.array(on)
     torque = 0.05
-    dyn = fm.contact_dynamics(y, p, torque, floor_on, jnp.array(corner), jnp.array(floor))
-    lagrange = _lagrange_accelerations(
-        y, p, dyn.drive, floor_on, corner != fm.CORNER_OFF, dyn.F_T, dyn.F_x
-    )
+    dyn = _dynamics_jit(y, p, torque, floor_on, jnp.array(corner), jnp.array(floor))
+    lagrange = _lagrange_jit(y, p, dyn.drive, floor_on, corner != fm.CORNER_OFF, dyn.F_T, dyn.F_x)
     np.testing.assert_allclose(np.asarray(dyn.acc), np.asarray(lagrange), rtol=1e-10, atol=1e-10)
     if corner == fm.CORNER_STICK:
         assert abs(float(dyn.acc[0] - dyn.acc[2])) < 1e-12  # omega' = theta''

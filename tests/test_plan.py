@@ -338,7 +338,7 @@ def test_a_coarse_search_brackets_the_full_threshold(cart):
     the full one (exactly nested), is 2**COARSE_HALVINGS of the full search's spacings
     wide, and `thresholds_of` gives its midpoint, within half that width of the full
     threshold; a ramp's threshold is the same either way."""
-    from ndsweep.calibration.predict import COARSE_HALVINGS, FIT_SETTINGS, coarse_search
+    from ndsweep.calibration.predict import BLOCK, COARSE_HALVINGS, FIT_SETTINGS, coarse_search
     from ndsweep.engine.batch import step_thresholds
     from ndsweep.engine.settings import ThresholdSettings
     from ndsweep.model.cart import batch_groups, group_values
@@ -350,8 +350,9 @@ def test_a_coarse_search_brackets_the_full_threshold(cart):
     rough_s = coarse_search(full_s)
     assert rough_s.iterations == full_s.iterations - COARSE_HALVINGS
     p = batch_groups([group_values(c, h) for c in carts for h in heights])
-    full = step_thresholds(p, FIT_SETTINGS, full_s)
-    rough = step_thresholds(p, FIT_SETTINGS, rough_s)
+    # (discover's block: the programs its fits use, not two more of their own)
+    full = step_thresholds(p, FIT_SETTINGS, full_s, block=BLOCK)
+    rough = step_thresholds(p, FIT_SETTINGS, rough_s, block=BLOCK)
     assert np.isfinite(full.torque).all()
     assert np.all(rough.lower <= full.lower) and np.all(full.torque <= rough.torque)
     span = np.asarray(full_s.bracket * static_torque(p.h_r, p.b_r, p.cx_b) - p.preload_mgb)
