@@ -14,8 +14,8 @@ from .helpers import H_HIGH, H_LOW, PAPER_CART, ROOT
 
 # The suite keeps its compilation cache inside the checkout (git-ignored): a fresh clone,
 # like CI's, starts cold, and the user's own cache is left alone. `make test` runs it on
-# pytest-xdist workers, one per core (`-n 2 --dist loadfile`): each worker's sweeps then
-# use one device, so that the two workers do not share the cores (while one compiles, on
+# pytest-xdist workers, one per core (`-n auto --dist loadfile`): each worker's sweeps
+# then use one device, so that the workers do not share the cores (while one compiles, on
 # one core, the other computes). The process still has a CPU device per core, for the
 # tests that split a block over two; results are the same, bit for bit, either way.
 _WORKER = os.environ.get("PYTEST_XDIST_WORKER")
