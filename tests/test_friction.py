@@ -15,7 +15,7 @@ import pytest
 from scipy.optimize import brentq
 
 import ndsweep
-from ndsweep.engine.integrate import advance, final_result, initial_state
+from ndsweep.engine.integrate import initial_state, run_to_end
 from ndsweep.engine.jitted import min_climb_torque_jit, ramp_threshold_jit, simulate_jit
 from ndsweep.engine.settings import SolverSettings
 from ndsweep.engine.status import STATUS_NAMES
@@ -292,16 +292,17 @@ def test_quasi_static_rigid_limit(wheel_cart):
 
 
 @jax.jit
-def _run_from_state(p, y, corner_on, horizon, torque):
-    """`_run_from`, as one program shared by every call (the groups, the state, the horizon
-    and the torque are its arguments, not constants baked into a program of their own)."""
+def _run_from(p, y, corner_on, horizon, torque=0.0):
+    """Run the friction model from a given state, in floor contact, the modes chosen by the
+    engine (the engine's own loop). One program for every call: the groups, the state, the
+    horizon and the torque are its arguments, not constants baked into a program each."""
     from ndsweep.engine.integrate import _settle
 
     ti = step_input(torque)
     s = initial_state(p, ti, FRICTION)
     on = jnp.array(True)
     y, corner, floor_mode, mask, lost = _settle(
-        y, p, torque, on, corner_on, jnp.array(False), FRICTION.contact_hysteresis
+        jnp.asarray(y), p, torque, on, corner_on, jnp.array(False), FRICTION.contact_hysteresis
     )
     s = dataclasses.replace(
         s,
@@ -314,20 +315,7 @@ def _run_from_state(p, y, corner_on, horizon, torque):
         done=jnp.array(False),
         restart=jnp.array(True),
     )
-    s = jax.lax.while_loop(
-        lambda s: ~s.done, lambda s: advance(s, p, ti, horizon, FRICTION, False)[0], s
-    )
-    return final_result(s, p)
-
-
-def _run_from(p, y, corner_on, horizon, torque=0.0):
-    """Run the friction model from a given state, in floor contact, the modes chosen by the
-    engine (the engine's own loop)."""
-    f64 = jnp.float64
-    return _run_from_state(
-        p, jnp.asarray(y, f64), jnp.array(corner_on), jnp.asarray(horizon, f64),
-        jnp.asarray(torque, f64),
-    )  # fmt: skip
+    return run_to_end(s, p, ti, horizon, FRICTION)
 
 
 def _spun_wheel(cart, w0):

@@ -806,10 +806,21 @@ def simulate(
 
     Pure and traceable: wrap in `jax.jit` / `jax.vmap` (see `ndsweep.engine.jitted.simulate_jit`).
     """
-    s0 = initial_state(p, torque_input, settings)
+    return run_to_end(initial_state(p, torque_input, settings), p, torque_input, horizon, settings)
+
+
+def run_to_end(
+    s: _State,
+    p: Groups,
+    torque_input: Callable,
+    horizon: Scalar,
+    settings: SolverSettings = SolverSettings(),
+) -> RunResult:
+    """`simulate`'s loop from the run state `s` (e.g. one set up by hand from a given state):
+    advance it until the run ends, and return its result. Pure and traceable."""
     s = jax.lax.while_loop(
         lambda s: ~s.done,
         lambda s: advance(s, p, torque_input, horizon, settings, False)[0],
-        s0,
+        s,
     )
     return final_result(s, p)
