@@ -371,6 +371,44 @@ def test_a_coarse_search_brackets_the_full_threshold(cart):
     np.testing.assert_array_equal(thresholds_of(conds, coarse=mixed), np.where(mixed, mid, exact))
 
 
+def test_discovery_step_cap_gives_the_thresholds_of_a_finer_one(cart):
+    """Discovery's settings cap the step at 0.2 of the shortest period (the studies: 0.1):
+    against a cap four times finer (0.05), step thresholds stay within one bisection
+    spacing (the same but at designs whose climb is not monotone near the threshold) and
+    ramp thresholds within 1e-6 N m, with drive friction and a motor lag, at several
+    step heights and floor stiffnesses."""
+    import dataclasses
+
+    from ndsweep.calibration.predict import FIT_SETTINGS
+    from ndsweep.model.cart import group_values
+    from ndsweep.model.static import static_torque
+
+    assert FIT_SETTINGS.dtmax_fraction == 0.2
+    finer = dataclasses.replace(FIT_SETTINGS, dtmax_fraction=0.05)
+    carts = [
+        cart,
+        cart.replace(k_vertical=2.5 * cart.k_vertical),
+        cart.replace(friction_torque=0.3, motor_lag=0.12),
+    ]
+    conds = [Condition(c, h, "step") for c in carts for h in (0.006, 0.012, 0.02)]
+    conds += [Condition(c, h, "ramp", r) for c in carts for h in (0.008, 0.016) for r in (1, 3)]
+    got, ref = thresholds_of(conds), thresholds_of(conds, finer)
+    assert np.isfinite(ref).all()
+    steps = np.array([c.input == "step" for c in conds])
+    search = ndsweep.ThresholdSettings()
+    spacing = []
+    for c in conds[: int(steps.sum())]:
+        g = group_values(c.cart, c.step_height_m)
+        top = search.bracket * float(static_torque(g["h_r"], g["b_r"], g["cx_b"]))
+        spacing.append(
+            c.cart.units.to_si((top - g["preload_mgb"]) / 2**search.iterations, "torque")
+        )
+    diff = np.abs(got - ref)
+    assert np.all(diff[steps] <= 1.001 * np.array(spacing))
+    assert np.sum(diff[steps] > 0) <= 1
+    assert np.all(diff[~steps] <= 1e-6)
+
+
 def test_a_memo_keeps_coarse_thresholds_apart(cart):
     """A coarse request is searched coarsely once (a ramp and a friction-model design in
     full); a full request for the same conditions then gets the full thresholds (never the

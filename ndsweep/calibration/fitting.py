@@ -33,6 +33,12 @@ from .predict import FIT_SETTINGS, conditions
 #: campaigns measured.
 NFEV = 10
 PAIR_NFEV = 7
+#: A polish ends once an accepted step lowers chi2 by less than this fraction of it
+#: (scipy's ftol): 0.013 at the noise level of a 16-row campaign (chi2 ~ 13), far below
+#: the margins of every decision (4 and 10 in the criterion); a fit far from the noise
+#: (chi2 in the hundreds) stops within a fraction of a unit, which no decision can feel.
+#: (scipy's default, 1e-8, let fits spend up to five more Jacobians moving chi2 by 0.1.)
+FTOL = 1e-3
 
 MISS_Z = 50.0  # the residual of a row that does not climb within the bracket
 #: A point's step searches start around the thresholds of the nearest point already known
@@ -247,6 +253,7 @@ class _Problem:
             bounds=(self.lo, self.hi),
             x_scale=self.steps,
             max_nfev=nfev,
+            ftol=FTOL,
             method="trf",
         )
 
