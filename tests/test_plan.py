@@ -376,7 +376,9 @@ def test_discovery_step_cap_gives_the_thresholds_of_a_finer_one(cart):
     against a cap four times finer (0.05), step thresholds stay within one bisection
     spacing (the same but at designs whose climb is not monotone near the threshold) and
     ramp thresholds within 1e-6 N m, with drive friction and a motor lag, at several
-    step heights and floor stiffnesses."""
+    step heights and floor stiffnesses. (It guards that the thresholds do not depend on
+    the cap; on these conditions even a cap of 1.0 moved them by at most 1.1e-6 N m, so it
+    would not catch a cap somewhat too wide, docs/model.md.)"""
     import dataclasses
 
     from ndsweep.calibration.predict import FIT_SETTINGS
@@ -397,7 +399,7 @@ def test_discovery_step_cap_gives_the_thresholds_of_a_finer_one(cart):
     steps = np.array([c.input == "step" for c in conds])
     search = ndsweep.ThresholdSettings()
     spacing = []
-    for c in conds[: int(steps.sum())]:
+    for c in [c for c in conds if c.input == "step"]:
         g = group_values(c.cart, c.step_height_m)
         top = search.bracket * float(static_torque(g["h_r"], g["b_r"], g["cx_b"]))
         spacing.append(
@@ -573,7 +575,8 @@ def test_the_proposed_experiment_settles_an_ambiguous_campaign(cart, hidden):
 def _check_prediction(rep, e):
     """A proposal's predicted thresholds, and its separation, from independent paths: the
     single-design search (`min_climb_torque_jit`/`ramp_threshold_jit`) for each leader's
-    fitted cart, and the separation's formula."""
+    fitted cart, at the studies' step cap (0.1, not the fits' 0.2), and the separation's
+    formula."""
     fits = {f["name"]: f for f in [rep.baseline, *rep.candidates, *rep.pairs]}
     for name in rep.leaders:
         values = {k: v["value"] for k, v in fits[name]["parameters"].items()}

@@ -34,9 +34,10 @@ from .predict import FIT_SETTINGS, conditions
 NFEV = 10
 PAIR_NFEV = 7
 #: A polish ends once an accepted step lowers chi2 by less than this fraction of it
-#: (scipy's ftol): 0.013 at the noise level of a 16-row campaign (chi2 ~ 13), far below
-#: the margins of every decision (4 and 10 in the criterion); a fit far from the noise
-#: (chi2 in the hundreds) stops within a fraction of a unit, which no decision can feel.
+#: (scipy's ftol; it bounds the last step's gain, not the distance to the minimum): 0.013
+#: at the noise level of a 16-row campaign (chi2 ~ 13), far below the margins of every
+#: decision (4 and 10 in the criterion); a fit far from the noise stops on a larger last
+#: gain (0.4 at chi2 400, 4 at chi2 4000, where a model misses by tens of sd per row).
 #: (scipy's default, 1e-8, let fits spend up to five more Jacobians moving chi2 by 0.1.)
 FTOL = 1e-3
 
