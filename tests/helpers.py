@@ -41,6 +41,16 @@ GOOD = dict(
 )
 
 
+def search_span(p, search) -> np.ndarray:
+    """The rolling step search's bracket, top minus base, of each design of the batched
+    groups `p` (over m g b): `search.bracket` times the static torque, less the preload.
+    A full search's final spacing is this over 2**search.iterations."""
+    from ndsweep.model.static import static_torque
+
+    t_static = np.asarray(static_torque(p.h_r, p.b_r, p.cx_b))
+    return search.bracket * t_static - np.asarray(p.preload_mgb)
+
+
 def toml(d: dict) -> str:
     """A cart file's text with the keys of `d`."""
     return "\n".join(f"{k} = {v!r}" if isinstance(v, str) else f"{k} = {v}" for k, v in d.items())

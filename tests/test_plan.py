@@ -29,7 +29,7 @@ from ndsweep.calibration.synthetic import (
 from ndsweep.cli import main
 from ndsweep.model.effects import EFFECTS
 
-from .helpers import PAPER_CART, one_line_error
+from .helpers import PAPER_CART, one_line_error, search_span
 
 
 # ----------------------------------------------------------------------------- pure logic
@@ -342,7 +342,6 @@ def test_a_coarse_search_brackets_the_full_threshold(cart):
     from ndsweep.engine.batch import step_thresholds
     from ndsweep.engine.settings import ThresholdSettings
     from ndsweep.model.cart import batch_groups, group_values
-    from ndsweep.model.static import static_torque
 
     heights = [0.006, 0.012, 0.02]
     carts = [cart, cart.replace(k_vertical=2.5 * cart.k_vertical)]
@@ -355,7 +354,7 @@ def test_a_coarse_search_brackets_the_full_threshold(cart):
     rough = step_thresholds(p, FIT_SETTINGS, rough_s, block=BLOCK)
     assert np.isfinite(full.torque).all()
     assert np.all(rough.lower <= full.lower) and np.all(full.torque <= rough.torque)
-    span = np.asarray(full_s.bracket * static_torque(p.h_r, p.b_r, p.cx_b) - p.preload_mgb)
+    span = search_span(p, full_s)
     np.testing.assert_allclose(rough.torque - rough.lower, span / 2.0**rough_s.iterations)
     np.testing.assert_allclose(full.torque - full.lower, span / 2.0**full_s.iterations)
     conds = [Condition(c, h, "step") for c in carts for h in heights]
@@ -382,8 +381,7 @@ def test_discovery_step_cap_gives_the_thresholds_of_a_finer_one(cart):
     import dataclasses
 
     from ndsweep.calibration.predict import FIT_SETTINGS
-    from ndsweep.model.cart import group_values
-    from ndsweep.model.static import static_torque
+    from ndsweep.model.cart import batch_groups, group_values
 
     assert FIT_SETTINGS.dtmax_fraction == 0.2
     finer = dataclasses.replace(FIT_SETTINGS, dtmax_fraction=0.05)
@@ -398,15 +396,12 @@ def test_discovery_step_cap_gives_the_thresholds_of_a_finer_one(cart):
     assert np.isfinite(ref).all()
     steps = np.array([c.input == "step" for c in conds])
     search = ndsweep.ThresholdSettings()
-    spacing = []
-    for c in [c for c in conds if c.input == "step"]:
-        g = group_values(c.cart, c.step_height_m)
-        top = search.bracket * float(static_torque(g["h_r"], g["b_r"], g["cx_b"]))
-        spacing.append(
-            c.cart.units.to_si((top - g["preload_mgb"]) / 2**search.iterations, "torque")
-        )
+    stepped = [c for c in conds if c.input == "step"]
+    p = batch_groups([group_values(c.cart, c.step_height_m) for c in stepped])
+    to_si = np.array([c.cart.units.to_si(1.0, "torque") for c in stepped])
+    spacing = search_span(p, search) / 2**search.iterations * to_si
     diff = np.abs(got - ref)
-    assert np.all(diff[steps] <= 1.001 * np.array(spacing))
+    assert np.all(diff[steps] <= 1.001 * spacing)
     assert np.sum(diff[steps] > 0) <= 1
     assert np.all(diff[~steps] <= 1e-6)
 

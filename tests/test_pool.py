@@ -11,7 +11,7 @@ import ndsweep
 from ndsweep.engine.batch import ramp_thresholds, stack, step_thresholds
 from ndsweep.model.static import static_torque
 
-from .helpers import PAPER_CART
+from .helpers import PAPER_CART, search_span
 
 SOLVER = ndsweep.SolverSettings(rtol=1e-6, atol=1e-8)
 SEARCH = ndsweep.ThresholdSettings(tol=1e-3)
@@ -182,8 +182,7 @@ def test_hinted_pool_finds_the_plain_thresholds(cart):
     search = ndsweep.ThresholdSettings()
     plain = step_thresholds(p, FIT_SETTINGS, search, block=BLOCK)
     assert np.isfinite(plain.torque).all()
-    t_static = np.asarray(static_torque(p.h_r, p.b_r, p.cx_b))
-    spacing = (search.bracket * t_static - np.asarray(p.preload_mgb)) / 2**search.iterations
+    spacing = search_span(p, search) / 2**search.iterations
     offsets = [0.0, 3.0, -2.5, 300.0, np.nan]
     hints = np.concatenate([plain.torque + o * spacing for o in offsets])
     many = jax.tree.map(lambda x: np.tile(x, len(offsets)), p)

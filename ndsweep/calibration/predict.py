@@ -24,13 +24,10 @@ BLOCK = 256
 #: Solver settings of calibration and discovery: thresholds to ~1e-3 N m, far inside any
 #: measurement's sd, at a looser rtol than the studies' default and twice its step cap
 #: (dtmax_fraction 0.2: a contact phase, half the stiffer spring's period, still spans
-#: 2.5 capped steps). The runs are cap-bound: rtol 1e-5 gave the same thresholds at the
-#: same cost, while the wider cap took a fifth off a discovery run. Against the cap of
-#: 0.05, over the 8740 distinct conditions that three discovery runs asked for, the step
-#: thresholds at 0.2 matched bit for bit in all but 2 of 4274 (at the studies' 0.1, all
-#: but 3; each one bisection spacing off, at designs whose climb is not monotone near the
-#: threshold) and the ramp thresholds within 6e-7 N m (docs/model.md, "Discovery's solver
-#: settings").
+#: 2.5 capped steps). The runs are cap-bound, so the wider cap takes about a fifth off a
+#: discovery run; against a cap four times finer the thresholds are the same, to one
+#: bisection spacing at designs whose climb is not monotone and to 6e-7 N m on ramps
+#: (docs/model.md, "Discovery's solver settings", with the measurement).
 FIT_SETTINGS = SolverSettings(rtol=1e-6, dtmax_fraction=0.2)
 #: A coarse step search (what ranks a fit's start grid) stops this many halvings before
 #: the full one. It tests the same levels as the full search's first ones, so its final
