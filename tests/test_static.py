@@ -82,3 +82,24 @@ def test_rigid_min_friction_closed_form_and_quasi_static_limit(cart):
     np.testing.assert_allclose(before.mu_c, np.abs(1 / np.tan(before.theta)), rtol=1e-2)
     expected = float(ndsweep.rigid_min_friction(p.h_r))
     assert before.mu_c.iloc[0] == pytest.approx(expected, rel=0.01)
+
+
+def test_host_code_gets_numpy_and_the_same_floats_as_a_compiled_program():
+    # Host code (a study's columns, a horizon, `ndsweep torque`) evaluates these in numpy,
+    # compiled code in XLA: a design's static torque must not depend on which did it.
+    import jax
+
+    from ndsweep.model.static import rigid_min_friction
+
+    rng = np.random.default_rng(0)
+    h_r, b_r, cx_b = (
+        rng.uniform(0.01, 0.9, 1000),
+        rng.uniform(0.1, 2.0, 1000),
+        rng.uniform(0.0, 0.9, 1000),
+    )
+    host = static_torque(h_r, b_r, cx_b)
+    assert type(host) is np.ndarray
+    assert np.array_equal(host, np.asarray(jax.jit(static_torque)(h_r, b_r, cx_b)))
+    mu = rigid_min_friction(h_r)
+    assert type(mu) is np.ndarray
+    assert np.array_equal(mu, np.asarray(jax.jit(rigid_min_friction)(h_r)))

@@ -155,6 +155,45 @@ def test_a_stored_program_round_trips_with_its_result_structure(monkeypatch, tmp
     assert f.path_for(x, power=2) != f.path_for(x, power=3)
 
 
+def test_a_loaded_program_runs_on_every_device_of_a_block(monkeypatch, tmp_path):
+    # A block split over two devices compiles the loaded program for both side by side
+    # (`_Loaded.load_on`); each share must come back computed, on its own device, and no
+    # device compiled twice.
+    devices = jax.devices()[:2]
+    if len(devices) < 2:
+        pytest.skip("needs two devices")
+    f = _tiny(monkeypatch, tmp_path)
+    f(jnp.arange(4.0), power=3)  # traced and stored
+    shares = [(jnp.arange(4.0),), (jnp.arange(4.0) + 10.0,)]
+    for fresh in (True, False):  # as just stored, then loaded from its file
+        if not fresh:
+            stored.clear("tiny_test", stored=False)
+        compiled = []
+        monkeypatch.setattr(stored._Loaded, "_compile", _counting(compiled))
+        outs = f.each(shares, devices, power=3)
+        for (x,), out, device in zip(shares, outs, devices, strict=True):
+            assert out["y"].devices() == {device}
+            assert jnp.array_equal(out["y"], x**3)
+        (program,) = [v for k, v in stored._loaded.items() if k[0] == "tiny_test"]
+        assert isinstance(program, stored._Loaded)
+        assert program.devices == {d.id for d in devices}
+        # just stored: device 0 compiles alone first (it writes the compilation cache's
+        # entry), device 1 with its call; loaded from the file: both side by side
+        assert sorted(compiled) == ([0] if fresh else [0, 1])
+        monkeypatch.undo()
+        f = _tiny(monkeypatch, tmp_path)
+
+
+def _counting(compiled):
+    real = stored._Loaded._compile
+
+    def compile_and_count(self, device):
+        compiled.append(device.id)
+        real(self, device)
+
+    return compile_and_count
+
+
 def test_a_cache_that_cannot_be_written_warns_and_runs_on(monkeypatch, tmp_path):
     f = _tiny(monkeypatch, tmp_path)
 

@@ -12,12 +12,24 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..model.groups import Groups
 from ..types import Scalar
 from .results import RunResult, Threshold
 from .settings import SolverSettings, ThresholdSettings
 from .stored import StoredJit
+
+
+def _f64(x: Scalar) -> jax.Array | np.ndarray:
+    """A float64 argument of an entry point: a plain value as numpy (jnp.asarray would
+    compile a conversion on its first use in each process, about 30 ms of a command's
+    start), a JAX array (a tracer too) as it is."""
+    return (
+        jnp.asarray(x, dtype=jnp.float64)
+        if isinstance(x, jax.Array)
+        else np.asarray(x, dtype=np.float64)
+    )
 
 
 def _simulate(
@@ -95,8 +107,7 @@ def simulate_jit(
 ) -> RunResult:
     """`ndsweep.engine.integrate.simulate`, jitted. The horizon goes in as a float64
     array, so a Python float and an array share one compile."""
-    horizon = jnp.asarray(horizon, dtype=jnp.float64)
-    return _STORED["simulate"](p, torque_input, horizon, settings=settings)
+    return _STORED["simulate"](p, torque_input, _f64(horizon), settings=settings)
 
 
 def min_climb_torque_jit(
@@ -111,9 +122,7 @@ def min_climb_torque_jit(
     if horizon is None:
         horizon = thresholds.step_horizon_for(p)
     search = thresholds.search()
-    return _STORED["min_climb_torque"](
-        p, jnp.asarray(horizon), settings=settings, thresholds=search
-    )
+    return _STORED["min_climb_torque"](p, _f64(horizon), settings=settings, thresholds=search)
 
 
 def ramp_threshold_jit(
@@ -129,7 +138,7 @@ def ramp_threshold_jit(
         horizon = thresholds.ramp_horizon_for(p, rate)
     search = thresholds.search()
     return _STORED["ramp_threshold"](
-        p, jnp.asarray(rate), jnp.asarray(horizon), settings=settings, thresholds=search
+        p, _f64(rate), _f64(horizon), settings=settings, thresholds=search
     )
 
 
@@ -148,8 +157,8 @@ def threshold_and_run(
     search = thresholds.search()
     return _STORED["threshold_and_run"](
         p,
-        jnp.asarray(horizon),
-        jnp.asarray(margin, dtype=jnp.float64),
+        _f64(horizon),
+        _f64(margin),
         settings=settings,
         thresholds=search,
     )

@@ -132,19 +132,22 @@ class ThresholdSettings:
         return max(1, math.ceil(math.log2(self.bracket / self.tol)))
 
     def step_horizon_for(self, p: Groups) -> Array:
-        """The horizon of a step input (array shaped like the groups)."""
-        import jax.numpy as jnp
+        """The horizon of a step input (array shaped like the groups; numpy unless the
+        groups are being traced)."""
+        from ..model.static import array_module
 
+        xp = array_module(p.h_r)
         h = self.step_horizon if self.horizon is None else self.horizon
-        return jnp.full(jnp.shape(p.h_r), h, dtype=jnp.float64)
+        return xp.full(xp.shape(p.h_r), h, dtype=xp.float64)
 
     def ramp_horizon_for(self, p: Groups, rate: ArrayLike) -> Array:
-        """The horizon of a ramp input T_pre + rate t (array shaped like the groups)."""
-        import jax.numpy as jnp
+        """The horizon of a ramp input T_pre + rate t (array shaped like the groups; numpy
+        unless the groups or the rate are being traced)."""
+        from ..model.static import array_module, static_torque
 
-        from ..model.static import static_torque
-
+        xp = array_module(p.h_r, p.b_r, p.cx_b, p.preload_mgb, rate)
         if self.horizon is not None:
-            return jnp.full(jnp.shape(p.h_r), self.horizon, dtype=jnp.float64)
+            return xp.full(xp.shape(p.h_r), self.horizon, dtype=xp.float64)
         t_static = static_torque(p.h_r, p.b_r, p.cx_b)
-        return (self.ramp_overshoot * t_static - p.preload_mgb) / rate + self.ramp_settle
+        preload = xp.asarray(p.preload_mgb, dtype=xp.float64)
+        return (self.ramp_overshoot * t_static - preload) / xp.asarray(rate) + self.ramp_settle

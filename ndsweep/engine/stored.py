@@ -33,11 +33,13 @@ import os
 import pickle
 import warnings
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
+from jax.sharding import SingleDeviceSharding
 
 from ..atomic import atomic_write_bytes
 from ..config import configuration
@@ -181,6 +183,8 @@ class StoredJit:
         devices compute side by side. Returns the results (on their devices)."""
         key, tree, first = self._key(shares[0], static)
         run = self._run(key, tree, first, static)
+        if isinstance(run, _Loaded):
+            run.load_on(devices)
         outs = []
         for share, device in zip(shares, devices, strict=True):
             leaves = first if share is shares[0] else [_as_array(x) for x in jax.tree.leaves(share)]
@@ -202,8 +206,7 @@ class StoredJit:
             loaded = self._load(path)
             if loaded is not None:
                 exported, out_tree = loaded
-                call = jax.jit(exported.call)
-                return lambda xs: out_tree.unflatten(call(*xs))
+                return _Loaded(exported, out_tree)
         for module in self.needs:
             importlib.import_module(module)
         out_trees: list = []
@@ -240,9 +243,9 @@ class StoredJit:
                 stacklevel=4,
             )
         # The process that stores a module runs it the way a later one will, so that both
-        # compile the same program and share the compilation cache's entry.
-        call = jax.jit(exported.call)
-        return lambda xs: out_tree.unflatten(call(*xs))
+        # compile the same program and share the compilation cache's entry; it also
+        # compiles it for the other devices of a block side by side.
+        return _Loaded(exported, out_tree, fresh=True)
 
     def _load(self, path: Path) -> tuple | None:
         try:
@@ -270,6 +273,48 @@ class StoredJit:
                 pass
             return None
         return exported, out_tree
+
+
+class _Loaded:
+    """A stored program loaded in this process: its module, jitted, which compiles (in
+    fact reads its executable from the compilation cache) once per device it runs on."""
+
+    def __init__(self, exported: Any, out_tree: Any, fresh: bool = False):
+        self.call = jax.jit(exported.call)
+        self.out_tree = out_tree
+        self.in_avals = exported.in_avals
+        # Just exported by this process: its first compile is a real one, which writes the
+        # compilation cache's entry; the other devices then read it (not all compile it).
+        self.fresh = fresh
+        self.devices: set[int] = set()  # the ids of those it has been compiled for
+
+    def __call__(self, xs: list) -> Any:
+        return self.out_tree.unflatten(self.call(*xs))
+
+    def load_on(self, devices: list) -> None:
+        """Compile for each of `devices` not done yet, side by side: reading an executable
+        from the compilation cache takes 0.3 to 0.5 s a device here, most of it outside
+        Python's lock, and a block split over two devices would otherwise wait for one
+        read after the other. (A compile for a device also serves the jitted call there.)"""
+        new = [d for d in devices if d.id not in self.devices]
+        if self.fresh and len(new) > 1:
+            self._compile(new[0])
+            new = new[1:]
+        if len(new) > 1:
+            with ThreadPoolExecutor(len(new)) as pool:
+                for future in [pool.submit(self._compile, d) for d in new]:
+                    future.result()
+        self.fresh = False
+        self.devices.update(d.id for d in devices)
+
+    def _compile(self, device: Any) -> None:
+        self.call.lower(
+            *(
+                jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=SingleDeviceSharding(device))
+                for a in self.in_avals
+            )
+        ).compile()
+        self.devices.add(device.id)
 
 
 def _plain_call(jitted: Callable, out_trees: list, xs: list) -> Any:

@@ -11,6 +11,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..schema import ANY, NON_NEGATIVE, POSITIVE, REQUIRED, UNIT_INTERVAL, Key, Range
 from .effects import EFFECT_BY_GROUP
@@ -90,7 +91,11 @@ GROUP_SCHEMA: dict[str, Key] = {
 
 
 def _f64(x: Any) -> jax.Array:
-    return jnp.asarray(x, dtype=jnp.float64)
+    if isinstance(x, jax.Array):  # (a tracer too)
+        return jnp.asarray(x, dtype=jnp.float64)
+    # A plain value goes in by a transfer: jnp.asarray would compile a conversion on its
+    # first use in each process (about 30 ms of every command's start).
+    return jax.device_put(np.asarray(x, dtype=np.float64))
 
 
 class Groups(eqx.Module):

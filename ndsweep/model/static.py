@@ -7,9 +7,22 @@ work on scalars or arrays, inside or outside jit.
 
 from __future__ import annotations
 
+from types import ModuleType
+
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
+
+
+def array_module(*xs: object) -> ModuleType:
+    """numpy where no argument is being traced, jax.numpy where one is: a function of the
+    groups that host code calls (a study's columns, a horizon) then runs as plain numpy,
+    instead of compiling each JAX operation on its first use in a process (about 30 ms
+    each: a warm `ndsweep torque` paid 0.2 s for them). Both give the same floats: these
+    functions use only IEEE operations (+, -, *, /, sqrt), in the same order."""
+    return jnp if any(isinstance(x, jax.core.Tracer) for x in xs) else np
 
 
 def start_angle(h_r: ArrayLike) -> Array:
@@ -26,9 +39,11 @@ def static_torque(h_r: ArrayLike, b_r: ArrayLike, cx_b: ArrayLike) -> Array:
     T_static = m g r s (b - c_x)/(b + r s) with s = |cos theta_0| = sqrt(h (2r - h))/r, so
     T_static/(m g b) = (r/b) s (1 - c_x/b) / (1 + (r/b) s).
     """
-    s = jnp.sqrt(h_r * (2.0 - h_r))
+    xp = array_module(h_r, b_r, cx_b)
+    h_r, b_r, cx_b = (xp.asarray(x, dtype=xp.float64) for x in (h_r, b_r, cx_b))
+    s = xp.sqrt(h_r * (2.0 - h_r))
     rb = 1.0 / b_r
-    return jnp.asarray(rb * s * (1.0 - cx_b) / (1.0 + rb * s))
+    return xp.asarray(rb * s * (1.0 - cx_b) / (1.0 + rb * s))
 
 
 def static_torque_along_climb(
@@ -61,5 +76,6 @@ def rigid_min_friction(h_r: ArrayLike) -> Array:
     step: mu_min = |cot theta_0| = sqrt(h/r (2 - h/r)) / (1 - h/r), whatever the cart's mass
     distribution or torque.
     """
-    h_r = jnp.asarray(h_r)
-    return jnp.sqrt(h_r * (2.0 - h_r)) / (1.0 - h_r)
+    xp = array_module(h_r)
+    h_r = xp.asarray(h_r, dtype=xp.float64)
+    return xp.sqrt(h_r * (2.0 - h_r)) / (1.0 - h_r)
