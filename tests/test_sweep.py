@@ -3,6 +3,7 @@ plots, and the paper's Fig. 7 trends."""
 
 import json
 
+import jax
 import numpy as np
 import pandas as pd
 import pytest
@@ -303,3 +304,31 @@ def test_failed_points_are_rows(tmp_path):
     # the metadata read back is the study's, and plain JSON
     meta = json.loads(json.dumps(ndsweep.load(tmp_path / "s.parquet").attrs["ndsweep"]))
     assert meta["kind"] == "min_torque" and meta["axes"] == {"K": [40.0, 146.0]}
+
+
+def test_run_batch_gives_single_runs_numbers_in_small_batches_and_in_the_pool(cart):
+    # A batch of up to 16 runs design by design in the unbatched program: simulate_jit's
+    # numbers, bit for bit. A larger one goes through the lane pool (vectorised: the same
+    # runs to round-off). The default block fits the batch (`fitted_block`).
+    from ndsweep.engine.batch import fitted_block
+
+    assert [fitted_block(n) for n in (1, 3, 4, 16, 17, 200, 256, 5000)] == [
+        1, 4, 4, 16, 32, 256, 256, 256,
+    ]  # fmt: skip
+    p = ndsweep.to_groups(cart, 0.016)
+    levels = cart.units.to_nd(np.linspace(3.0, 6.0, 20), "torque")
+    horizon = 3.0 / cart.units.time
+    settings = ndsweep.SolverSettings()
+    batch = jax.tree.map(lambda x: np.full(20, x), p)
+    pooled = ndsweep.run_batch(batch, levels, np.full(20, horizon), settings)  # block 32
+    small = ndsweep.run_batch(
+        jax.tree.map(lambda x: x[:4], batch), levels[:4], np.full(4, horizon), settings
+    )
+    singles = [ndsweep.simulate_jit(p, ndsweep.step_input(lv), horizon, settings) for lv in levels]
+    for field in ("climbed", "status", "steps", "t_top", "t_end", "max_compression", "min_F_N"):
+        single = np.array([np.asarray(getattr(r, field)) for r in singles])
+        np.testing.assert_array_equal(np.asarray(getattr(small, field)), single[:4], err_msg=field)
+    top = np.array([float(r.t_top) for r in singles])
+    np.testing.assert_array_equal(pooled.climbed, [bool(r.climbed) for r in singles])
+    assert pooled.climbed.any() and not pooled.climbed.all()
+    np.testing.assert_allclose(pooled.t_top, top, rtol=1e-6)

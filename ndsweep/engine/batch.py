@@ -25,7 +25,7 @@ import numpy as np
 from ..config import sweep_devices
 from ..errors import is_positive_int
 from ..model.groups import Groups
-from ..model.inputs import TorqueInput
+from ..model.inputs import TorqueInput, step_input
 from ..types import Batch
 from .results import RunResult, Threshold
 from .settings import SolverSettings, ThresholdSettings
@@ -168,15 +168,32 @@ def _run(
     p: Groups, level: Batch, horizon: Batch, valid: Batch, solver: SolverSettings, lanes: int
 ) -> RunResult:
     # Single runs go through a lane pool, which refills a finished lane with the next run
-    # instead of waiting for the slowest.
+    # instead of waiting for the slowest. A share of at most `LANE_QUANTUM` runs (a batch
+    # of up to 16) is run one design after the other by the unbatched program instead: a
+    # vectorised loop's per-step cost does not shrink with its lanes (a pool of 4 lanes
+    # cost 4 to 5 ms a run, the unbatched program 1.7 ms), and the runs then give the same
+    # numbers as `simulate_jit`'s, bit for bit.
+    from .integrate import simulate
     from .pool import simulate_pool
+    from .results import empty_result
 
-    def pool(p, level, horizon, valid):
-        TRACE_COUNT["run_batch"] += 1
-        levels = TorqueInput(level, jnp.zeros_like(level), jnp.full_like(level, jnp.inf))
-        return simulate_pool(p, levels, horizon, solver, lanes, jnp.sum(valid))
+    TRACE_COUNT["run_batch"] += 1
+    if jnp.shape(level)[0] == 1:  # (the loop below costs a lone run 15 to 50 % more)
+        run = simulate(jax.tree.map(lambda x: x[0], p), step_input(level[0]), horizon[0], solver)
+        return jax.tree.map(lambda x: x[None], run)
+    if jnp.shape(level)[0] <= LANE_QUANTUM:
 
-    return pool(p, level, horizon, valid)
+        def one(args):
+            p, level, horizon, valid = args
+            return jax.lax.cond(
+                valid,
+                lambda: simulate(p, step_input(level), horizon, solver),
+                empty_result,
+            )
+
+        return jax.lax.map(one, (p, level, horizon, valid))
+    levels = TorqueInput(level, jnp.zeros_like(level), jnp.full_like(level, jnp.inf))
+    return simulate_pool(p, levels, horizon, solver, lanes, jnp.sum(valid))
 
 
 #: What the block functions import when they are traced.
@@ -359,7 +376,7 @@ def run_batch(
     level: Batch,
     horizon: Batch,
     settings: SolverSettings = SolverSettings(),
-    block: int = 256,
+    block: int | None = None,
     lanes: int = 64,
 ) -> RunResult:
     """One run per design of `p` under a step input from the preload to `level` (shape
@@ -369,15 +386,33 @@ def run_batch(
         p: batched groups.
         level, horizon: the step level and the horizon of each run.
         settings: integrator settings.
-        block: runs per compiled call (rounded up as in `step_thresholds`); lanes: the
-            pool's vmapped lanes per device (best a multiple of `LANE_QUANTUM`).
+        block: runs per compiled call (rounded up as in `step_thresholds`); None: 256, or
+            for a smaller batch the least power of two that holds it (`fitted_block`).
+            A study passes its chunk size, so that every chunk, the last one too, runs
+            the same program; lanes: the pool's vmapped lanes per device (best a multiple
+            of `LANE_QUANTUM`). A device's share of at most `LANE_QUANTUM` runs is run one
+            design after the other by the unbatched program (the numbers of
+            `simulate_jit`, bit for bit), a larger one through the pool.
 
     **Returns:** a batched `RunResult` (numpy leaves of leading size N).
     """
     n = batch_size(p)
     level = np.broadcast_to(np.asarray(level, dtype=np.float64), (n,))
     horizon = np.broadcast_to(np.asarray(horizon, dtype=np.float64), (n,))
+    if block is None:
+        block = fitted_block(n)
     return _blocks("run_batch", (p, level, horizon), block, solver=settings, lanes=lanes)
+
+
+def fitted_block(n: int, largest: int = 256) -> int:
+    """`run_batch`'s block for a batch of `n` when the caller names none: `largest`, or the
+    least power of two that holds a smaller batch. (A block of 256 for a batch of 4 ran 64
+    lanes of the pool for 4 runs: 21 ms a run instead of 3.) The powers of two keep the
+    compiled programs to a few sizes. A batch of up to 16 (a device's share of at most
+    `LANE_QUANTUM`) runs in the unbatched program, and so rounds differently from the same
+    runs in a larger batch; above that every share is whole vectors, as in the full
+    block."""
+    return min(largest, 1 << max(0, n - 1).bit_length())
 
 
 def clear_compiled(job: str | None = None) -> None:
