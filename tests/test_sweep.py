@@ -307,7 +307,7 @@ def test_failed_points_are_rows(tmp_path):
 
 
 def test_run_batch_gives_single_runs_numbers_in_small_batches_and_in_the_pool(cart):
-    # A batch of up to 16 runs design by design in the unbatched program: simulate_jit's
+    # A block of under 8 runs design by design in the unbatched program: simulate_jit's
     # numbers, bit for bit. A larger one goes through the lane pool (vectorised: the same
     # runs to round-off). The default block fits the batch (`fitted_block`).
     from ndsweep.engine.batch import fitted_block

@@ -168,11 +168,13 @@ def _run(
     p: Groups, level: Batch, horizon: Batch, valid: Batch, solver: SolverSettings, lanes: int
 ) -> RunResult:
     # Single runs go through a lane pool, which refills a finished lane with the next run
-    # instead of waiting for the slowest. A share of at most `LANE_QUANTUM` runs (a batch
-    # of up to 16) is run one design after the other by the unbatched program instead: a
-    # vectorised loop's per-step cost does not shrink with its lanes (a pool of 4 lanes
-    # cost 4 to 5 ms a run, the unbatched program 1.7 ms), and the runs then give the same
-    # numbers as `simulate_jit`'s, bit for bit.
+    # instead of waiting for the slowest. A share of under `LANE_QUANTUM` runs (a block of
+    # under 8, which is never split over devices) is run one design after the other by the
+    # unbatched program instead: a vectorised loop's per-step cost does not shrink with
+    # its lanes (a pool of 4 lanes cost 4 to 5 ms a run, the unbatched program 1.7 ms),
+    # and the runs then give the numbers of `simulate_jit`, bit for bit. (From 8 on, a
+    # share may be one device's or two devices' whole vectors: both are pooled, so that
+    # its numbers do not depend on the device count.)
     from .integrate import simulate
     from .pool import simulate_pool
     from .results import empty_result
@@ -181,7 +183,7 @@ def _run(
     if jnp.shape(level)[0] == 1:  # (the loop below costs a lone run 15 to 50 % more)
         run = simulate(jax.tree.map(lambda x: x[0], p), step_input(level[0]), horizon[0], solver)
         return jax.tree.map(lambda x: x[None], run)
-    if jnp.shape(level)[0] <= LANE_QUANTUM:
+    if jnp.shape(level)[0] < LANE_QUANTUM:
 
         def one(args):
             p, level, horizon, valid = args
@@ -390,9 +392,9 @@ def run_batch(
             for a smaller batch the least power of two that holds it (`fitted_block`).
             A study passes its chunk size, so that every chunk, the last one too, runs
             the same program; lanes: the pool's vmapped lanes per device (best a multiple
-            of `LANE_QUANTUM`). A device's share of at most `LANE_QUANTUM` runs is run one
-            design after the other by the unbatched program (the numbers of
-            `simulate_jit`, bit for bit), a larger one through the pool.
+            of `LANE_QUANTUM`). A block of under `LANE_QUANTUM` (8) runs one design after
+            the other in the unbatched program (the numbers of `simulate_jit`, bit for
+            bit), a larger one through the pool.
 
     **Returns:** a batched `RunResult` (numpy leaves of leading size N).
     """
@@ -408,10 +410,9 @@ def fitted_block(n: int, largest: int = 256) -> int:
     """`run_batch`'s block for a batch of `n` when the caller names none: `largest`, or the
     least power of two that holds a smaller batch. (A block of 256 for a batch of 4 ran 64
     lanes of the pool for 4 runs: 21 ms a run instead of 3.) The powers of two keep the
-    compiled programs to a few sizes. A batch of up to 16 (a device's share of at most
-    `LANE_QUANTUM`) runs in the unbatched program, and so rounds differently from the same
-    runs in a larger batch; above that every share is whole vectors, as in the full
-    block."""
+    compiled programs to a few sizes. A batch of up to 4 (a block of 1, 2 or 4) runs in
+    the unbatched program, and so rounds differently from the same runs in a larger
+    batch; from 5 on, every share is whole vectors, as in the full block."""
     return min(largest, 1 << max(0, n - 1).bit_length())
 
 
