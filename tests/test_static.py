@@ -103,3 +103,8 @@ def test_host_code_gets_numpy_and_the_same_floats_as_a_compiled_program():
     mu = rigid_min_friction(h_r)
     assert type(mu) is np.ndarray
     assert np.array_equal(mu, np.asarray(jax.jit(rigid_min_friction)(h_r)))
+    # and the formula op by op in jax.numpy (what host code computed before)
+    jh, jb, jc = (jax.numpy.asarray(x) for x in (h_r, b_r, cx_b))
+    s, rb = jax.numpy.sqrt(jh * (2.0 - jh)), 1.0 / jb
+    assert np.array_equal(host, np.asarray(rb * s * (1.0 - jc) / (1.0 + rb * s)))
+    assert np.array_equal(mu, np.asarray(s / (1.0 - jh)))

@@ -321,13 +321,19 @@ def test_run_batch_gives_single_runs_numbers_in_small_batches_and_in_the_pool(ca
     settings = ndsweep.SolverSettings()
     batch = jax.tree.map(lambda x: np.full(20, x), p)
     pooled = ndsweep.run_batch(batch, levels, np.full(20, horizon), settings)  # block 32
-    small = ndsweep.run_batch(
-        jax.tree.map(lambda x: x[:4], batch), levels[:4], np.full(4, horizon), settings
-    )
+
+    def first(k, **block):
+        designs = jax.tree.map(lambda x: x[:k], batch)
+        return ndsweep.run_batch(designs, levels[:k], np.full(k, horizon), settings, **block)
+
+    # a block of 4 (the default's), of 1 (a lone run), and two of 4, the second padded
+    small = {"4": first(4), "1": first(1), "5 in blocks of 4": first(5, block=4)}
     singles = [ndsweep.simulate_jit(p, ndsweep.step_input(lv), horizon, settings) for lv in levels]
     for field in ("climbed", "status", "steps", "t_top", "t_end", "max_compression", "min_F_N"):
         single = np.array([np.asarray(getattr(r, field)) for r in singles])
-        np.testing.assert_array_equal(np.asarray(getattr(small, field)), single[:4], err_msg=field)
+        for name, run in small.items():
+            got = np.asarray(getattr(run, field))
+            np.testing.assert_array_equal(got, single[: got.size], err_msg=f"{name}: {field}")
     top = np.array([float(r.t_top) for r in singles])
     np.testing.assert_array_equal(pooled.climbed, [bool(r.climbed) for r in singles])
     assert pooled.climbed.any() and not pooled.climbed.all()

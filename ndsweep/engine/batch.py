@@ -3,7 +3,8 @@
 - `step_thresholds`: the minimum step torque of each design (bisection, lane by lane;
   with `hint`, a search that starts around a guess of each threshold);
 - `ramp_thresholds`: the ramp threshold of each design;
-- `run_batch`: one step-input run per design, through the lane pool.
+- `run_batch`: one step-input run per design, through the lane pool (a block of under 8,
+  design by design in the unbatched program).
 
 Each cuts the batch into blocks of a fixed size (the last one padded by repeating its last
 design), so that a job compiles once per block size however many blocks it runs, and
@@ -171,7 +172,7 @@ def _run(
     # instead of waiting for the slowest. A share of under `LANE_QUANTUM` runs (a block of
     # under 8, which is never split over devices) is run one design after the other by the
     # unbatched program instead: a vectorised loop's per-step cost does not shrink with
-    # its lanes (a pool of 4 lanes cost 4 to 5 ms a run, the unbatched program 1.7 ms),
+    # its lanes (4 runs: 2.5 to 2.6 ms a run on 4 pool lanes, 1.5 to 2.2 ms unbatched),
     # and the runs then give the numbers of `simulate_jit`, bit for bit. (From 8 on, a
     # share may be one device's or two devices' whole vectors: both are pooled, so that
     # its numbers do not depend on the device count.)
@@ -180,7 +181,9 @@ def _run(
     from .results import empty_result
 
     TRACE_COUNT["run_batch"] += 1
-    if jnp.shape(level)[0] == 1:  # (the loop below costs a lone run 15 to 50 % more)
+    # (a lone run without the loop: 16 runs timed in one process, 1.93 ms each plain,
+    # 2.2 to 3.1 ms through `lax.map` and its `cond`)
+    if jnp.shape(level)[0] == 1:
         run = simulate(jax.tree.map(lambda x: x[0], p), step_input(level[0]), horizon[0], solver)
         return jax.tree.map(lambda x: x[None], run)
     if jnp.shape(level)[0] < LANE_QUANTUM:
@@ -382,7 +385,8 @@ def run_batch(
     lanes: int = 64,
 ) -> RunResult:
     """One run per design of `p` under a step input from the preload to `level` (shape
-    (N,), over m g b), to the non-dimensional `horizon` (shape (N,)), through the lane pool.
+    (N,), over m g b), to the non-dimensional `horizon` (shape (N,)), through the lane pool
+    (a block of under 8: design by design, in the unbatched program).
 
     **Arguments:**
         p: batched groups.
@@ -409,10 +413,11 @@ def run_batch(
 def fitted_block(n: int, largest: int = 256) -> int:
     """`run_batch`'s block for a batch of `n` when the caller names none: `largest`, or the
     least power of two that holds a smaller batch. (A block of 256 for a batch of 4 ran 64
-    lanes of the pool for 4 runs: 21 ms a run instead of 3.) The powers of two keep the
-    compiled programs to a few sizes. A batch of up to 4 (a block of 1, 2 or 4) runs in
-    the unbatched program, and so rounds differently from the same runs in a larger
-    batch; from 5 on, every share is whole vectors, as in the full block."""
+    lanes of the pool for 4 runs: 11 to 21 ms a run, against 1.6 to 2.4 ms now.) The
+    powers of two keep the compiled programs to a few sizes. A batch of up to 4 (a block
+    of 1, 2 or 4) runs in the unbatched program, and so rounds differently from the same
+    runs in a larger batch; from 5 on, every share is whole vectors, as in the full
+    block."""
     return min(largest, 1 << max(0, n - 1).bit_length())
 
 

@@ -295,7 +295,9 @@ class _Loaded:
         """Compile for each of `devices` not done yet, side by side: reading an executable
         from the compilation cache takes 0.3 to 0.5 s a device here, most of it outside
         Python's lock, and a block split over two devices would otherwise wait for one
-        read after the other. (A compile for a device also serves the jitted call there.)"""
+        read after the other. (A compile for a device also serves the jitted call there;
+        under a JAX configuration context of the caller's, e.g. `jax.numpy_dtype_promotion`,
+        which the threads do not see, the calls compile once more: slower, never wrong.)"""
         new = [d for d in devices if d.id not in self.devices]
         if self.fresh and len(new) > 1:
             self._compile(new[0])

@@ -33,7 +33,7 @@ def start_angle(h_r: ArrayLike) -> Array:
     return jnp.pi - jnp.arcsin(1.0 - h_r)
 
 
-def static_torque(h_r: ArrayLike, b_r: ArrayLike, cx_b: ArrayLike) -> Array:
+def static_torque(h_r: ArrayLike, b_r: ArrayLike, cx_b: ArrayLike) -> Array | np.ndarray:
     """Static torque at the base of the step, T_static/(m g b).
 
     T_static = m g r s (b - c_x)/(b + r s) with s = |cos theta_0| = sqrt(h (2r - h))/r, so
@@ -41,9 +41,10 @@ def static_torque(h_r: ArrayLike, b_r: ArrayLike, cx_b: ArrayLike) -> Array:
     """
     xp = array_module(h_r, b_r, cx_b)
     h_r, b_r, cx_b = (xp.asarray(x, dtype=xp.float64) for x in (h_r, b_r, cx_b))
-    s = xp.sqrt(h_r * (2.0 - h_r))
-    rb = 1.0 / b_r
-    return xp.asarray(rb * s * (1.0 - cx_b) / (1.0 + rb * s))
+    with np.errstate(divide="ignore", invalid="ignore"):  # NaN out of range, as in jnp
+        s = xp.sqrt(h_r * (2.0 - h_r))
+        rb = 1.0 / b_r
+        return xp.asarray(rb * s * (1.0 - cx_b) / (1.0 + rb * s))
 
 
 def static_torque_along_climb(
@@ -66,7 +67,7 @@ def static_torque_along_climb(
     return jnp.asarray(-jnp.asarray(dyb) / (1.0 - dalpha))
 
 
-def rigid_min_friction(h_r: ArrayLike) -> Array:
+def rigid_min_friction(h_r: ArrayLike) -> Array | np.ndarray:
     """Least corner friction factor F_T/F_N a rigid wheel needs to climb quasi-statically
     (docs/model.md, "Static rigid model").
 
@@ -78,4 +79,5 @@ def rigid_min_friction(h_r: ArrayLike) -> Array:
     """
     xp = array_module(h_r)
     h_r = xp.asarray(h_r, dtype=xp.float64)
-    return xp.sqrt(h_r * (2.0 - h_r)) / (1.0 - h_r)
+    with np.errstate(divide="ignore", invalid="ignore"):  # NaN out of range, as in jnp
+        return xp.sqrt(h_r * (2.0 - h_r)) / (1.0 - h_r)
