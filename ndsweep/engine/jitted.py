@@ -12,24 +12,12 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from ..model.groups import Groups
+from ..model.groups import Groups, as_f64
 from ..types import Scalar
 from .results import RunResult, Threshold
 from .settings import SolverSettings, ThresholdSettings
 from .stored import StoredJit
-
-
-def _f64(x: Scalar) -> jax.Array | np.ndarray:
-    """A float64 argument of an entry point: a plain value as numpy (jnp.asarray would
-    compile a conversion on its first use in each process, about 30 ms of a command's
-    start), a JAX array (a tracer too) as it is."""
-    return (
-        jnp.asarray(x, dtype=jnp.float64)
-        if isinstance(x, jax.Array)
-        else np.asarray(x, dtype=np.float64)
-    )
 
 
 def _simulate(
@@ -107,7 +95,7 @@ def simulate_jit(
 ) -> RunResult:
     """`ndsweep.engine.integrate.simulate`, jitted. The horizon goes in as a float64
     array, so a Python float and an array share one compile."""
-    return _STORED["simulate"](p, torque_input, _f64(horizon), settings=settings)
+    return _STORED["simulate"](p, torque_input, as_f64(horizon), settings=settings)
 
 
 def min_climb_torque_jit(
@@ -122,7 +110,7 @@ def min_climb_torque_jit(
     if horizon is None:
         horizon = thresholds.step_horizon_for(p)
     search = thresholds.search()
-    return _STORED["min_climb_torque"](p, _f64(horizon), settings=settings, thresholds=search)
+    return _STORED["min_climb_torque"](p, as_f64(horizon), settings=settings, thresholds=search)
 
 
 def ramp_threshold_jit(
@@ -138,7 +126,7 @@ def ramp_threshold_jit(
         horizon = thresholds.ramp_horizon_for(p, rate)
     search = thresholds.search()
     return _STORED["ramp_threshold"](
-        p, _f64(rate), _f64(horizon), settings=settings, thresholds=search
+        p, as_f64(rate), as_f64(horizon), settings=settings, thresholds=search
     )
 
 
@@ -157,8 +145,8 @@ def threshold_and_run(
     search = thresholds.search()
     return _STORED["threshold_and_run"](
         p,
-        _f64(horizon),
-        _f64(margin),
+        as_f64(horizon),
+        as_f64(margin),
         settings=settings,
         thresholds=search,
     )

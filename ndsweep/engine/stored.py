@@ -316,7 +316,6 @@ class _Loaded:
                 for a in self.in_avals
             )
         ).compile()
-        self.devices.add(device.id)
 
 
 def _plain_call(jitted: Callable, out_trees: list, xs: list) -> Any:

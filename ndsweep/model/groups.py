@@ -90,11 +90,12 @@ GROUP_SCHEMA: dict[str, Key] = {
 }
 
 
-def _f64(x: Any) -> jax.Array:
-    if isinstance(x, jax.Array):  # (a tracer too)
+def as_f64(x: Any) -> jax.Array:
+    """`x` as a float64 JAX array. A plain value goes in by a transfer: jnp.asarray would
+    compile a conversion on its first use in each process (about 30 ms of every command's
+    start). A JAX array (a tracer too) is converted as jnp.asarray does."""
+    if isinstance(x, jax.Array):
         return jnp.asarray(x, dtype=jnp.float64)
-    # A plain value goes in by a transfer: jnp.asarray would compile a conversion on its
-    # first use in each process (about 30 ms of every command's start).
     return jax.device_put(np.asarray(x, dtype=np.float64))
 
 
@@ -168,9 +169,9 @@ class Groups(eqx.Module):
         mu_floor=None,
         v0_gb=None,
     ):
-        self.h_r, self.b_r, self.cx_b, self.cy_b = map(_f64, (h_r, b_r, cx_b, cy_b))
-        self.K, self.K_v, self.D, self.I_mb2 = map(_f64, (K, K_v, D, I_mb2))
-        self.preload_mgb = _f64(preload_mgb)
+        self.h_r, self.b_r, self.cx_b, self.cy_b = map(as_f64, (h_r, b_r, cx_b, cy_b))
+        self.K, self.K_v, self.D, self.I_mb2 = map(as_f64, (K, K_v, D, I_mb2))
+        self.preload_mgb = as_f64(preload_mgb)
         optional = dict(
             friction_mgb=friction_mgb,
             stiffening=stiffening,
@@ -182,8 +183,8 @@ class Groups(eqx.Module):
             v0_gb=v0_gb,
         )
         for name, value in optional.items():
-            setattr(self, name, _f64(OPTIONAL_GROUPS[name] if value is None else value))
-        self.clamp_floor = _f64(clamp_floor)
+            setattr(self, name, as_f64(OPTIONAL_GROUPS[name] if value is None else value))
+        self.clamp_floor = as_f64(clamp_floor)
 
     # Derived lengths, in units of b.
     @property
