@@ -340,11 +340,12 @@ def import_jax(reps=5):
 
 def threshold_pool():
     """Threshold searches in the lane pool against one design per lane (the engine before
-    the pool, `step_thresholds(pool=False)`), on the same designs in this run: the fig7 and
-    design_map studies' grids, and a discover fit (`calibrate` of k_vertical to Table II,
-    its step searches hinted as discover runs them, and in the pool without guesses).
-    Both must find the same thresholds and statuses first (the fit: the same fitted value).
-    Seconds: the best of 3, warm (the fit: one, after a warm-up)."""
+    the pool, `step_thresholds(pool=False)`) and against the pool without speculative
+    levels (`speculate=0`), on the same designs in this run: the fig7 and design_map
+    studies' grids, and a discover fit (`calibrate` of k_vertical to Table II, its step
+    searches hinted as discover runs them, and in the pool without guesses). All must find
+    the same thresholds and statuses first (the fit: the same fitted value). Seconds: the
+    best of 3, warm (the fit: one, after a warm-up)."""
     from ndsweep.calibration import predict
     from ndsweep.engine.batch import step_thresholds
 
@@ -363,23 +364,34 @@ def threshold_pool():
         index = np.arange(st.n_points)
         p = st.groups_at(st.points(index), index.size)
 
-        def job(pool, st=st, p=p):
-            return step_thresholds(p, st.settings, st.thresholds, block=st.chunk_size, pool=pool)
+        def job(pool, speculate=2, st=st, p=p):
+            return step_thresholds(
+                p, st.settings, st.thresholds, block=st.chunk_size, pool=pool, speculate=speculate
+            )
 
-        a, b = job(True), job(False)
+        a, b, c = job(True), job(False), job(True, 0)
         same = all(
-            np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True)
+            np.array_equal(getattr(a, f), getattr(x, f), equal_nan=True)
             for f in ("torque", "lower", "status")
+            for x in (b, c)
         )
         if not same:
             raise AssertionError(f"{name}: the pool and the plain engine disagree")
         rows.append(dict(job=f"{name} ({index.size} designs)", pool_seconds=best(lambda: job(True)),
-                         plain_seconds=best(lambda: job(False)), same_thresholds=same))  # fmt: skip
+                         plain_seconds=best(lambda: job(False)),
+                         no_speculation_seconds=best(lambda: job(True, 0)),
+                         same_thresholds=same))  # fmt: skip
     data, cart = ROOT / "studies" / "data" / "table2.csv", ROOT / "studies" / "paper_cart.toml"
     later = predict.step_thresholds_later
 
     def unhinted(*args, hint=None, **kwargs):
         return later(*args, **kwargs)
+
+    def hinted_no_speculation(*args, **kwargs):
+        return later(*args, speculate=0, **kwargs)
+
+    def unhinted_no_speculation(*args, hint=None, **kwargs):
+        return later(*args, speculate=0, **kwargs)
 
     def one_per_lane(*args, hint=None, block=None, **kwargs):
         # in blocks of 16, its best (the engine's before the pool): in discover's blocks of
@@ -388,7 +400,9 @@ def threshold_pool():
 
     # the fit's step searches: hinted in the pool (what discover runs), in the pool without
     # guesses, and one design per lane (which takes no guess)
-    variants = {"hinted": later, "pool": unhinted, "plain": one_per_lane}
+    variants = {"hinted": later, "pool": unhinted, "plain": one_per_lane,
+                "hinted_no_speculation": hinted_no_speculation,
+                "pool_no_speculation": unhinted_no_speculation}  # fmt: skip
     fits = {}
     for name, fn in variants.items():
         predict.step_thresholds_later = fn
@@ -400,13 +414,19 @@ def threshold_pool():
         finally:
             predict.step_thresholds_later = later
     for name in ("hinted", "pool"):
+        same = all(
+            fits[f"value_{v}"] == fits["value_plain"] for v in (name, f"{name}_no_speculation")
+        )
         rows.append(dict(job=f"discover fit (calibrate k_vertical to Table II), {name}",
                          pool_seconds=fits[name], plain_seconds=fits["plain"],
-                         same_thresholds=fits[f"value_{name}"] == fits["value_plain"]))  # fmt: skip
+                         no_speculation_seconds=fits[f"{name}_no_speculation"],
+                         same_thresholds=same))  # fmt: skip
     for r in rows:
         r["speedup"] = r["plain_seconds"] / r["pool_seconds"]
-        print(f"{r['job']:50s}: pool {r['pool_seconds']:.3f} s, one design per lane "
-              f"{r['plain_seconds']:.3f} s, {r['speedup']:.2f}x")  # fmt: skip
+        r["speculation_speedup"] = r["no_speculation_seconds"] / r["pool_seconds"]
+        print(f"{r['job']:50s}: pool {r['pool_seconds']:.3f} s, without speculation "
+              f"{r['no_speculation_seconds']:.3f} s ({r['speculation_speedup']:.2f}x), one design "
+              f"per lane {r['plain_seconds']:.3f} s ({r['speedup']:.2f}x)")  # fmt: skip
     return rows
 
 
@@ -652,11 +672,13 @@ def main():
               + (f"{without:.2f} s |" if without is not None else "- |"))  # fmt: skip
     imp = result["import_jax"]
     print(f"\nimport jax in a fresh process: {imp['seconds']:.2f} s (ml_dtypes {imp['ml_dtypes']})")
-    print("\n| threshold job | lane pool | one design per lane | speed-up | same |")
-    print("|---|---|---|---|---|")
+    print("\n| threshold job | lane pool | without speculation | one design per lane | "
+          "speed-up vs one per lane | vs no speculation | same |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     for r in result["threshold_pool"]:
-        print(f"| {r['job']} | {r['pool_seconds']:.3f} s | {r['plain_seconds']:.3f} s | "
-              f"{r['speedup']:.2f}x | {r['same_thresholds']} |")  # fmt: skip
+        print(f"| {r['job']} | {r['pool_seconds']:.3f} s | {r['no_speculation_seconds']:.3f} s "
+              f"| {r['plain_seconds']:.3f} s | {r['speedup']:.2f}x | "
+              f"{r['speculation_speedup']:.2f}x | {r['same_thresholds']} |")  # fmt: skip
     nbr = result["numba_peer"]
     print(
         f"\n| same work, batch {nbr['batch']}, energy stop off | ms / trajectory | "

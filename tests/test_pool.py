@@ -1,7 +1,8 @@
 """Threshold searches in the lane pool: every design's threshold is the one its own search
 finds run by run (`min_climb_torque_jit`, one design per program), and the one the engine
 without the pool finds (one design per lane), for both contact models, across blocks and
-their padding, with fewer lanes than designs (so that lanes take the queue's next design)."""
+their padding, with fewer lanes than designs (so that lanes take the queue's next design)
+and with lanes to spare (so that searches run their next levels speculatively)."""
 
 import jax
 import numpy as np
@@ -28,8 +29,9 @@ def _designs(cart, heights):
 @pytest.fixture(scope="module")
 def rolling(cart):
     p = _designs(cart, [0.004, 0.008, 0.012, 0.016, 0.02, 0.03, 0.06])
-    # blocks of 4 over the devices, 1 lane each: queues, and a padded last block
-    pooled = step_thresholds(p, SOLVER, NARROW, block=4, lanes=1)
+    # a block of 8 (one padded entry) on 4 lanes: 3 designs queue, and as the queue runs
+    # out the free lanes run the last searches' next levels speculatively (two ahead)
+    pooled = step_thresholds(p, SOLVER, NARROW, block=8, lanes=4)
     plain = step_thresholds(p, SOLVER, NARROW, block=4, pool=False)
     return p, pooled, plain
 
@@ -84,7 +86,9 @@ def test_friction_pool_finds_each_designs_own_threshold():
     # test_friction's settings: its compiled single-design search serves here too
     solver = ndsweep.SolverSettings(contact="friction", energy_stop=False)
     search = ndsweep.ThresholdSettings()
-    pooled = step_thresholds(p, solver, search, block=4, lanes=1)
+    # 3 designs on 4 lanes: a lane to spare from the start, more as searches end (the
+    # scan's levels and the bisection's, speculatively); blocks of 4, lanes of 1 before
+    pooled = step_thresholds(p, solver, search, block=4, lanes=4)
     _assert_same_thresholds(pooled, _one_by_one(p, solver, search))
 
 
@@ -104,6 +108,13 @@ def test_bad_lanes_or_block_are_refused(cart, bad):
     name = next(iter(bad))
     with pytest.raises(ValueError, match=f"{name} must be a positive integer"):
         step_thresholds(p, SOLVER, SEARCH, **bad)
+
+
+@pytest.mark.parametrize("bad", [-1, 5, 1.0, True])
+def test_bad_speculation_is_refused(cart, bad):
+    p = _designs(cart, [0.008])
+    with pytest.raises(ValueError, match="speculate must be a whole number from 0 to 4"):
+        step_thresholds(p, SOLVER, SEARCH, speculate=bad)
 
 
 def _searched(search, p, level_climbs, hints, tags):

@@ -95,9 +95,10 @@ def _step(
     solver: SolverSettings,
     thresholds: ThresholdSettings,
     lanes: int,
+    speculate: int,
 ) -> Threshold:
     TRACE_COUNT["step_thresholds"] += 1  # Python side effect: once per trace
-    return _search(p, horizon, None, valid, solver, thresholds, lanes)
+    return _search(p, horizon, None, valid, solver, thresholds, lanes, speculate)
 
 
 def _step_hinted(
@@ -108,9 +109,10 @@ def _step_hinted(
     solver: SolverSettings,
     thresholds: ThresholdSettings,
     lanes: int,
+    speculate: int,
 ) -> Threshold:
     TRACE_COUNT["step_thresholds_hinted"] += 1
-    return _search(p, horizon, hint, valid, solver, thresholds, lanes)
+    return _search(p, horizon, hint, valid, solver, thresholds, lanes, speculate)
 
 
 def _search(
@@ -121,6 +123,7 @@ def _search(
     solver: SolverSettings,
     thresholds: ThresholdSettings,
     lanes: int,
+    speculate: int,
 ) -> Threshold:
     """A share's step searches in the lane pool (hinted where `hint` is given)."""
     from .pool import search_pool
@@ -128,7 +131,8 @@ def _search(
 
     search = StepSearch(solver, thresholds, hinted=hint is not None)
     n_valid = jnp.sum(valid)
-    return search_pool(p, horizon, n_valid, search, solver, lanes, max(1, lanes // 4), hint)
+    starts = max(1, lanes // 4)
+    return search_pool(p, horizon, n_valid, search, solver, lanes, starts, hint, speculate)
 
 
 def _step_vmap(
@@ -286,6 +290,7 @@ def step_thresholds(
     lanes: int = 16,
     pool: bool = True,
     hint: Batch | None = None,
+    speculate: int = 2,
 ) -> Threshold:
     """The minimum step torque of every design of the batched groups `p`.
 
@@ -308,6 +313,11 @@ def step_thresholds(
             those of the plain search, bit for bit, from fewer runs when the guesses are
             close (a discovery fit's forward differences: about 7 runs instead of 15).
             The friction model's search ignores it.
+        speculate: how many runs ahead a design's search may run speculatively on lanes
+            that the block's queue leaves free (`ndsweep.engine.pool.search_pool`): its
+            next levels whichever way the runs before them end, so that the last searches
+            of a block, or a block of fewer designs than lanes, finish sooner. 0: none.
+            The results do not depend on it, bit for bit.
 
     **Returns:** a batched `Threshold` (numpy leaves of leading size N).
 
@@ -315,7 +325,7 @@ def step_thresholds(
         >>> p = stack([to_groups(cart, h) for h in (0.008, 0.016)])
         >>> step_thresholds(p).torque * cart.units.torque  # N m
     """
-    return step_thresholds_later(p, settings, thresholds, block, lanes, pool, hint)()
+    return step_thresholds_later(p, settings, thresholds, block, lanes, pool, hint, speculate)()
 
 
 def step_thresholds_later(
@@ -326,18 +336,22 @@ def step_thresholds_later(
     lanes: int = 16,
     pool: bool = True,
     hint: Batch | None = None,
+    speculate: int = 2,
 ) -> Callable[[], Threshold]:
     """`step_thresholds` dispatched: returns the function that awaits its result, so that
     the caller can dispatch more work first."""
+    if isinstance(speculate, bool) or not isinstance(speculate, int) or not 0 <= speculate <= 4:
+        raise ValueError(f"speculate must be a whole number from 0 to 4, got {speculate!r}")
     horizon = np.asarray(thresholds.step_horizon_for(p))
     args: tuple = (p, horizon)
     if not pool:
         job, static = "step_thresholds_vmap", {}
     elif hint is None or settings.friction:
-        job, static = "step_thresholds", dict(lanes=lanes)
+        job, static = "step_thresholds", dict(lanes=lanes, speculate=speculate)
     else:
         hint = np.broadcast_to(np.asarray(hint, dtype=np.float64), (batch_size(p),))
-        job, static, args = "step_thresholds_hinted", dict(lanes=lanes), (p, horizon, hint)
+        static = dict(lanes=lanes, speculate=speculate)
+        job, args = "step_thresholds_hinted", (p, horizon, hint)
     return _dispatch(job, args, block, solver=settings, thresholds=thresholds.search(), **static)
 
 
