@@ -170,9 +170,6 @@ def search_pool(
         sorted(range(lanes * nodes), key=lambda i: ((i % nodes + 1).bit_length(), i // nodes, i)),
         jnp.int32,
     )
-    outcome = [empty_result()] + [
-        dataclasses.replace(empty_result(), climbed=jnp.array(bool(b))) for b in (0, 1)
-    ]
 
     def start(i):  # the search of design i (an index array, one per slot)
         return jax.vmap(search.start)(_take(p, i), hint[i])
@@ -180,13 +177,20 @@ def search_pool(
     def tree(s):
         """The levels of one search's tree and whether each is needed (its search not done
         there nor above it): node 2n + b is the search after node n's run climbed (b = 1)
-        or not (b = 0)."""
-        states, needed = [s], [~search.done(s)]
-        for node in range(2, nodes + 1):
-            parent = states[node // 2 - 1]
-            states.append(search.update(parent, outcome[1 + node % 2]))
-            needed.append(needed[node // 2 - 1] & ~search.done(states[-1]))
-        return jnp.stack([search.level(x) for x in states]), jnp.stack(needed)
+        or not (b = 0). (A loop over the nodes, so that the update is traced once.)"""
+        states = jax.tree.map(lambda x: jnp.broadcast_to(x, (nodes, *jnp.shape(x))), s)
+        needed = jnp.zeros(nodes, bool).at[0].set(~search.done(s))
+
+        def child(node, carry):
+            states, needed = carry
+            parent = jax.tree.map(lambda x: x[node // 2 - 1], states)
+            made_up = dataclasses.replace(empty_result(), climbed=node % 2 == 1)
+            state = search.update(parent, made_up)
+            states = jax.tree.map(lambda a, x: a.at[node - 1].set(x), states, state)
+            return states, needed.at[node - 1].set(needed[node // 2 - 1] & ~search.done(state))
+
+        states, needed = jax.lax.fori_loop(2, nodes + 1, child, (states, needed))
+        return jax.vmap(search.level)(states), needed
 
     def root(s):  # the root column of `tree`: what a search needs now
         return search.level(s), ~search.done(s)
