@@ -102,8 +102,11 @@ def test_the_key_follows_what_a_program_depends_on(monkeypatch):
     base = _key_file()
     assert base is not None and base.parent == stored.store_dir()
     assert _key_file() == base  # deterministic
-    assert _key_file(settings=ndsweep.SolverSettings(rtol=1e-6)) != base
+    # the tolerances and the step cap are the program's data: one program serves them all
+    tolerances = ndsweep.SolverSettings(rtol=1e-6, atol=1e-8, dtmax_fraction=0.05)
+    assert _key_file(settings=tolerances) == base
     assert _key_file(settings=dataclasses.replace(ndsweep.SolverSettings(), max_steps=7)) != base
+    assert _key_file(settings=ndsweep.SolverSettings(energy_stop=False)) != base
     assert _key_file(shape=(3,)) != base
     # an edited ndsweep, or other versions, never load programs traced from other code
     monkeypatch.setattr(stored, "_source", ["edited"])
@@ -155,6 +158,32 @@ def test_a_stored_program_round_trips_with_its_result_structure(monkeypatch, tmp
     assert f.path_for(x, power=2) != f.path_for(x, power=3)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Scaled:
+    scale: float
+    power: int
+    data_fields = ("scale",)
+
+
+def test_settings_data_fields_are_the_programs_data(monkeypatch, tmp_path):
+    # A settings field named in `data_fields` goes into the program as data: every value
+    # shares one trace and one stored file, and each call computes with its own value
+    # (a program that kept the first value as a constant would fail the second check).
+    monkeypatch.setattr(stored, "store_dir", lambda: tmp_path)
+    stored.clear("scaled_test", stored=False)
+    f = stored.StoredJit("scaled_test", lambda x, s: x**s.power * s.scale)
+    x = jnp.arange(4.0)
+    before = stored.TRACE_COUNT["scaled_test"]
+    for scale in (2.0, 0.5, 3.0):
+        assert jnp.array_equal(f(x, s=_Scaled(scale, 2)), x**2 * scale)
+    assert stored.TRACE_COUNT["scaled_test"] - before == 1
+    assert f.path_for(x, s=_Scaled(2.0, 2)) == f.path_for(x, s=_Scaled(5.0, 2))
+    assert f.path_for(x, s=_Scaled(2.0, 2)) != f.path_for(x, s=_Scaled(2.0, 3))
+    stored.clear("scaled_test", stored=False)  # loaded back from its file: the same
+    assert jnp.array_equal(f(x, s=_Scaled(7.0, 2)), x**2 * 7.0)
+    assert stored.TRACE_COUNT["scaled_test"] - before == 1
+
+
 def test_a_loaded_program_runs_on_every_device_of_a_block(monkeypatch, tmp_path):
     # A block split over two devices compiles the loaded program for both side by side
     # (`_Loaded.load_on`); each share must come back computed, on its own device, and no
@@ -170,9 +199,11 @@ def test_a_loaded_program_runs_on_every_device_of_a_block(monkeypatch, tmp_path)
             stored.clear("tiny_test", stored=False)
         compiled = []
         monkeypatch.setattr(stored._Loaded, "_compile", _counting(compiled))
-        outs = f.each(shares, devices, power=3)
-        for (x,), out, device in zip(shares, outs, devices, strict=True):
-            assert out["y"].devices() == {device}
+        dispatched = []
+        monkeypatch.setattr(stored._Loaded, "dispatch", _recording(dispatched))
+        outs = f.each(shares, devices, power=3)()
+        for (x,), out, packed, device in zip(shares, outs, dispatched, devices, strict=True):
+            assert all(flat.devices() == {device} for flat in packed)
             assert jnp.array_equal(out["y"], x**3)
         (program,) = [v for k, v in stored._loaded.items() if k[0] == "tiny_test"]
         assert isinstance(program, stored._Loaded)
@@ -182,6 +213,17 @@ def test_a_loaded_program_runs_on_every_device_of_a_block(monkeypatch, tmp_path)
         assert sorted(compiled) == ([0] if fresh else [0, 1])
         monkeypatch.undo()
         f = _tiny(monkeypatch, tmp_path)
+
+
+def _recording(dispatched):
+    real = stored._Loaded.dispatch
+
+    def dispatch_and_record(self, flats):
+        out = real(self, flats)
+        dispatched.append(out)
+        return out
+
+    return dispatch_and_record
 
 
 def _counting(compiled):

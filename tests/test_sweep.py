@@ -10,6 +10,7 @@ import pytest
 
 import ndsweep
 from ndsweep.cli import main
+from ndsweep.engine import stored
 from ndsweep.engine.batch import TRACE_COUNT, clear_compiled
 from ndsweep.study.spec import load_study
 from ndsweep.study.store import parts_dir
@@ -68,13 +69,14 @@ def test_fig7_trends_match_the_paper(fig7_small):
 
 def test_study_compiles_once_for_many_chunks(climb_study, tmp_path):
     study = load_study(climb_study)
-    assert study.n_points == 9 and study.chunk_size == 4  # 3 chunks
-    clear_compiled("run_batch")  # so that the first run must trace
-    before = TRACE_COUNT["run_batch"]
+    # 3 chunks of 4: each runs design by design, in simulate_jit's program
+    assert study.n_points == 9 and study.chunk_size == 4
+    stored.clear("simulate")  # so that the first run must trace
+    before = TRACE_COUNT["simulate"]
     df = run_study(study, tmp_path / "a.parquet", progress=False)
-    assert TRACE_COUNT["run_batch"] - before == 1
+    assert TRACE_COUNT["simulate"] - before == 1
     run_study(study, tmp_path / "b.parquet", progress=False)
-    assert TRACE_COUNT["run_batch"] - before == 1
+    assert TRACE_COUNT["simulate"] - before == 1
     assert len(df) == 9
 
 

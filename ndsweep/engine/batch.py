@@ -15,7 +15,6 @@ design, in order.
 
 from __future__ import annotations
 
-import collections
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -30,11 +29,8 @@ from ..model.inputs import TorqueInput, step_input
 from ..types import Batch
 from .results import RunResult, Threshold
 from .settings import SolverSettings, ThresholdSettings
+from .stored import TRACE_COUNT as TRACE_COUNT  # (re-exported: traces by entry point)
 from .stored import StoredJit, clear
-
-#: How many times each job's block function has been traced, by job name.
-TRACE_COUNT: collections.Counter[str] = collections.Counter()
-
 
 #: Each device's share of a block, when it is larger than this, is rounded up to a whole
 #: number of these lanes: the float64 values of one AVX-512 vector. XLA computes an array's
@@ -97,7 +93,6 @@ def _step(
     lanes: int,
     speculate: int,
 ) -> Threshold:
-    TRACE_COUNT["step_thresholds"] += 1  # Python side effect: once per trace
     return _search(p, horizon, None, valid, solver, thresholds, lanes, speculate)
 
 
@@ -111,7 +106,6 @@ def _step_hinted(
     lanes: int,
     speculate: int,
 ) -> Threshold:
-    TRACE_COUNT["step_thresholds_hinted"] += 1
     return _search(p, horizon, hint, valid, solver, thresholds, lanes, speculate)
 
 
@@ -141,7 +135,6 @@ def _step_vmap(
     from .thresholds import min_climb_torque
 
     def one(p, horizon):
-        TRACE_COUNT["step_thresholds_vmap"] += 1
         return min_climb_torque(p, solver, thresholds, horizon)
 
     return jax.vmap(one)(p, horizon)
@@ -161,7 +154,6 @@ def _ramp(
     from .thresholds import ramp_result
 
     def pool(p, rate, horizon, valid):
-        TRACE_COUNT["ramp_thresholds"] += 1
         ramps = TorqueInput(p.preload_mgb, rate, jnp.full_like(rate, jnp.inf))
         runs = simulate_pool(p, ramps, horizon, solver, lanes, jnp.sum(valid))
         return jax.vmap(lambda r: ramp_result(r, solver))(runs)
@@ -173,36 +165,27 @@ def _run(
     p: Groups, level: Batch, horizon: Batch, valid: Batch, solver: SolverSettings, lanes: int
 ) -> RunResult:
     # Single runs go through a lane pool, which refills a finished lane with the next run
-    # instead of waiting for the slowest. A share of under `LANE_QUANTUM` runs (a block of
-    # under 8, which is never split over devices) is run one design after the other by the
-    # unbatched program instead: a vectorised loop's per-step cost does not shrink with
-    # its lanes (4 runs: 2.5 to 2.6 ms a run on 4 pool lanes, 1.5 to 2.2 ms unbatched),
-    # and the runs then give the numbers of `simulate_jit`, bit for bit. (From 8 on, a
-    # share may be one device's or two devices' whole vectors: both are pooled, so that
-    # its numbers do not depend on the device count.)
-    from .integrate import simulate
+    # instead of waiting for the slowest. (A block of under `LANE_QUANTUM` never gets
+    # here: `run_batch` runs it design by design, `_one_by_one`.)
     from .pool import simulate_pool
-    from .results import empty_result
 
-    TRACE_COUNT["run_batch"] += 1
-    # (a lone run without the loop: 16 runs timed in one process, 1.93 ms each plain,
-    # 2.2 to 3.1 ms through `lax.map` and its `cond`)
-    if jnp.shape(level)[0] == 1:
-        run = simulate(jax.tree.map(lambda x: x[0], p), step_input(level[0]), horizon[0], solver)
-        return jax.tree.map(lambda x: x[None], run)
-    if jnp.shape(level)[0] < LANE_QUANTUM:
-
-        def one(args):
-            p, level, horizon, valid = args
-            return jax.lax.cond(
-                valid,
-                lambda: simulate(p, step_input(level), horizon, solver),
-                empty_result,
-            )
-
-        return jax.lax.map(one, (p, level, horizon, valid))
     levels = TorqueInput(level, jnp.zeros_like(level), jnp.full_like(level, jnp.inf))
     return simulate_pool(p, levels, horizon, solver, lanes, jnp.sum(valid))
+
+
+def _one_by_one(p: Groups, level: np.ndarray, horizon: np.ndarray, solver: SolverSettings) -> Any:
+    """Each design's run by the unbatched program, `simulate_jit`'s own (one compile
+    serves both, and the numbers are its, bit for bit), the designs dealt to the devices
+    in turn and all dispatched before any is awaited. A vectorised loop's step costs about
+    as much on 4 lanes as on 64, so a few runs cost less this way than in the pool."""
+    from .jitted import simulate_program
+
+    n = batch_size(p)
+    devices = sweep_devices()
+    shares = [(_take(p, np.asarray(i)), step_input(level[i]), horizon[i]) for i in range(n)]
+    on = [devices[i % len(devices)] for i in range(n)]
+    runs = simulate_program().each(shares, on, settings=solver)()
+    return jax.tree.map(lambda *xs: np.stack(xs), *runs)
 
 
 #: What the block functions import when they are traced.
@@ -273,7 +256,7 @@ def _dispatch(job: str, args: tuple, block: int, **static: Any) -> Callable[[], 
     def collect() -> Any:
         outs = []
         for on_devices, size in pending:
-            results = jax.device_get(on_devices)
+            results = on_devices()
             results += [results[0]] * (len(devices) - len(results))
             out = jax.tree.map(lambda *xs: np.concatenate(xs), *results)
             outs.append(_slice(_take(out, undeal), 0, size))
@@ -421,6 +404,10 @@ def run_batch(
     horizon = np.broadcast_to(np.asarray(horizon, dtype=np.float64), (n,))
     if block is None:
         block = fitted_block(n)
+    if not is_positive_int(block):
+        raise ValueError(f"block must be a positive integer, got {block!r}")
+    if block < LANE_QUANTUM:
+        return _one_by_one(p, level, horizon, settings)
     return _blocks("run_batch", (p, level, horizon), block, solver=settings, lanes=lanes)
 
 

@@ -87,6 +87,12 @@ _STORED = {
 }
 
 
+def simulate_program() -> StoredJit:
+    """The stored entry point of `simulate_jit` (`ndsweep.engine.batch.run_batch` runs a
+    few designs through it)."""
+    return _STORED["simulate"]
+
+
 def simulate_jit(
     p: Groups,
     torque_input: Callable,

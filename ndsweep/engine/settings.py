@@ -1,11 +1,11 @@
-"""Static settings of the integrator and of the threshold searches (hashable, so that jit
-specialises on them once)."""
+"""Settings of the integrator and of the threshold searches (hashable, so that jit
+specialises on them once; the solver's tolerances go into a program as data)."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 if TYPE_CHECKING:  # this module stays light: the CLI reads its defaults before JAX loads
     from jax import Array
@@ -20,7 +20,10 @@ __all__ = ["DEFAULT_HORIZON", "SolverSettings", "ThresholdSettings"]
 
 @dataclasses.dataclass(frozen=True)
 class SolverSettings:
-    """Static solver settings (hashable, so jit specialises on them once).
+    """Solver settings (hashable). A compiled program specialises on all of them but the
+    tolerances and the step cap (`data_fields`), which it takes as data: one compile
+    serves every rtol, atol and dtmax_fraction, to the same numbers as a program compiled
+    with them as constants.
 
     Attributes:
         rtol, atol: tolerances of the adaptive Tsit5 step (on the non-dimensional state).
@@ -56,6 +59,10 @@ class SolverSettings:
             hold torque costs about a fifth of a run); `for_groups` turns it off where no
             design has any. (The rolling model always evaluates it.)
     """
+
+    #: The fields a compiled program takes as data, not as constants: one compile serves
+    #: every tolerance and step cap (`ndsweep.engine.stored`).
+    data_fields: ClassVar[tuple[str, ...]] = ("rtol", "atol", "dtmax_fraction")
 
     rtol: float = DEFAULT_RTOL
     atol: float = 1e-9

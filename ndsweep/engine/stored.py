@@ -9,7 +9,9 @@ serialised module is written next to JAX's compilation cache; a later process lo
 (about 50 ms), and JAX's compilation cache supplies its executable.
 
 The key of a stored module is everything that could change what it computes:
-- the entry point's name and its static arguments (the solver and search settings);
+- the entry point's name and its static arguments (the solver and search settings; the
+  fields a settings class names in `data_fields`, the solver's tolerances and step cap,
+  are not in it: the program takes them as data, so that one compile serves them all);
 - the structure, shapes and dtypes of its array arguments;
 - the platform (each device runs the same program: a batch's share of one device);
 - the runtime: x64, equinox's error mode, the versions of ndsweep and of the packages it
@@ -21,14 +23,23 @@ never stored: its code is not in the source hash. A file that cannot be read is 
 with a warning, and the entry point traced again.
 Without a compilation cache (`ndsweep.configure(compile_cache=None)`, NDSWEEP_NO_CACHE)
 nothing is stored: each process traces, as with a plain `jax.jit`.
+
+Every program takes its array arguments, and gives its results, as one flat array per
+dtype (`Packing`): a run's groups, torque input and horizon are some 20 arrays, and its
+result about 25, and each array put on a device or fetched from it costs its own transfer
+(about 20 to 25 microseconds on this machine's CPU), which for a lone run added up to
+more than a millisecond a call.
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import hashlib
 import importlib
 import io
 import json
+import math
 import os
 import pickle
 import warnings
@@ -38,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import SingleDeviceSharding
 
@@ -46,11 +58,13 @@ from ..config import configuration
 from ..errors import NdsweepWarning
 from ..provenance import source_digest, versions
 
-FORMAT = 1  # of the stored files; another format is traced again
+FORMAT = 2  # of the stored files; another format is traced again
 SUFFIX = ".exported"
 
 # Entry point's call key -> a function of the flat array arguments, for this process.
-_loaded: dict[tuple, Callable[[list], Any]] = {}
+_loaded: dict[tuple, Program] = {}
+#: How many times each entry point has been traced in this process, by name.
+TRACE_COUNT: collections.Counter[str] = collections.Counter()
 _source: list[str] = []  # ndsweep's source hash, computed once per process
 
 
@@ -135,6 +149,74 @@ def _as_array(x: Any) -> Any:
     return x if isinstance(x, jax.Array) else np.asarray(x)
 
 
+def _split(static: dict) -> tuple[dict, dict]:
+    """The static arguments without the fields a compiled program takes as data (those a
+    settings class names in its `data_fields`, e.g. the solver's tolerances: one compile
+    then serves every value), and those fields' values, a float64 array per argument."""
+    key, data = {}, {}
+    for name, value in static.items():
+        fields = getattr(type(value), "data_fields", ())
+        if fields:
+            data[name] = np.array([getattr(value, f) for f in fields], dtype=np.float64)
+            value = dataclasses.replace(value, **dict.fromkeys(fields))
+        key[name] = value
+    return key, data
+
+
+def _joined(static: dict, data: dict) -> dict:
+    """The static arguments with their data fields put back (traced values, in a trace)."""
+    joined = dict(static)
+    for name, values in data.items():
+        fields = type(static[name]).data_fields
+        joined[name] = dataclasses.replace(
+            static[name], **{f: values[i] for i, f in enumerate(fields)}
+        )
+    return joined
+
+
+class Packing:
+    """How a list of arrays of given shapes and dtypes travels as one flat array per dtype
+    (in the order of each dtype's first array), each array's entries in turn. Packing and
+    unpacking only copy entries, so a program computes the same numbers either way.
+
+    `avals`: each array's (shape, dtype string)."""
+
+    def __init__(self, avals: list[tuple[tuple[int, ...], str]]):
+        groups: dict[str, list[int]] = {}
+        for i, (_, dtype) in enumerate(avals):
+            groups.setdefault(dtype, []).append(i)
+        self.avals = [(tuple(shape), dtype) for shape, dtype in avals]
+        self.dtypes = [np.dtype(d) for d in groups]
+        self.members = list(groups.values())
+        # each array's place: (its dtype's flat array, offset, size)
+        self.places: list[tuple[int, int, int]] = [(0, 0, 0)] * len(avals)
+        for g, members in enumerate(self.members):
+            offset = 0
+            for i in members:
+                size = math.prod(self.avals[i][0])
+                self.places[i] = (g, offset, size)
+                offset += size
+
+    def pack(self, arrays: list, xp: Any = np) -> list:
+        """The flat arrays of `arrays` (numpy's on the host, `jax.numpy`'s in a trace)."""
+        flats = []
+        for dtype, members in zip(self.dtypes, self.members, strict=True):
+            parts = [xp.ravel(xp.asarray(arrays[i], dtype=dtype)) for i in members]
+            flats.append(parts[0] if len(parts) == 1 else xp.concatenate(parts))
+        return flats
+
+    def unpack(self, flats: list) -> list:
+        """The arrays packed in `flats` (numpy arrays give views of them)."""
+        return [
+            flats[g][offset : offset + size].reshape(shape)
+            for (g, offset, size), (shape, _) in zip(self.places, self.avals, strict=True)
+        ]
+
+    @staticmethod
+    def of(arrays: list) -> Packing:
+        return Packing([(tuple(np.shape(x)), np.dtype(x.dtype).str) for x in arrays])
+
+
 class StoredJit:
     """`fn` jitted, and exported to the store on its first call for each key.
 
@@ -152,7 +234,8 @@ class StoredJit:
         self.needs = needs
 
     def _key(self, args: tuple, static: dict) -> tuple[tuple, Any, list]:
-        leaves, tree = jax.tree.flatten(args)
+        static, data = _split(static)
+        leaves, tree = jax.tree.flatten((args, data))
         leaves = [_as_array(x) for x in leaves]
         avals = tuple((x.shape, x.dtype.str) for x in leaves)
         return (
@@ -168,28 +251,33 @@ class StoredJit:
 
     def __call__(self, *args: Any, **static: Any) -> Any:
         key, tree, leaves = self._key(args, static)
-        return self._run(key, tree, leaves, static)(leaves)
+        return self._run(key, tree, leaves, dict(key[1]))(leaves)
 
-    def _run(self, key: tuple, tree: Any, leaves: list, static: dict) -> Callable:
+    def _run(self, key: tuple, tree: Any, leaves: list, static: dict) -> Program:
         run = _loaded.get(key)
         if run is None:
             run = self._prepare(key, tree, leaves, static)
             _loaded[key] = run
         return run
 
-    def each(self, shares: list[tuple], devices: list, **static: Any) -> list:
+    def each(self, shares: list[tuple], devices: list, **static: Any) -> Callable[[], list]:
         """The program on every share of arguments (each a tuple of arrays of the same
-        shapes), share i on device i: all dispatched before any result is awaited, so the
-        devices compute side by side. Returns the results (on their devices)."""
+        shapes), share i on device i (a device may take several): all dispatched before
+        any result is awaited, so the devices compute side by side. Returns a function
+        that awaits the results and returns them (numpy leaves), share by share."""
         key, tree, first = self._key(shares[0], static)
-        run = self._run(key, tree, first, static)
+        run = self._run(key, tree, first, dict(key[1]))
         if isinstance(run, _Loaded):
             run.load_on(devices)
+        data = _split(static)[1]
         outs = []
         for share, device in zip(shares, devices, strict=True):
-            leaves = first if share is shares[0] else [_as_array(x) for x in jax.tree.leaves(share)]
-            outs.append(run(jax.device_put(leaves, device)))
-        return outs
+            if share is shares[0]:
+                leaves = first
+            else:
+                leaves = [_as_array(x) for x in jax.tree.leaves((share, data))]
+            outs.append(run.dispatch(jax.device_put(run.packing.pack(leaves), device)))
+        return lambda: [run.results(out) for out in outs]
 
     def _file(self, key: tuple) -> Path | None:
         folder = store_dir()
@@ -200,27 +288,32 @@ class StoredJit:
         text = json.dumps([name, repr(static), str(tree), types, avals, runtime()], sort_keys=True)
         return folder / f"{name}-{hashlib.sha256(text.encode()).hexdigest()[:32]}{SUFFIX}"
 
-    def _prepare(self, key: tuple, tree: Any, leaves: list, static: dict) -> Callable:
+    def _prepare(self, key: tuple, tree: Any, leaves: list, static: dict) -> Program:
         path = self._file(key)
+        packing = Packing(list(key[3]))
         if path is not None and path.exists():
             loaded = self._load(path)
             if loaded is not None:
-                exported, out_tree = loaded
-                return _Loaded(exported, out_tree)
+                exported, out_tree, out_packing = loaded
+                return _Loaded(exported, packing, out_tree, out_packing)
         for module in self.needs:
             importlib.import_module(module)
-        out_trees: list = []
+        outs: list = []  # the results' structure and packing, set by the trace
 
-        def flat(*xs: Any) -> list:
-            out = self.fn(*jax.tree.unflatten(tree, xs), **static)
+        def flat(*flats: Any) -> list:
+            TRACE_COUNT[self.name] += 1  # a Python side effect: once per trace
+            args, data = jax.tree.unflatten(tree, packing.unpack(list(flats)))
+            out = self.fn(*args, **_joined(static, data))
             out_leaves, out_tree = jax.tree.flatten(out)
-            out_trees.append(out_tree)
-            return out_leaves
+            out_leaves = [jnp.asarray(x) for x in out_leaves]
+            out_packing = Packing.of(out_leaves)
+            outs.append((out_tree, out_packing))
+            return out_packing.pack(out_leaves, jnp)
 
         jitted = jax.jit(flat)
         if path is None:  # no store: a plain jit, traced on its first call
-            return lambda xs: _plain_call(jitted, out_trees, xs)
-        shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
+            return _Plain(jitted, packing, outs)
+        shapes = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in packing.pack(leaves)]
         try:
             exported = jax.export.export(jitted)(*shapes)
         except NotImplementedError as e:  # e.g. a host callback: it runs here unstored
@@ -229,10 +322,17 @@ class StoredJit:
                 NdsweepWarning,
                 stacklevel=4,
             )
-            out_trees.clear()
-            return lambda xs: _plain_call(jitted, out_trees, xs)
-        out_tree = out_trees[0]
-        data = _dumps({"format": FORMAT, "exported": bytes(exported.serialize()), "out": out_tree})
+            outs.clear()
+            return _Plain(jitted, packing, outs)
+        out_tree, out_packing = outs[0]
+        data = _dumps(
+            {
+                "format": FORMAT,
+                "exported": bytes(exported.serialize()),
+                "out": out_tree,
+                "out_avals": out_packing.avals,
+            }
+        )
         try:
             atomic_write_bytes(path, lambda tmp: Path(tmp).write_bytes(data))
         except OSError as e:  # a read-only or full cache: this process still runs it
@@ -245,7 +345,7 @@ class StoredJit:
         # The process that stores a module runs it the way a later one will, so that both
         # compile the same program and share the compilation cache's entry; it also
         # compiles it for the other devices of a block side by side.
-        return _Loaded(exported, out_tree, fresh=True)
+        return _Loaded(exported, packing, out_tree, out_packing, fresh=True)
 
     def _load(self, path: Path) -> tuple | None:
         try:
@@ -254,7 +354,10 @@ class StoredJit:
                 raise ValueError(f"format {item.get('format')}, expected {FORMAT}")
             exported = jax.export.deserialize(bytearray(item["exported"]))
             out_tree = item["out"]
-            if out_tree.num_leaves != len(exported.out_avals):
+            out_packing = Packing(item["out_avals"])
+            if out_tree.num_leaves != len(out_packing.avals) or len(out_packing.dtypes) != len(
+                exported.out_avals
+            ):
                 raise ValueError("its result structure does not match its module")
         except FileNotFoundError:
             return None
@@ -272,24 +375,70 @@ class StoredJit:
             except OSError:  # a read-only cache: it stays, and is traced past each time
                 pass
             return None
-        return exported, out_tree
+        return exported, out_tree, out_packing
 
 
-class _Loaded:
+class Program:
+    """A program of this process, called on the packed arrays of its arguments
+    (`dispatch`, which returns the packed results on their device, not awaited) and
+    unpacked (`results`: numpy leaves in the results' structure)."""
+
+    packing: Packing
+
+    def dispatch(self, flats: list) -> list:
+        raise NotImplementedError
+
+    def results(self, flats: list) -> Any:
+        raise NotImplementedError
+
+    def __call__(self, leaves: list) -> Any:
+        return self.results(self.dispatch(self.packing.pack(leaves)))
+
+
+class _Plain(Program):
+    """A program traced in this process only (no store): a plain jit of the packed
+    function, whose first call traces it and sets its results' structure."""
+
+    def __init__(self, jitted: Callable, packing: Packing, outs: list):
+        self.jitted = jitted
+        self.packing = packing
+        self.outs = outs
+
+    def dispatch(self, flats: list) -> list:
+        return self.jitted(*flats)
+
+    def results(self, flats: list) -> Any:
+        out_tree, out_packing = self.outs[0]
+        return out_tree.unflatten(out_packing.unpack(jax.device_get(flats)))
+
+
+class _Loaded(Program):
     """A stored program loaded in this process: its module, jitted, which compiles (in
     fact reads its executable from the compilation cache) once per device it runs on."""
 
-    def __init__(self, exported: Any, out_tree: Any, fresh: bool = False):
+    def __init__(
+        self,
+        exported: Any,
+        packing: Packing,
+        out_tree: Any,
+        out_packing: Packing,
+        fresh: bool = False,
+    ):
         self.call = jax.jit(exported.call)
+        self.packing = packing
         self.out_tree = out_tree
+        self.out_packing = out_packing
         self.in_avals = exported.in_avals
         # Just exported by this process: its first compile is a real one, which writes the
         # compilation cache's entry; the other devices then read it (not all compile it).
         self.fresh = fresh
         self.devices: set[int] = set()  # the ids of those it has been compiled for
 
-    def __call__(self, xs: list) -> Any:
-        return self.out_tree.unflatten(self.call(*xs))
+    def dispatch(self, flats: list) -> list:
+        return self.call(*flats)
+
+    def results(self, flats: list) -> Any:
+        return self.out_tree.unflatten(self.out_packing.unpack(jax.device_get(flats)))
 
     def load_on(self, devices: list) -> None:
         """Compile for the devices of `devices` not done yet, side by side where there are
@@ -299,7 +448,7 @@ class _Loaded:
         one read after the other. (A compile for a device also serves the jitted call there;
         under a JAX configuration context of the caller's, e.g. `jax.numpy_dtype_promotion`,
         which the threads do not see, the calls compile once more: slower, never wrong.)"""
-        new = [d for d in devices if d.id not in self.devices]
+        new = list({d.id: d for d in devices if d.id not in self.devices}.values())
         if self.fresh and len(new) > 1:
             self._compile(new[0])
             new = new[1:]
@@ -317,11 +466,6 @@ class _Loaded:
                 for a in self.in_avals
             )
         ).compile()
-
-
-def _plain_call(jitted: Callable, out_trees: list, xs: list) -> Any:
-    out = jitted(*xs)  # (the first call traces, which sets out_trees)
-    return out_trees[0].unflatten(out)
 
 
 def clear(name: str | None = None, stored: bool = True) -> None:
