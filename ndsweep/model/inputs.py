@@ -13,9 +13,18 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..types import Scalar, ScalarArray
 from .groups import Groups
+
+
+def _f64(x: object) -> jax.Array:
+    """x as float64: numpy's array for a host number (no JAX operation, which would cost a
+    lone run's call about 0.2 ms each), JAX's for a JAX array or a traced value."""
+    if isinstance(x, (float, int, np.ndarray, np.generic)):
+        return np.asarray(x, dtype=np.float64)  # type: ignore[return-value]
+    return jnp.asarray(x, dtype=jnp.float64)
 
 
 class TorqueInput(eqx.Module):
@@ -26,9 +35,9 @@ class TorqueInput(eqx.Module):
     cap: jax.Array
 
     def __init__(self, start, rate=0.0, cap=jnp.inf):
-        self.start = jnp.asarray(start, dtype=jnp.float64)
-        self.rate = jnp.asarray(rate, dtype=jnp.float64)
-        self.cap = jnp.asarray(cap, dtype=jnp.float64)
+        self.start = _f64(start)
+        self.rate = _f64(rate)
+        self.cap = _f64(cap)
 
     def __call__(self, t):
         return jnp.minimum(self.start + self.rate * t, self.cap)
