@@ -11,6 +11,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import ndsweep
@@ -182,6 +183,39 @@ def test_settings_data_fields_are_the_programs_data(monkeypatch, tmp_path):
     stored.clear("scaled_test", stored=False)  # loaded back from its file: the same
     assert jnp.array_equal(f(x, s=_Scaled(7.0, 2)), x**2 * 7.0)
     assert stored.TRACE_COUNT["scaled_test"] - before == 1
+
+
+def test_a_program_called_in_a_callers_own_trace_gives_traced_results(monkeypatch, tmp_path):
+    # Arguments traced by the caller's own jit are packed in the trace and the results
+    # given back traced (packing host values with numpy would fail on them); traced first
+    # there, and once stored. (A stored module has no batching rule: `jax.vmap` batches
+    # the plain functions, `ndsweep.simulate` and the others, not the jitted entry points.)
+    f = _tiny(monkeypatch, tmp_path)
+    x = jnp.arange(4.0)
+    for _ in range(2):
+        traced = jax.jit(lambda x: f(x, power=3)["y"])(x)
+        assert jnp.array_equal(traced, x**3)
+        assert jnp.array_equal(f(x, power=3)["y"], x**3)
+
+
+def test_the_tolerances_as_data_give_the_numbers_of_constants(cart):
+    # The solver's tolerances and step cap go into a stored program as data; the integrator
+    # jitted with them as constants must give the same run, bit for bit, at settings other
+    # than the defaults (and other than the first settings that program was called with)
+    from ndsweep.engine.integrate import simulate
+
+    p = ndsweep.to_groups(cart, 0.016)
+    level = cart.units.to_nd(4.2, "torque")
+    ndsweep.simulate_jit(p, ndsweep.step_input(level), 13.6)  # the program, at the defaults
+    settings = ndsweep.SolverSettings(rtol=1e-6, atol=1e-8, dtmax_fraction=0.05)
+    as_data = ndsweep.simulate_jit(p, ndsweep.step_input(level), 13.6, settings)
+    constants = jax.jit(simulate, static_argnames="settings")(
+        p, ndsweep.step_input(level), 13.6, settings=settings
+    )
+    default = ndsweep.simulate_jit(p, ndsweep.step_input(level), 13.6)
+    assert int(as_data.steps) != int(default.steps)  # the settings do change the run
+    for name in ("climbed", "status", "steps", "t_top", "t_end", "max_compression", "min_F_N"):
+        assert np.array_equal(getattr(as_data, name), getattr(constants, name)), name
 
 
 def test_a_loaded_program_runs_on_every_device_of_a_block(monkeypatch, tmp_path):

@@ -11,7 +11,7 @@ import pytest
 import ndsweep
 from ndsweep.cli import main
 from ndsweep.engine import stored
-from ndsweep.engine.batch import TRACE_COUNT, clear_compiled
+from ndsweep.engine.batch import TRACE_COUNT, clear_compiled, stack
 from ndsweep.study.spec import load_study
 from ndsweep.study.store import parts_dir
 from ndsweep.study.sweep import run_study
@@ -308,34 +308,53 @@ def test_failed_points_are_rows(tmp_path):
     assert meta["kind"] == "min_torque" and meta["axes"] == {"K": [40.0, 146.0]}
 
 
-def test_run_batch_gives_single_runs_numbers_in_small_batches_and_in_the_pool(cart):
-    # A block of under 8 runs design by design in the unbatched program: simulate_jit's
-    # numbers, bit for bit. A larger one goes through the lane pool (vectorised: the same
-    # runs to round-off). The default block fits the batch (`fitted_block`).
+def test_run_batch_gives_single_runs_numbers_in_small_batches_and_in_the_pool(
+    cart, monkeypatch, tmp_path
+):
+    # A block of under 8 runs design by design in simulate_jit's own program: its numbers,
+    # bit for bit, each design's with its own groups, level and horizon. A larger one goes
+    # through the lane pool (vectorised: the same runs to round-off), traced once for any
+    # batch its block holds. The default block fits the batch (`fitted_block`).
     from ndsweep.engine.batch import fitted_block
 
     assert [fitted_block(n) for n in (1, 3, 4, 16, 17, 200, 256, 5000)] == [
         1, 4, 4, 16, 32, 256, 256, 256,
     ]  # fmt: skip
-    p = ndsweep.to_groups(cart, 0.016)
-    levels = cart.units.to_nd(np.linspace(3.0, 6.0, 20), "torque")
-    horizon = 3.0 / cart.units.time
+    n = 20
+    designs = [
+        ndsweep.to_groups(cart.replace(k_radial=cart.k_radial * (0.8 + 0.02 * i)), 0.016)
+        for i in range(n)
+    ]
+    batch = stack(designs)
+    levels = cart.units.to_nd(np.linspace(3.0, 6.0, n), "torque")
+    horizons = (3.0 + 0.05 * np.arange(n)) / cart.units.time
     settings = ndsweep.SolverSettings()
-    batch = jax.tree.map(lambda x: np.full(20, x), p)
-    pooled = ndsweep.run_batch(batch, levels, np.full(20, horizon), settings)  # block 32
+    monkeypatch.setattr(stored, "store_dir", lambda: tmp_path)  # the pool's program traces
+    stored.clear("run_batch", stored=False)
+    before = TRACE_COUNT["run_batch"]
+    pooled = ndsweep.run_batch(batch, levels, horizons, settings)  # block 32
+    part = jax.tree.map(lambda x: x[:17], batch)
+    again = ndsweep.run_batch(part, levels[:17], horizons[:17], settings)  # block 32 too
+    assert TRACE_COUNT["run_batch"] - before == 1
+    monkeypatch.undo()
 
     def first(k, **block):
-        designs = jax.tree.map(lambda x: x[:k], batch)
-        return ndsweep.run_batch(designs, levels[:k], np.full(k, horizon), settings, **block)
+        part = jax.tree.map(lambda x: x[:k], batch)
+        return ndsweep.run_batch(part, levels[:k], horizons[:k], settings, **block)
 
     # a block of 4 (the default's), of 1 (a lone run), and two of 4, the second padded
     small = {"4": first(4), "1": first(1), "5 in blocks of 4": first(5, block=4)}
-    singles = [ndsweep.simulate_jit(p, ndsweep.step_input(lv), horizon, settings) for lv in levels]
+    singles = [
+        ndsweep.simulate_jit(d, ndsweep.step_input(lv), h, settings)
+        for d, lv, h in zip(designs, levels, horizons, strict=True)
+    ]
     for field in ("climbed", "status", "steps", "t_top", "t_end", "max_compression", "min_F_N"):
         single = np.array([np.asarray(getattr(r, field)) for r in singles])
         for name, run in small.items():
             got = np.asarray(getattr(run, field))
             np.testing.assert_array_equal(got, single[: got.size], err_msg=f"{name}: {field}")
+        # the pool's program does not depend on the rest of its block
+        np.testing.assert_array_equal(getattr(again, field), getattr(pooled, field)[:17])
     top = np.array([float(r.t_top) for r in singles])
     np.testing.assert_array_equal(pooled.climbed, [bool(r.climbed) for r in singles])
     assert pooled.climbed.any() and not pooled.climbed.all()

@@ -393,9 +393,9 @@ def run_batch(
             for a smaller batch the least power of two that holds it (`fitted_block`).
             A study passes its chunk size, so that every chunk, the last one too, runs
             the same program; lanes: the pool's vmapped lanes per device (best a multiple
-            of `LANE_QUANTUM`). A block of under `LANE_QUANTUM` (8) runs one design after
-            the other in the unbatched program (the numbers of `simulate_jit`, bit for
-            bit), a larger one through the pool.
+            of `LANE_QUANTUM`). A block of under `LANE_QUANTUM` (8) runs design by design
+            in `simulate_jit`'s own program (its numbers, bit for bit), the designs dealt
+            to the devices in turn; a larger one through the pool.
 
     **Returns:** a batched `RunResult` (numpy leaves of leading size N).
     """
@@ -404,8 +404,11 @@ def run_batch(
     horizon = np.broadcast_to(np.asarray(horizon, dtype=np.float64), (n,))
     if block is None:
         block = fitted_block(n)
-    if not is_positive_int(block):
-        raise ValueError(f"block must be a positive integer, got {block!r}")
+    for name, value in (("block", block), ("lanes", lanes)):
+        if not is_positive_int(value):
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if n == 0:
+        raise ValueError("run_batch needs at least one design")
     if block < LANE_QUANTUM:
         return _one_by_one(p, level, horizon, settings)
     return _blocks("run_batch", (p, level, horizon), block, solver=settings, lanes=lanes)
@@ -426,7 +429,8 @@ def clear_compiled(job: str | None = None) -> None:
     """Forget the compiled block functions of `job` ("step_thresholds",
     "step_thresholds_hinted", "step_thresholds_vmap", "ramp_thresholds" or "run_batch";
     None: all), here and in the
-    store, so that its next call traces again."""
+    store, so that its next call traces again. (A `run_batch` block of under 8 runs
+    `simulate_jit`'s program: `ndsweep.engine.stored.clear("simulate")` forgets it.)"""
     for name in _JOBS:
         if job is None or job == name:
             clear(name)

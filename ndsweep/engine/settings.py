@@ -61,7 +61,8 @@ class SolverSettings:
     """
 
     #: The fields a compiled program takes as data, not as constants: one compile serves
-    #: every tolerance and step cap (`ndsweep.engine.stored`).
+    #: every tolerance and step cap (`ndsweep.engine.stored`). They stand as None in the
+    #: key and as traced values in the trace, so `__post_init__` must not check them.
     data_fields: ClassVar[tuple[str, ...]] = ("rtol", "atol", "dtmax_fraction")
 
     rtol: float = DEFAULT_RTOL

@@ -61,7 +61,7 @@ from ..provenance import source_digest, versions
 FORMAT = 2  # of the stored files; another format is traced again
 SUFFIX = ".exported"
 
-# Entry point's call key -> a function of the flat array arguments, for this process.
+# Entry point's call key -> its program in this process.
 _loaded: dict[tuple, Program] = {}
 #: How many times each entry point has been traced in this process, by name.
 TRACE_COUNT: collections.Counter[str] = collections.Counter()
@@ -276,6 +276,8 @@ class StoredJit:
                 leaves = first
             else:
                 leaves = [_as_array(x) for x in jax.tree.leaves((share, data))]
+                if tuple((x.shape, x.dtype.str) for x in leaves) != key[3]:
+                    raise ValueError("the shares of one call must have the same shapes")
             outs.append(run.dispatch(jax.device_put(run.packing.pack(leaves), device)))
         return lambda: [run.results(out) for out in outs]
 
@@ -292,7 +294,7 @@ class StoredJit:
         path = self._file(key)
         packing = Packing(list(key[3]))
         if path is not None and path.exists():
-            loaded = self._load(path)
+            loaded = self._load(path, packing)
             if loaded is not None:
                 exported, out_tree, out_packing = loaded
                 return _Loaded(exported, packing, out_tree, out_packing)
@@ -313,7 +315,7 @@ class StoredJit:
         jitted = jax.jit(flat)
         if path is None:  # no store: a plain jit, traced on its first call
             return _Plain(jitted, packing, outs)
-        shapes = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in packing.pack(leaves)]
+        shapes = [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in _flat_avals(packing)]
         try:
             exported = jax.export.export(jitted)(*shapes)
         except NotImplementedError as e:  # e.g. a host callback: it runs here unstored
@@ -322,7 +324,8 @@ class StoredJit:
                 NdsweepWarning,
                 stacklevel=4,
             )
-            outs.clear()
+            # (the export's trace set `outs`, and the jit keeps that trace: it is not run
+            # again at the first call)
             return _Plain(jitted, packing, outs)
         out_tree, out_packing = outs[0]
         data = _dumps(
@@ -347,7 +350,7 @@ class StoredJit:
         # compiles it for the other devices of a block side by side.
         return _Loaded(exported, packing, out_tree, out_packing, fresh=True)
 
-    def _load(self, path: Path) -> tuple | None:
+    def _load(self, path: Path, packing: Packing) -> tuple | None:
         try:
             item = _loads(path.read_bytes())
             if item.get("format") != FORMAT:
@@ -355,10 +358,12 @@ class StoredJit:
             exported = jax.export.deserialize(bytearray(item["exported"]))
             out_tree = item["out"]
             out_packing = Packing(item["out_avals"])
-            if out_tree.num_leaves != len(out_packing.avals) or len(out_packing.dtypes) != len(
-                exported.out_avals
-            ):
+            if out_tree.num_leaves != len(out_packing.avals) or _flat_avals(
+                out_packing
+            ) != _module_avals(exported.out_avals):
                 raise ValueError("its result structure does not match its module")
+            if _flat_avals(packing) != _module_avals(exported.in_avals):
+                raise ValueError("its arguments do not match its module")
         except FileNotFoundError:
             return None
         except MemoryError:
@@ -378,6 +383,18 @@ class StoredJit:
         return exported, out_tree, out_packing
 
 
+def _flat_avals(packing: Packing) -> list[tuple[tuple[int, ...], str]]:
+    """The shapes and dtypes of the flat arrays `packing` makes."""
+    sizes = [0] * len(packing.dtypes)
+    for g, _, size in packing.places:
+        sizes[g] += size
+    return [((n,), d.str) for n, d in zip(sizes, packing.dtypes, strict=True)]
+
+
+def _module_avals(avals: Any) -> list[tuple[tuple[int, ...], str]]:
+    return [(tuple(a.shape), np.dtype(a.dtype).str) for a in avals]
+
+
 class Program:
     """A program of this process, called on the packed arrays of its arguments
     (`dispatch`, which returns the packed results on their device, not awaited) and
@@ -388,11 +405,24 @@ class Program:
     def dispatch(self, flats: list) -> list:
         raise NotImplementedError
 
-    def results(self, flats: list) -> Any:
+    def outputs(self) -> tuple[Any, Packing]:
+        """The results' structure and packing (known once the program has been traced)."""
         raise NotImplementedError
 
+    def results(self, flats: list) -> Any:
+        out_tree, out_packing = self.outputs()
+        return out_tree.unflatten(out_packing.unpack(jax.device_get(flats)))
+
     def __call__(self, leaves: list) -> Any:
-        return self.results(self.dispatch(self.packing.pack(leaves)))
+        if not any(isinstance(x, jax.Array) for x in leaves):  # host values: numpy packs
+            return self.results(self.dispatch(self.packing.pack(leaves)))
+        # JAX arrays are packed where they are (the program runs on their device), and
+        # values traced by a caller's own jit or vmap are given back traced
+        flats = self.dispatch(self.packing.pack(leaves, jnp))
+        if not any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return self.results(flats)
+        out_tree, out_packing = self.outputs()
+        return out_tree.unflatten(out_packing.unpack(list(flats)))
 
 
 class _Plain(Program):
@@ -407,9 +437,8 @@ class _Plain(Program):
     def dispatch(self, flats: list) -> list:
         return self.jitted(*flats)
 
-    def results(self, flats: list) -> Any:
-        out_tree, out_packing = self.outs[0]
-        return out_tree.unflatten(out_packing.unpack(jax.device_get(flats)))
+    def outputs(self) -> tuple[Any, Packing]:
+        return self.outs[0]
 
 
 class _Loaded(Program):
@@ -437,8 +466,8 @@ class _Loaded(Program):
     def dispatch(self, flats: list) -> list:
         return self.call(*flats)
 
-    def results(self, flats: list) -> Any:
-        return self.out_tree.unflatten(self.out_packing.unpack(jax.device_get(flats)))
+    def outputs(self) -> tuple[Any, Packing]:
+        return self.out_tree, self.out_packing
 
     def load_on(self, devices: list) -> None:
         """Compile for the devices of `devices` not done yet, side by side where there are

@@ -91,12 +91,13 @@ GROUP_SCHEMA: dict[str, Key] = {
 
 
 def as_f64(x: Any) -> jax.Array:
-    """`x` as a float64 JAX array. A plain value goes in by a transfer: jnp.asarray would
-    compile a conversion on its first use in each process (about 30 ms of every command's
-    start). A JAX array (a tracer too) is converted as jnp.asarray does."""
+    """`x` as float64: a JAX array (a tracer too) as jnp.asarray converts it, a plain value
+    as a numpy array, a copy (no JAX operation: jnp.asarray would compile a conversion on
+    its first use in each process, about 30 ms of every command's start, and a transfer
+    to the device would be fetched back to pack a program's arguments)."""
     if isinstance(x, jax.Array):
         return jnp.asarray(x, dtype=jnp.float64)
-    return jax.device_put(np.asarray(x, dtype=np.float64))
+    return np.array(x, dtype=np.float64)  # type: ignore[return-value]
 
 
 class Groups(eqx.Module):

@@ -20,10 +20,10 @@ from .groups import Groups
 
 
 def _f64(x: object) -> jax.Array:
-    """x as float64: numpy's array for a host number (no JAX operation, which would cost a
-    lone run's call about 0.2 ms each), JAX's for a JAX array or a traced value."""
+    """x as float64: a numpy copy of a host number or array (no JAX operation, which would
+    cost a lone run's call about 0.2 ms each), JAX's for a JAX array or a traced value."""
     if isinstance(x, (float, int, np.ndarray, np.generic)):
-        return np.asarray(x, dtype=np.float64)  # type: ignore[return-value]
+        return np.array(x, dtype=np.float64)  # type: ignore[return-value]
     return jnp.asarray(x, dtype=jnp.float64)
 
 
