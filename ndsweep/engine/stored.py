@@ -212,6 +212,13 @@ class Packing:
             for (g, offset, size), (shape, _) in zip(self.places, self.avals, strict=True)
         ]
 
+    def flat_avals(self) -> list[tuple[tuple[int, ...], str]]:
+        """The shapes and dtypes of the flat arrays this packing makes."""
+        sizes = [0] * len(self.dtypes)
+        for g, _, size in self.places:
+            sizes[g] += size
+        return [((n,), d.str) for n, d in zip(sizes, self.dtypes, strict=True)]
+
     @staticmethod
     def of(arrays: list) -> Packing:
         return Packing([(tuple(np.shape(x)), np.dtype(x.dtype).str) for x in arrays])
@@ -315,7 +322,7 @@ class StoredJit:
         jitted = jax.jit(flat)
         if path is None:  # no store: a plain jit, traced on its first call
             return _Plain(jitted, packing, outs)
-        shapes = [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in _flat_avals(packing)]
+        shapes = [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in packing.flat_avals()]
         try:
             exported = jax.export.export(jitted)(*shapes)
         except NotImplementedError as e:  # e.g. a host callback: it runs here unstored
@@ -358,11 +365,10 @@ class StoredJit:
             exported = jax.export.deserialize(bytearray(item["exported"]))
             out_tree = item["out"]
             out_packing = Packing(item["out_avals"])
-            if out_tree.num_leaves != len(out_packing.avals) or _flat_avals(
-                out_packing
-            ) != _module_avals(exported.out_avals):
+            results = _module_avals(exported.out_avals)
+            if out_tree.num_leaves != len(out_packing.avals) or out_packing.flat_avals() != results:
                 raise ValueError("its result structure does not match its module")
-            if _flat_avals(packing) != _module_avals(exported.in_avals):
+            if packing.flat_avals() != _module_avals(exported.in_avals):
                 raise ValueError("its arguments do not match its module")
         except FileNotFoundError:
             return None
@@ -381,14 +387,6 @@ class StoredJit:
                 pass
             return None
         return exported, out_tree, out_packing
-
-
-def _flat_avals(packing: Packing) -> list[tuple[tuple[int, ...], str]]:
-    """The shapes and dtypes of the flat arrays `packing` makes."""
-    sizes = [0] * len(packing.dtypes)
-    for g, _, size in packing.places:
-        sizes[g] += size
-    return [((n,), d.str) for n, d in zip(sizes, packing.dtypes, strict=True)]
 
 
 def _module_avals(avals: Any) -> list[tuple[tuple[int, ...], str]]:
@@ -417,7 +415,7 @@ class Program:
         if not any(isinstance(x, jax.Array) for x in leaves):  # host values: numpy packs
             return self.results(self.dispatch(self.packing.pack(leaves)))
         # JAX arrays are packed where they are (the program runs on their device), and
-        # values traced by a caller's own jit or vmap are given back traced
+        # values traced by a caller's own jit are given back traced
         flats = self.dispatch(self.packing.pack(leaves, jnp))
         if not any(isinstance(x, jax.core.Tracer) for x in leaves):
             return self.results(flats)

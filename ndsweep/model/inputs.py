@@ -13,18 +13,9 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ..types import Scalar, ScalarArray
-from .groups import Groups
-
-
-def _f64(x: object) -> jax.Array:
-    """x as float64: a numpy copy of a host number or array (no JAX operation, which would
-    cost a lone run's call about 0.2 ms each), JAX's for a JAX array or a traced value."""
-    if isinstance(x, (float, int, np.ndarray, np.generic)):
-        return np.array(x, dtype=np.float64)  # type: ignore[return-value]
-    return jnp.asarray(x, dtype=jnp.float64)
+from .groups import Groups, as_f64
 
 
 class TorqueInput(eqx.Module):
@@ -35,9 +26,11 @@ class TorqueInput(eqx.Module):
     cap: jax.Array
 
     def __init__(self, start, rate=0.0, cap=jnp.inf):
-        self.start = _f64(start)
-        self.rate = _f64(rate)
-        self.cap = _f64(cap)
+        # (host numbers stay numpy: a JAX operation each would cost a lone run's call
+        # about 0.2 ms)
+        self.start = as_f64(start)
+        self.rate = as_f64(rate)
+        self.cap = as_f64(cap)
 
     def __call__(self, t):
         return jnp.minimum(self.start + self.rate * t, self.cap)
