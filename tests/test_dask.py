@@ -256,16 +256,17 @@ def test_cli_dask_run_and_its_bad_input(cluster, study_files, local, tmp_path, c
 
 def test_one_device_gives_the_frame_of_two(study_files, local, tmp_path):
     """A climb map over 1 of this process's 2 devices and over both: the same rows, bit for
-    bit (chunks of 16: each device's share is whole vectors, 8 or 16 lanes; chunks of 4: one
-    device's share of 4 either way, a block under 16 never being split); and the
-    friction model's thresholds (the model whose round-off grows fastest) of 12 designs
-    dealt to 2 devices (a block of 80, 6 designs in each device's share of 40) and all on
-    1 device (a block of 40): one compiled share size, that of
-    tests/test_shipped_results.py's fig7_friction points, so the friction search is not
-    compiled again here, and each design's threshold must not depend on the device, nor
-    on the designs beside it."""
-    f = tmp_path / "map16.toml"
-    f.write_text(study_files["map"].read_text().replace("chunk_size = 4", "chunk_size = 16"))
+    bit (chunks of 64: each device's share is whole vectors, 32 or 64 lanes, the first the
+    share of tests/test_sweep.py's pool test; chunks of 4: one device's share of 4 either
+    way, a block under 16 never being split); and the friction model's thresholds (the
+    model whose round-off grows fastest) of 12 designs dealt to 2 devices (a block of 144,
+    6 designs in each device's share of 72) and all on 1 device (a block of 72): one
+    compiled share size, that of tests/test_shipped_results.py's friction_map and
+    fig7_friction points (chunks of 66, rounded up to whole vectors), so the friction
+    search is compiled once for all of them, and each design's threshold must not depend
+    on the device, nor on the designs beside it."""
+    f = tmp_path / "map64.toml"
+    f.write_text(study_files["map"].read_text().replace("chunk_size = 4", "chunk_size = 64"))
     study = load_study(ROOT / "studies" / "fig7_friction.toml")
     index = np.arange(0, study.n_points, 11)  # 12 designs: mu_c 0.8, 1.2, inf; h/r ...
     p = study.groups_at(study.points(index), index.size)
@@ -275,13 +276,13 @@ def test_one_device_gives_the_frame_of_two(study_files, local, tmp_path):
         # (the suite's own setting may be one device: a worker of `make test` on each core)
         configure(**{**applied, "devices": 2})
         assert len(ndsweep.config.sweep_devices()) == 2
-        friction_two = step_thresholds(p, study.settings, study.thresholds, block=80)
+        friction_two = step_thresholds(p, study.settings, study.thresholds, block=144)
         two = run_study(f, None, progress=False)
         configure(**{**applied, "devices": 1})
         assert len(ndsweep.config.sweep_devices()) == 1
         one = run_study(f, None, progress=False)
         tiny = run_study(study_files["map"], None, progress=False)  # chunks of 4: one device
-        friction_one = step_thresholds(p, study.settings, study.thresholds, block=40)
+        friction_one = step_thresholds(p, study.settings, study.thresholds, block=72)
     finally:
         configure(**applied)
     same(one, two)

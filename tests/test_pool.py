@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 import ndsweep
-from ndsweep.engine.batch import ramp_thresholds, stack, step_thresholds
+from ndsweep.engine.batch import TRACE_COUNT, ramp_thresholds, stack, step_thresholds
+from ndsweep.engine.settings import halvings, power_of_two
+from ndsweep.engine.thresholds import StepSearch
 from ndsweep.model.static import static_torque
 
 from .helpers import PAPER_CART, search_span
@@ -100,6 +102,70 @@ def test_ramp_thresholds_through_the_pool(cart):
         one = ndsweep.ramp_threshold_jit(_design(p, i), rate[i], SOLVER, SEARCH)
         assert np.array_equal(pooled.torque[i], np.asarray(one.torque), equal_nan=True)
         assert pooled.status[i] == int(one.status)
+
+
+def _least_halvings(ratio: float) -> int:
+    # counted by brute force: the least k >= 1 with ratio <= 2**k
+    k = 1
+    while ratio > 2.0**k:
+        k += 1
+    return k
+
+
+def test_halvings_are_counted_exactly_on_the_host_and_in_a_trace():
+    # at powers of two and one float either side of them a logarithm rounds the wrong way
+    ratios = [0.3, 1.0, 1.5, 2.0, 3.0, 15000.0, 1.5 / 1e-3, 0.87 / 1e-3, 2.0 / 2e-3]
+    for k in (1, 2, 9, 10, 14, 30, 52, 60):
+        ratios += [2.0**k, np.nextafter(2.0**k, 0.0), np.nextafter(2.0**k, np.inf)]
+    expected = [_least_halvings(r) for r in ratios]
+    assert expected[ratios.index(2.0**9)] == 9 and expected[ratios.index(2.0**9) + 2] == 10
+    assert [halvings(r) for r in ratios] == expected
+    traced = jax.jit(jax.vmap(halvings))(np.array(ratios))
+    assert traced.dtype == np.int32 and traced.tolist() == expected
+    ks = np.arange(0, 61)
+    assert np.array_equal(jax.jit(power_of_two)(ks), 2.0**ks)
+    assert [power_of_two(int(k)) for k in ks] == [2.0 ** int(k) for k in ks]
+
+
+def _search_run_by_run(p, solver, thresholds):
+    """A design's step search driven on the host, one `simulate_jit` run at a time: an
+    independent driver of the search's state machine, outside any compiled search."""
+    search = StepSearch(solver, thresholds)
+    horizon = thresholds.step_horizon_for(p)
+    s, runs = search.start(p), 0
+    while not bool(search.done(s)):
+        level = search.level(s)
+        s = search.update(s, ndsweep.simulate_jit(p, ndsweep.step_input(level), horizon, solver))
+        runs += 1
+    return search.result(s), runs
+
+
+def test_a_search_takes_its_tolerance_and_bracket_as_data(cart):
+    # One compiled search serves every tolerance and bracket (they go in as data, like
+    # the solver's): each setting's threshold is the one the search driven run by run
+    # finds, bit for bit, with the number of runs its own halvings need.
+    p = ndsweep.to_groups(cart, 0.016)  # (its threshold is 0.84 x static)
+    t_static = float(static_torque(p.h_r, p.b_r, p.cx_b))
+    low = ndsweep.ThresholdSettings(tol=1e-3, bracket=0.5)
+    ndsweep.min_climb_torque_jit(p, SOLVER)  # the program, at the default search
+    before = TRACE_COUNT["min_climb_torque"]
+    for search, expected_runs in (
+        (ndsweep.ThresholdSettings(tol=1.5 / 512), 1 + 9),  # bracket / tol = 2**9
+        (ndsweep.ThresholdSettings(tol=2e-3, bracket=2.0), 1 + 10),
+        (NARROW, 1 + 10),
+        (low, 1),  # its top, 0.5 x static, does not climb: the search ends there
+    ):
+        compiled = ndsweep.min_climb_torque_jit(p, SOLVER, search)
+        driven, runs = _search_run_by_run(p, SOLVER, search)
+        for field in ("torque", "lower", "status"):
+            a, b = np.asarray(getattr(compiled, field)), np.asarray(getattr(driven, field))
+            assert np.array_equal(a, b, equal_nan=True), (search, field)
+        assert runs == expected_runs, search
+        if search is not low:
+            gap = float(compiled.torque - compiled.lower)
+            assert 0 < gap <= search.tol * t_static * (1 + 1e-12)
+    assert np.isnan(compiled.torque) and int(compiled.status) == ndsweep.Status.NO_CLIMB_IN_BRACKET
+    assert TRACE_COUNT["min_climb_torque"] == before  # no trace for any of them
 
 
 @pytest.mark.parametrize("bad", [dict(lanes=0), dict(lanes=2.5), dict(block=0), dict(lanes=True)])

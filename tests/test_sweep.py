@@ -33,12 +33,13 @@ def fig7_small(tmp_path_factory):
     text = text.replace('cart = "paper_cart.toml"', f'cart = "{ROOT}/studies/paper_cart.toml"')
     text = text.replace("h_r = {linspace = [0.04, 0.44, 11]}", "h_r = [0.06, 0.15, 0.3, 0.44]")
     text = text.replace("K = [40, 146, 500, 2000]", "K = [80, 146, 1000]")
-    text = text.replace("chunk_size = 64", "chunk_size = 6")  # 12 points: two chunks
+    # 12 points: six chunks, each a share of 2, that of table2's chunks (one program)
+    text = text.replace("chunk_size = 64", "chunk_size = 2")
     d = tmp_path_factory.mktemp("fig7")
     f = d / "fig7.toml"
     f.write_text(text)
     study = load_study(f)
-    # Its run must trace exactly once, for two chunks (and not load a program stored by an
+    # Its run must trace exactly once, for six chunks (and not load a program stored by an
     # earlier run of the suite).
     clear_compiled("step_thresholds")
     before = TRACE_COUNT["step_thresholds"]
@@ -82,7 +83,7 @@ def test_study_compiles_once_for_many_chunks(climb_study, tmp_path):
 
 def test_min_torque_study_traced_once(fig7_small):
     df, traces, _ = fig7_small
-    assert len(df) == 12  # two chunks of 6
+    assert len(df) == 12  # six chunks of 2
     assert traces == 1
 
 
@@ -91,7 +92,8 @@ def test_a_study_of_step_and_ramp_inputs_keeps_every_row(tmp_path, cart):
     # file is their union, null where a chunk has no such column
     text = (ROOT / "studies" / "table2.toml").read_text()
     text = text.replace('cart = "paper_cart.toml"', f'cart = "{ROOT}/studies/paper_cart.toml"')
-    text = text.replace("chunk_size = 2", "chunk_size = 1")  # a chunk per row
+    # (its own chunks of 2: a chunk of steps, then one of ramps; the programs are those of
+    # the shipped table2's points)
     f = tmp_path / "t2.toml"
     f.write_text(text)
     df = run_study(load_study(f), tmp_path / "t2.parquet", progress=False)

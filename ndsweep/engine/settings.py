@@ -1,11 +1,13 @@
 """Settings of the integrator and of the threshold searches (hashable, so that jit
-specialises on them once; the solver's tolerances go into a program as data)."""
+specialises on them once; the solver's tolerances and the search's tolerance and bracket
+go into a program as data)."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import TYPE_CHECKING, ClassVar
+import numbers
+from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:  # this module stays light: the CLI reads its defaults before JAX loads
     from jax import Array
@@ -15,7 +17,7 @@ if TYPE_CHECKING:  # this module stays light: the CLI reads its defaults before 
 
 from ..defaults import DEFAULT_HORIZON, DEFAULT_RTOL, DEFAULT_TOL
 
-__all__ = ["DEFAULT_HORIZON", "SolverSettings", "ThresholdSettings"]
+__all__ = ["DEFAULT_HORIZON", "SolverSettings", "ThresholdSettings", "halvings", "power_of_two"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,13 +116,18 @@ class ThresholdSettings:
         tol: the bisection's tolerance on the minimum step torque, relative to the rigid
             static torque.
         bracket: the bisection searches between the preload and `bracket` times the static
-            torque.
+            torque. (A compiled search takes `tol` and `bracket` as data.)
         horizon: simulated time (non-dimensional) of every run; None for the rule below.
         step_horizon: the horizon of a step input when `horizon` is None.
         ramp_overshoot, ramp_settle: the horizon of a ramp input when `horizon` is None:
             long enough for the ramp to pass `ramp_overshoot` times the static torque, plus
             `ramp_settle`.
     """
+
+    #: The fields a compiled search takes as data (see `SolverSettings.data_fields`): one
+    #: compile serves every tolerance and bracket. The halvings they give are counted
+    #: exactly, the same on the host and in a trace (`halvings`).
+    data_fields: ClassVar[tuple[str, ...]] = ("tol", "bracket")
 
     tol: float = DEFAULT_TOL
     bracket: float = 1.5
@@ -130,14 +137,15 @@ class ThresholdSettings:
     ramp_settle: float = 10.0
 
     def search(self) -> ThresholdSettings:
-        """Only what a compiled search specialises on (tolerance and bracket): the horizon
-        is passed to it as data, so one compile serves every horizon."""
+        """Only what a compiled search uses (tolerance and bracket, which it takes as data):
+        the horizon is passed to it as data too, so one compile serves every search."""
         return ThresholdSettings(tol=self.tol, bracket=self.bracket)
 
     @property
-    def iterations(self) -> int:
-        """Halvings needed to shrink the bracket to `tol`."""
-        return max(1, math.ceil(math.log2(self.bracket / self.tol)))
+    def iterations(self) -> Any:
+        """Halvings needed to shrink the bracket to `tol` (an int; in a trace, where `tol`
+        and `bracket` are traced, an int32 array of the same value)."""
+        return halvings(self.bracket / self.tol)
 
     def step_horizon_for(self, p: Groups) -> Array:
         """The horizon of a step input (array shaped like the groups; numpy unless the
@@ -159,3 +167,28 @@ class ThresholdSettings:
         t_static = static_torque(p.h_r, p.b_r, p.cx_b)
         preload = xp.asarray(p.preload_mgb, dtype=xp.float64)
         return (self.ramp_overshoot * t_static - preload) / xp.asarray(rate) + self.ramp_settle
+
+
+def halvings(ratio: Any) -> Any:
+    """The least number of halvings, at least 1, that shrink a span to 1/`ratio` of itself
+    or less: max(1, ceil(log2(ratio))), counted exactly from the float's exponent (a
+    logarithm rounds: log2 of 2**k (1 + 2**-52) is k in float64, one halving short), so a
+    traced ratio gives the count the host gives. A Python or numpy number gives an int, a JAX
+    array (a traced one) an int32 array."""
+    if isinstance(ratio, numbers.Real):
+        mantissa, exponent = math.frexp(float(ratio))
+        return max(1, exponent - 1 if mantissa == 0.5 else exponent)
+    import jax.numpy as jnp
+
+    fraction, power = jnp.frexp(ratio)
+    return jnp.maximum(1, jnp.where(fraction == 0.5, power - 1, power)).astype(jnp.int32)
+
+
+def power_of_two(k: Any) -> Any:
+    """2.0**k, exactly, for an int (a float) or an int array (a float64 array: `ldexp`,
+    not a power that a backend may compute through logarithms)."""
+    if isinstance(k, numbers.Integral):
+        return 2.0 ** int(k)
+    import jax.numpy as jnp
+
+    return jnp.ldexp(jnp.float64(1.0), k)

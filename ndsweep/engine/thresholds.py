@@ -22,7 +22,7 @@ from ..model.static import static_torque
 from ..types import Scalar
 from .integrate import simulate
 from .results import RunResult, Threshold, empty_result
-from .settings import SolverSettings, ThresholdSettings
+from .settings import SolverSettings, ThresholdSettings, halvings, power_of_two
 from .status import Status
 
 
@@ -145,8 +145,7 @@ class StepSearch:
         if self.friction:
             # the scan's spacing is (bracket - preload share) / SCAN_LEVELS of the static
             # torque
-            ratio = thresholds.bracket / SCAN_LEVELS / thresholds.tol
-            self.halvings = max(1, math.ceil(math.log2(ratio)))
+            self.halvings = halvings(thresholds.bracket / SCAN_LEVELS / thresholds.tol)
             self.runs = SCAN_LEVELS + self.halvings
         else:
             self.runs = thresholds.iterations + 1
@@ -202,7 +201,7 @@ class StepSearch:
 
     def _probe_level(self, s: SearchState) -> jax.Array:
         """The level of the next probe (stage 0: above the hint, 1: below it)."""
-        spacing = (s.top - s.base) / 2.0**self.thresholds.iterations
+        spacing = (s.top - s.base) / power_of_two(self.thresholds.iterations)
         width = HINT_WINDOW * HINT_GROWTH ** s.gallop.astype(jnp.float64) * spacing
         return jnp.where(
             s.probe == 0,
