@@ -280,7 +280,60 @@ def test_a_cache_that_cannot_be_written_warns_and_runs_on(monkeypatch, tmp_path)
     with pytest.warns(ndsweep.NdsweepWarning, match="cannot store the executable"):
         out = f(jnp.arange(3.0), power=2)
     assert jnp.array_equal(out["y"], jnp.arange(3.0) ** 2)
-    assert list(tmp_path.iterdir()) == []
+    assert [f for f in tmp_path.iterdir() if f.suffix != ".lock"] == []
+
+
+# A process that prepares a small stored program; with HOLD, its first compile waits 3 s
+# (under the program's lock, if there is one), and it says when it holds and releases it.
+_LOCKING = """
+import json, os, sys, time
+import jax.numpy as jnp
+import ndsweep
+from ndsweep.engine import stored
+if os.environ.get("HOLD"):
+    dispatch = stored._Loaded.dispatch
+    def slow(self, flats):
+        first = self.lock is not None
+        if first:
+            print("holding", flush=True)
+            time.sleep(3.0)
+        out = dispatch(self, flats)
+        if first:
+            print("released", time.time(), flush=True)
+        return out
+    stored._Loaded.dispatch = slow
+else:
+    folder = stored.store_dir()
+    while not list(folder.glob("tiny_test-*.exported")):
+        time.sleep(0.05)
+f = stored.StoredJit("tiny_test", lambda x, power: {"y": x**power})
+y = f(jnp.arange(4.0), power=3)["y"]
+print("done", time.time(), stored.TRACE_COUNT["tiny_test"], y.tolist(), flush=True)
+"""
+
+
+def test_a_second_process_waits_for_the_first_compile_instead_of_its_own(tmp_path):
+    # Two processes starting on one cold store: the second waits for the first's compile
+    # (the stored program's lock) and then loads its module, untraced; without the lock it
+    # would load the module at once and compile the same program beside the first.
+    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp_path)}
+    first = subprocess.Popen(
+        [sys.executable, "-c", _LOCKING],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env={**env, "HOLD": "1"},
+    )
+    assert first.stdout is not None and first.stdout.readline().strip() == "holding"
+    second = subprocess.run(
+        [sys.executable, "-c", _LOCKING], capture_output=True, text=True, cwd=ROOT, env=env
+    )
+    lines = first.communicate(timeout=60)[0].split()
+    assert first.returncode == 0 and second.returncode == 0, second.stderr
+    released = float(lines[lines.index("released") + 1])
+    done, when, traces, y = second.stdout.split(maxsplit=3)
+    assert done == "done" and float(when) >= released
+    assert int(traces) == 0 and json.loads(y) == [0.0, 1.0, 8.0, 27.0]
 
 
 def test_a_users_own_input_type_is_never_stored():

@@ -299,12 +299,36 @@ class StoredJit:
 
     def _prepare(self, key: tuple, tree: Any, leaves: list, static: dict) -> Program:
         path = self._file(key)
+        if path is None:
+            return self._trace(key, tree, static, None)
+        # Another process preparing the same program holds its lock until its first
+        # compile has written the compilation cache's entry: this one waits, then loads
+        # the module it stored and reads that entry, instead of compiling it again beside
+        # it (Dask workers, or two studies, starting on one machine with a cold cache).
+        lock = _CompileLock(path)
+        try:
+            if path.exists():
+                loaded = self._load(path, Packing(list(key[3])))
+                if loaded is not None:
+                    lock.release()
+                    exported, out_tree, out_packing = loaded
+                    return _Loaded(exported, Packing(list(key[3])), out_tree, out_packing)
+            return self._trace(key, tree, static, path, lock)
+        except BaseException:
+            lock.release()
+            raise
+
+    def _trace(
+        self,
+        key: tuple,
+        tree: Any,
+        static: dict,
+        path: Path | None,
+        lock: _CompileLock | None = None,
+    ) -> Program:
+        """Trace the program; with a `path`, export it there, and return it loaded, holding
+        `lock` until its first compile."""
         packing = Packing(list(key[3]))
-        if path is not None and path.exists():
-            loaded = self._load(path, packing)
-            if loaded is not None:
-                exported, out_tree, out_packing = loaded
-                return _Loaded(exported, packing, out_tree, out_packing)
         for module in self.needs:
             importlib.import_module(module)
         outs: list = []  # the results' structure and packing, set by the trace
@@ -320,7 +344,7 @@ class StoredJit:
             return out_packing.pack(out_leaves, jnp)
 
         jitted = jax.jit(flat)
-        if path is None:  # no store: a plain jit, traced on its first call
+        if path is None or lock is None:  # no store: a plain jit, traced on its first call
             return _Plain(jitted, packing, outs)
         shapes = [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in packing.flat_avals()]
         try:
@@ -333,6 +357,7 @@ class StoredJit:
             )
             # (the export's trace set `outs`, and the jit keeps that trace: it is not run
             # again at the first call)
+            lock.release()
             return _Plain(jitted, packing, outs)
         out_tree, out_packing = outs[0]
         data = _dumps(
@@ -354,8 +379,9 @@ class StoredJit:
             )
         # The process that stores a module runs it the way a later one will, so that both
         # compile the same program and share the compilation cache's entry; it also
-        # compiles it for the other devices of a block side by side.
-        return _Loaded(exported, packing, out_tree, out_packing, fresh=True)
+        # compiles it for the other devices of a block side by side. It holds the lock
+        # until that first compile.
+        return _Loaded(exported, packing, out_tree, out_packing, lock=lock)
 
     def _load(self, path: Path, packing: Packing) -> tuple | None:
         try:
@@ -391,6 +417,41 @@ class StoredJit:
 
 def _module_avals(avals: Any) -> list[tuple[tuple[int, ...], str]]:
     return [(tuple(a.shape), np.dtype(a.dtype).str) for a in avals]
+
+
+class _CompileLock:
+    """An OS file lock (`filelock`: flock on POSIX, released by the OS if its process dies)
+    next to a stored module, acquired at once: held by the process that traces, stores
+    and first compiles that module, it makes the others wait for the compilation cache's
+    entry instead of compiling the same program beside it. Where no lock file can be made
+    (a read-only store) or the wait passes `TIMEOUT` seconds, it goes without (with a
+    warning for the wait): each process then compiles on its own."""
+
+    TIMEOUT = 600.0
+
+    def __init__(self, path: Path):
+        import filelock
+
+        self._lock: Any = None
+        lock = filelock.FileLock(str(path.with_suffix(".lock")), timeout=self.TIMEOUT)
+        try:
+            lock.acquire()
+        except filelock.Timeout:
+            warnings.warn(
+                f"waited {self.TIMEOUT:.0f} s for another process to compile {path.name}; "
+                "compiling it here",
+                NdsweepWarning,
+                stacklevel=5,
+            )
+            return
+        except OSError:  # a read-only store: no lock, as before locks
+            return
+        self._lock = lock
+
+    def release(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
 
 class Program:
@@ -449,35 +510,47 @@ class _Loaded(Program):
         packing: Packing,
         out_tree: Any,
         out_packing: Packing,
-        fresh: bool = False,
+        lock: _CompileLock | None = None,
     ):
         self.call = jax.jit(exported.call)
+        # Just exported by this process, `lock` held (`_CompileLock`): its first compile is
+        # a real one, which writes the compilation cache's entry; the other devices, and
+        # other processes, then read it. The lock is released once that compile is made.
+        self.lock = lock
+        self.fresh = lock is not None
         self.packing = packing
         self.out_tree = out_tree
         self.out_packing = out_packing
         self.in_avals = exported.in_avals
-        # Just exported by this process: its first compile is a real one, which writes the
-        # compilation cache's entry; the other devices then read it (not all compile it).
-        self.fresh = fresh
         self.devices: set[int] = set()  # the ids of those it has been compiled for
 
     def dispatch(self, flats: list) -> list:
-        return self.call(*flats)
+        if self.lock is None:
+            return self.call(*flats)
+        try:  # the first call compiles (dispatching does; the run itself is not awaited)
+            return self.call(*flats)
+        finally:
+            self._unlock()
 
     def outputs(self) -> tuple[Any, Packing]:
         return self.out_tree, self.out_packing
 
     def load_on(self, devices: list) -> None:
         """Compile for the devices of `devices` not done yet, side by side where there are
-        two or more (one alone compiles at its first call, as any jitted call): reading an
+        two or more (one alone compiles at its first call, as any jitted call, unless the
+        program was just stored here: that first compile is made here, under the lock, and
+        the others after it, side by side): reading an
         executable from the compilation cache takes 0.3 to 0.5 s a device here, most of it
         outside Python's lock, and a block split over two devices would otherwise wait for
         one read after the other. (A compile for a device also serves the jitted call there;
         under a JAX configuration context of the caller's, e.g. `jax.numpy_dtype_promotion`,
         which the threads do not see, the calls compile once more: slower, never wrong.)"""
         new = list({d.id: d for d in devices if d.id not in self.devices}.values())
-        if self.fresh and len(new) > 1:
-            self._compile(new[0])
+        if new and (self.lock is not None or (self.fresh and len(new) > 1)):
+            try:  # just stored here: the first compile alone (under the lock, if held)
+                self._compile(new[0])
+            finally:
+                self._unlock()
             new = new[1:]
         if len(new) > 1:
             with ThreadPoolExecutor(len(new)) as pool:
@@ -485,6 +558,11 @@ class _Loaded(Program):
                     future.result()
         self.fresh = False
         self.devices.update(d.id for d in devices)
+
+    def _unlock(self) -> None:
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
 
     def _compile(self, device: Any) -> None:
         self.call.lower(
