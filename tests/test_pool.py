@@ -10,6 +10,7 @@ import pytest
 
 import ndsweep
 from ndsweep.engine.batch import TRACE_COUNT, ramp_thresholds, stack, step_thresholds
+from ndsweep.engine.jitted import _STORED
 from ndsweep.engine.settings import halvings, power_of_two
 from ndsweep.engine.thresholds import StepSearch
 from ndsweep.model.static import static_torque
@@ -166,6 +167,26 @@ def test_a_search_takes_its_tolerance_and_bracket_as_data(cart):
             assert 0 < gap <= search.tol * t_static * (1 + 1e-12)
     assert np.isnan(compiled.torque) and int(compiled.status) == ndsweep.Status.NO_CLIMB_IN_BRACKET
     assert TRACE_COUNT["min_climb_torque"] == before  # no trace for any of them
+    # and one stored program for all of them (not one each, loaded from an earlier run)
+    program = _STORED["min_climb_torque"]
+    paths = {
+        program.path_for(p, np.float64(13.6), settings=SOLVER, thresholds=search.search())
+        for search in (ndsweep.ThresholdSettings(), NARROW, low)
+    }
+    assert len(paths) == 1 and None not in paths
+
+
+@pytest.mark.parametrize("bad", [dict(tol=0.0), dict(tol=-1e-4), dict(bracket=float("nan"))])
+def test_bad_search_settings_are_refused(cart, bad):
+    # taken as data, a zero, negative or NaN tolerance or bracket would not fail in the
+    # compiled search: it would search wrongly
+    p = ndsweep.to_groups(cart, 0.016)
+    name = next(iter(bad))
+    search = ndsweep.ThresholdSettings(**bad)
+    with pytest.raises(ValueError, match=f"{name} must be a positive finite number"):
+        ndsweep.min_climb_torque_jit(p, SOLVER, search)
+    with pytest.raises(ValueError, match=f"{name} must be a positive finite number"):
+        step_thresholds(_designs(cart, [0.016]), SOLVER, search)
 
 
 @pytest.mark.parametrize("bad", [dict(lanes=0), dict(lanes=2.5), dict(block=0), dict(lanes=True)])

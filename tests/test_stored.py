@@ -300,6 +300,8 @@ if os.environ.get("HOLD"):
         out = dispatch(self, flats)
         if first:
             print("released", time.time(), flush=True)
+            time.sleep(3.0)  # alive, the lock released: the other must not wait for this
+            print("exits", time.time(), flush=True)
         return out
     stored._Loaded.dispatch = slow
 else:
@@ -326,13 +328,20 @@ def test_a_second_process_waits_for_the_first_compile_instead_of_its_own(tmp_pat
     )
     assert first.stdout is not None and first.stdout.readline().strip() == "holding"
     second = subprocess.run(
-        [sys.executable, "-c", _LOCKING], capture_output=True, text=True, cwd=ROOT, env=env
+        [sys.executable, "-c", _LOCKING],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=env,
+        timeout=120,
     )
-    lines = first.communicate(timeout=60)[0].split()
+    lines = first.communicate(timeout=120)[0].split()
     assert first.returncode == 0 and second.returncode == 0, second.stderr
     released = float(lines[lines.index("released") + 1])
+    exits = float(lines[lines.index("exits") + 1])
     done, when, traces, y = second.stdout.split(maxsplit=3)
-    assert done == "done" and float(when) >= released
+    # it waited for the compile, not for the first process to end
+    assert done == "done" and released <= float(when) < exits
     assert int(traces) == 0 and json.loads(y) == [0.0, 1.0, 8.0, 27.0]
 
 

@@ -11,7 +11,7 @@ import pytest
 import ndsweep
 from ndsweep.cli import main
 from ndsweep.engine import stored
-from ndsweep.engine.batch import TRACE_COUNT, clear_compiled, stack
+from ndsweep.engine.batch import TRACE_COUNT, stack
 from ndsweep.study.spec import load_study
 from ndsweep.study.store import parts_dir
 from ndsweep.study.sweep import run_study
@@ -39,12 +39,21 @@ def fig7_small(tmp_path_factory):
     f = d / "fig7.toml"
     f.write_text(text)
     study = load_study(f)
-    # Its run must trace exactly once, for six chunks (and not load a program stored by an
-    # earlier run of the suite).
-    clear_compiled("step_thresholds")
-    before = TRACE_COUNT["step_thresholds"]
-    df = run_study(study, d / "fig7.parquet", progress=False)
-    return df, TRACE_COUNT["step_thresholds"] - before, d / "fig7.parquet"
+    # Its run must trace exactly once, for six chunks: with a store of its own, so that it
+    # loads no program stored by the other tests or by an earlier run of the suite (the
+    # compilation cache still serves the compile)
+    real = stored.store_dir
+    stored.store_dir = lambda: d / "store"
+    stored.clear("step_thresholds", stored=False)
+    try:
+        before = TRACE_COUNT["step_thresholds"]
+        df = run_study(study, d / "fig7.parquet", progress=False)
+        traces = TRACE_COUNT["step_thresholds"] - before
+    finally:
+        stored.store_dir = real
+        stored.clear("step_thresholds", stored=False)  # its programs are the private store's
+    assert list((d / "store").glob("step_thresholds-*.exported"))  # it did store them
+    return df, traces, d / "fig7.parquet"
 
 
 def test_fig7_trends_match_the_paper(fig7_small):

@@ -138,7 +138,14 @@ class ThresholdSettings:
 
     def search(self) -> ThresholdSettings:
         """Only what a compiled search uses (tolerance and bracket, which it takes as data):
-        the horizon is passed to it as data too, so one compile serves every search."""
+        the horizon is passed to it as data too, so one compile serves every search. Each
+        compiled search's entry point calls it, so it checks them: a compiled search would
+        not fail on a zero, negative or NaN value, it would search wrongly."""
+        for name in ("tol", "bracket"):
+            value = getattr(self, name)
+            ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+            if not ok or not 0 < float(value) < math.inf:
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         return ThresholdSettings(tol=self.tol, bracket=self.bracket)
 
     @property

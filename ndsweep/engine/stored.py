@@ -46,7 +46,7 @@ import warnings
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -423,18 +423,25 @@ class _CompileLock:
     """An OS file lock (`filelock`: flock on POSIX, released by the OS if its process dies)
     next to a stored module, acquired at once: held by the process that traces, stores
     and first compiles that module, it makes the others wait for the compilation cache's
-    entry instead of compiling the same program beside it. Where no lock file can be made
-    (a read-only store) or the wait passes `TIMEOUT` seconds, it goes without (with a
-    warning for the wait): each process then compiles on its own."""
+    entry instead of compiling the same program beside it. It goes without (each process
+    then compiles on its own, as before these locks) where no lock file can be made (a
+    read-only store) or the filesystem has no locks, where this process already holds the
+    path's lock (a second wait would be on itself), and after a wait of `TIMEOUT` seconds
+    (with a warning). The lock is shared by the process's threads: whichever thread makes
+    the first compile releases it."""
 
-    TIMEOUT = 600.0
+    TIMEOUT = 300.0
+    _held: ClassVar[set[str]] = set()  # the paths this process holds
 
     def __init__(self, path: Path):
         import filelock
 
         self._lock: Any = None
-        lock = filelock.FileLock(str(path.with_suffix(".lock")), timeout=self.TIMEOUT)
+        self._path = str(path.with_suffix(".lock"))
+        if self._path in self._held:
+            return
         try:
+            lock = filelock.FileLock(self._path, timeout=self.TIMEOUT, thread_local=False)
             lock.acquire()
         except filelock.Timeout:
             warnings.warn(
@@ -444,14 +451,16 @@ class _CompileLock:
                 stacklevel=5,
             )
             return
-        except OSError:  # a read-only store: no lock, as before locks
+        except Exception:  # noqa: BLE001 (a read-only store, no flock: go without a lock)
             return
         self._lock = lock
+        self._held.add(self._path)
 
     def release(self) -> None:
-        if self._lock is not None:
-            self._lock.release()
-            self._lock = None
+        lock, self._lock = self._lock, None
+        if lock is not None:
+            self._held.discard(self._path)
+            lock.release()
 
 
 class Program:
