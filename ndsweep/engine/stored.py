@@ -299,8 +299,9 @@ class StoredJit:
 
     def _prepare(self, key: tuple, tree: Any, leaves: list, static: dict) -> Program:
         path = self._file(key)
+        packing = Packing(list(key[3]))
         if path is None:
-            return self._trace(key, tree, static, None)
+            return self._trace(tree, static, packing, None)
         # Another process preparing the same program holds its lock until its first
         # compile has written the compilation cache's entry: this one waits, then loads
         # the module it stored and reads that entry, instead of compiling it again beside
@@ -308,27 +309,26 @@ class StoredJit:
         lock = _CompileLock(path)
         try:
             if path.exists():
-                loaded = self._load(path, Packing(list(key[3])))
+                loaded = self._load(path, packing)
                 if loaded is not None:
                     lock.release()
                     exported, out_tree, out_packing = loaded
-                    return _Loaded(exported, Packing(list(key[3])), out_tree, out_packing)
-            return self._trace(key, tree, static, path, lock)
+                    return _Loaded(exported, packing, out_tree, out_packing)
+            return self._trace(tree, static, packing, path, lock)
         except BaseException:
             lock.release()
             raise
 
     def _trace(
         self,
-        key: tuple,
         tree: Any,
         static: dict,
+        packing: Packing,
         path: Path | None,
         lock: _CompileLock | None = None,
     ) -> Program:
         """Trace the program; with a `path`, export it there, and return it loaded, holding
         `lock` until its first compile."""
-        packing = Packing(list(key[3]))
         for module in self.needs:
             importlib.import_module(module)
         outs: list = []  # the results' structure and packing, set by the trace
@@ -555,7 +555,7 @@ class _Loaded(Program):
         under a JAX configuration context of the caller's, e.g. `jax.numpy_dtype_promotion`,
         which the threads do not see, the calls compile once more: slower, never wrong.)"""
         new = list({d.id: d for d in devices if d.id not in self.devices}.values())
-        if new and (self.lock is not None or (self.fresh and len(new) > 1)):
+        if new and self.fresh and (self.lock is not None or len(new) > 1):
             try:  # just stored here: the first compile alone (under the lock, if held)
                 self._compile(new[0])
             finally:
