@@ -322,7 +322,7 @@ def test_failed_points_are_rows(tmp_path):
 def test_run_batch_gives_single_runs_numbers_in_small_batches_and_in_the_pool(
     cart, monkeypatch, tmp_path
 ):
-    # A block of under 8 runs design by design in simulate_jit's own program: its numbers,
+    # A block of up to 16 runs design by design in simulate_jit's own program: its numbers,
     # bit for bit, each design's with its own groups, level and horizon. A larger one goes
     # through the lane pool (vectorised: the same runs to round-off), traced once for any
     # batch its block holds. The default block fits the batch (`fitted_block`).
@@ -353,8 +353,9 @@ def test_run_batch_gives_single_runs_numbers_in_small_batches_and_in_the_pool(
         part = jax.tree.map(lambda x: x[:k], batch)
         return ndsweep.run_batch(part, levels[:k], horizons[:k], settings, **block)
 
-    # a block of 4 (the default's), of 1 (a lone run), and two of 4, the second padded
-    small = {"4": first(4), "1": first(1), "5 in blocks of 4": first(5, block=4)}
+    # a block of 4 (the default's), of 1 (a lone run), two of 4, the second padded, and
+    # one of 16 (the largest run design by design)
+    small = {"4": first(4), "1": first(1), "5 in blocks of 4": first(5, block=4), "16": first(16)}
     singles = [
         ndsweep.simulate_jit(d, ndsweep.step_input(lv), h, settings)
         for d, lv, h in zip(designs, levels, horizons, strict=True)

@@ -3,7 +3,7 @@
 - `step_thresholds`: the minimum step torque of each design (bisection, lane by lane;
   with `hint`, a search that starts around a guess of each threshold);
 - `ramp_thresholds`: the ramp threshold of each design;
-- `run_batch`: one step-input run per design, through the lane pool (a block of under 8,
+- `run_batch`: one step-input run per design, through the lane pool (a block of up to 16,
   design by design in the unbatched program).
 
 Each cuts the batch into blocks of a fixed size (the last one padded by repeating its last
@@ -41,6 +41,13 @@ from .stored import StoredJit, clear
 #: another) and stays as it is: padding it would cost a small batch several times its
 #: work, since every lane of a vectorised loop runs each step.
 LANE_QUANTUM = 8
+
+#: `run_batch` runs a block of up to this many runs design by design, in the unbatched
+#: program (`_one_by_one`), its designs dealt to all the devices, instead of through the
+#: lane pool: a pool of 8 to 16 lanes costs a step about what 8 to 16 lone runs' steps
+#: cost, and a block of under 16 would get one device. The line depends on the block
+#: alone, never on the devices, so results never depend on the device count.
+ONE_BY_ONE_MAX = 16
 
 
 def block_devices(block: int) -> list:
@@ -165,7 +172,7 @@ def _run(
     p: Groups, level: Batch, horizon: Batch, valid: Batch, solver: SolverSettings, lanes: int
 ) -> RunResult:
     # Single runs go through a lane pool, which refills a finished lane with the next run
-    # instead of waiting for the slowest. (A block of under `LANE_QUANTUM` never gets
+    # instead of waiting for the slowest. (A block of up to `ONE_BY_ONE_MAX` never gets
     # here: `run_batch` runs it design by design, `_one_by_one`.)
     from .pool import simulate_pool
 
@@ -176,16 +183,17 @@ def _run(
 def _one_by_one(p: Groups, level: np.ndarray, horizon: np.ndarray, solver: SolverSettings) -> Any:
     """Each design's run by the unbatched program, `simulate_jit`'s own (one compile
     serves both, and the numbers are its, bit for bit), the designs dealt to the devices
-    in turn and all dispatched before any is awaited. A vectorised loop's step costs about
-    as much on 4 lanes as on 64, so a few runs cost less this way than in the pool."""
+    in turn and all dispatched before any is awaited, the results unpacked once for all
+    (`StoredJit.each(stacked=True)`). A vectorised loop's step costs about as much on 4
+    lanes as on 64, so a few runs cost less this way than in the pool
+    (`ONE_BY_ONE_MAX`)."""
     from .jitted import simulate_program
 
     n = batch_size(p)
     devices = sweep_devices()
     shares = [(_take(p, np.asarray(i)), step_input(level[i]), horizon[i]) for i in range(n)]
     on = [devices[i % len(devices)] for i in range(n)]
-    runs = simulate_program().each(shares, on, settings=solver)()
-    return jax.tree.map(lambda *xs: np.stack(xs), *runs)
+    return simulate_program().each(shares, on, stacked=True, settings=solver)()
 
 
 #: What the block functions import when they are traced.
@@ -383,7 +391,7 @@ def run_batch(
 ) -> RunResult:
     """One run per design of `p` under a step input from the preload to `level` (shape
     (N,), over m g b), to the non-dimensional `horizon` (shape (N,)), through the lane pool
-    (a block of under 8: design by design, in the unbatched program).
+    (a block of up to 16: design by design, in the unbatched program).
 
     **Arguments:**
         p: batched groups.
@@ -393,9 +401,9 @@ def run_batch(
             for a smaller batch the least power of two that holds it (`fitted_block`).
             A study passes its chunk size, so that every chunk, the last one too, runs
             the same program; lanes: the pool's vmapped lanes per device (best a multiple
-            of `LANE_QUANTUM`). A block of under `LANE_QUANTUM` (8) runs design by design
-            in `simulate_jit`'s own program (its numbers, bit for bit), the designs dealt
-            to the devices in turn; a larger one through the pool.
+            of `LANE_QUANTUM`). A block of up to `ONE_BY_ONE_MAX` (16) runs design by
+            design in `simulate_jit`'s own program (its numbers, bit for bit), the designs
+            dealt to the devices in turn; a larger one through the pool.
 
     **Returns:** a batched `RunResult` (numpy leaves of leading size N).
     """
@@ -409,7 +417,7 @@ def run_batch(
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     if n == 0:
         raise ValueError("run_batch needs at least one design")
-    if block < LANE_QUANTUM:
+    if block <= ONE_BY_ONE_MAX:
         return _one_by_one(p, level, horizon, settings)
     return _blocks("run_batch", (p, level, horizon), block, solver=settings, lanes=lanes)
 
@@ -418,9 +426,9 @@ def fitted_block(n: int, largest: int = 256) -> int:
     """`run_batch`'s block for a batch of `n` when the caller names none: `largest`, or the
     least power of two that holds a smaller batch. (A block of 256 for a batch of 4 ran 64
     lanes of the pool for 4 runs: 11 to 21 ms a run, against 1.6 to 2.4 ms now.) The
-    powers of two keep the compiled programs to a few sizes. A batch of up to 4 (a block
-    of 1, 2 or 4) runs in the unbatched program, and so rounds differently from the same
-    runs in a larger batch; from 5 on, every share is whole vectors, as in the full
+    powers of two keep the compiled programs to a few sizes. A batch of up to 16 (a block
+    of 1 to 16) runs in the unbatched program, and so rounds differently from the same
+    runs in a larger batch; from 17 on, every share is whole vectors, as in the full
     block."""
     return min(largest, 1 << max(0, n - 1).bit_length())
 
@@ -429,7 +437,7 @@ def clear_compiled(job: str | None = None) -> None:
     """Forget the compiled block functions of `job` ("step_thresholds",
     "step_thresholds_hinted", "step_thresholds_vmap", "ramp_thresholds" or "run_batch";
     None: all), here and in the
-    store, so that its next call traces again. (A `run_batch` block of under 8 runs
+    store, so that its next call traces again. (A `run_batch` block of up to 16 runs
     `simulate_jit`'s program: `ndsweep.engine.stored.clear("simulate")` forgets it.)"""
     for name in _JOBS:
         if job is None or job == name:

@@ -206,9 +206,12 @@ class Packing:
         return flats
 
     def unpack(self, flats: list) -> list:
-        """The arrays packed in `flats` (numpy arrays give views of them)."""
+        """The arrays packed in `flats` (numpy arrays give views of them); flat arrays
+        with a leading axis (the packed results of several calls, stacked) give arrays
+        with that axis first."""
+        lead = tuple(np.shape(flats[0])[:-1]) if flats else ()
         return [
-            flats[g][offset : offset + size].reshape(shape)
+            flats[g][..., offset : offset + size].reshape(lead + shape)
             for (g, offset, size), (shape, _) in zip(self.places, self.avals, strict=True)
         ]
 
@@ -267,11 +270,15 @@ class StoredJit:
             _loaded[key] = run
         return run
 
-    def each(self, shares: list[tuple], devices: list, **static: Any) -> Callable[[], list]:
+    def each(
+        self, shares: list[tuple], devices: list, stacked: bool = False, **static: Any
+    ) -> Callable[[], Any]:
         """The program on every share of arguments (each a tuple of arrays of the same
         shapes), share i on device i (a device may take several): all dispatched before
         any result is awaited, so the devices compute side by side. Returns a function
-        that awaits the results and returns them (numpy leaves), share by share."""
+        that awaits the results and returns them (numpy leaves), share by share, or with
+        `stacked` as one result whose leaves have the shares on a leading axis (unpacked
+        once from the stacked packed arrays instead of leaf by leaf)."""
         key, tree, first = self._key(shares[0], static)
         run = self._run(key, tree, first, dict(key[1]))
         if isinstance(run, _Loaded):
@@ -286,7 +293,15 @@ class StoredJit:
                 if tuple((x.shape, x.dtype.str) for x in leaves) != key[3]:
                     raise ValueError("the shares of one call must have the same shapes")
             outs.append(run.dispatch(jax.device_put(run.packing.pack(leaves), device)))
-        return lambda: [run.results(out) for out in outs]
+        if not stacked:
+            return lambda: [run.results(out) for out in outs]
+
+        def collect() -> Any:
+            flats = [np.stack(column) for column in zip(*jax.device_get(outs), strict=True)]
+            out_tree, out_packing = run.outputs()
+            return out_tree.unflatten(out_packing.unpack(flats))
+
+        return collect
 
     def _file(self, key: tuple) -> Path | None:
         folder = store_dir()
