@@ -292,10 +292,11 @@ def test_quasi_static_rigid_limit(wheel_cart):
 
 
 @jax.jit
-def _run_from(p, y, corner_on, horizon, torque=0.0):
+def _run_from(p, y, corner_on, horizon, torque):
     """Run the friction model from a given state, in floor contact, the modes chosen by the
     engine (the engine's own loop). One program for every call: the groups, the state, the
-    horizon and the torque are its arguments, not constants baked into a program each."""
+    horizon and the torque are its arguments, not constants baked into a program each
+    (the torque is passed by keyword in every call: a default would be such a constant)."""
     from ndsweep.engine.integrate import _settle
 
     ti = step_input(torque)
@@ -340,7 +341,7 @@ def test_wheel_spun_on_the_floor_closed_form(wheel_cart):
     light = wheel_cart.replace(floor_friction=0.5, wheel_inertia=8e-6)
     u = light.units
     p, y = _spun_wheel(light, 20.0)
-    run = _run_from(p, y, False, 1.0)
+    run = _run_from(p, y, False, 1.0, torque=0.0)
     t_slip = float(run.slip_time_floor) * u.time
     d = (float(fm.floor_rest(p)) + float(p.h)) * light.wheelbase
     n_floor = light.k_vertical * (float(p.e) - float(fm.floor_rest(p))) * light.wheelbase
@@ -350,7 +351,7 @@ def test_wheel_spun_on_the_floor_closed_form(wheel_cart):
 
     cart = wheel_cart.replace(floor_friction=0.5)
     p, y = _spun_wheel(cart, 20.0)
-    run = _run_from(p, y, False, 1.0)
+    run = _run_from(p, y, False, 1.0, torque=0.0)
     P = _slip_cart(cart, math.inf, 0.5)
     y_si = np.array([y[0], y[1] * cart.wheelbase, 0.0, 0.0, 20.0])
     out = rs.simulate(P, H_HIGH, lambda t: 0.0, y_si, 0.02, rtol=1e-11, atol=1e-13)

@@ -153,7 +153,12 @@ def trajectory(
     if to_horizon:
         settings = dataclasses.replace(settings, energy_stop=False)
     horizon = jnp.asarray(horizon, dtype=jnp.float64)  # one compile for floats and arrays
-    state = initial_state(p, torque_input, settings)
+    # The state made here holds weakly typed scalars (jnp.array of a Python float), the
+    # segment's results strongly typed ones: as they are, the first segment and the rest
+    # would compile a program each. With the start's types made strong, one serves all.
+    state = jax.tree.map(
+        lambda x: jnp.asarray(x, dtype=x.dtype), initial_state(p, torque_input, settings)
+    )
     ts, ys, flags = [], [], []
     while not bool(state.done):
         contact = (bool(state.contact), int(state.corner), int(state.floor_mode))
