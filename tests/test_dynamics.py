@@ -237,19 +237,21 @@ def test_custom_torque_profile(groups, horizon, cart):
     assert float(c.liftoff_torque) == pytest.approx(float(d.liftoff_torque), rel=1e-12)
 
 
-def test_a_trajectory_compiles_its_segment_once(groups, horizon, cart):
-    """Every segment of a time series, the first one too, runs one compiled program: the
-    start state's scalars are typed like the segments' results (weakly typed ones gave the
-    first segment a program of its own, one more compile for every `ndsweep simulate`). The
-    series' last state is `simulate_jit`'s end, bit for bit."""
-    from ndsweep.engine import trajectory as tj
+def test_a_trajectory_runs_one_segment_program(groups, horizon, cart):
+    """Every segment of a time series, the first one too, runs one stored program (the
+    start state's scalars were weakly typed, the segments' results not: the first segment
+    compiled a program of its own, one compile more for every `ndsweep simulate`). Its
+    start is computed as `simulate_jit` computes it (before, eagerly: the equilibrium came
+    out a few ulps apart), so the series' run is `simulate_jit`'s, bit for bit."""
+    from ndsweep.engine import stored
 
-    tj._segment_with_steps.clear_cache()
-    level = 3.9 / cart.units.torque
-    df, run = ndsweep.trajectory(groups[H_HIGH], step_input(level), horizon, TIGHT)
-    assert int(run.n_switches) >= 1  # several segments ran
-    assert tj._segment_with_steps._cache_size() == 1
-    to_horizon = SolverSettings(rtol=TIGHT.rtol, atol=TIGHT.atol, energy_stop=False)
+    stored.clear("trajectory_segment", stored=False)
+    level = 4.5 / cart.units.torque
+    df, run = ndsweep.trajectory(groups[H_HIGH], step_input(level), horizon)
+    assert bool(run.climbed) and int(run.n_switches) >= 1  # several segments ran
+    assert len([k for k in stored._loaded if k[0] == "trajectory_segment"]) == 1
+    to_horizon = SolverSettings(energy_stop=False)
     alone = simulate_jit(groups[H_HIGH], step_input(level), horizon, to_horizon)
-    assert float(run.t_end) == float(alone.t_end) and int(run.steps) == int(alone.steps)
-    assert float(df.t.iloc[-1]) == float(alone.t_end)
+    for field in ("t_top", "t_liftoff", "max_compression", "min_F_N", "steps"):
+        assert float(getattr(run, field)) == float(getattr(alone, field)), field
+    assert float(df.t.iloc[-1]) == float(alone.t_top)

@@ -1,13 +1,14 @@
 """Time series of one run (what the paper's Figs. 4-6 plot; docs/model.md, "Regimes and events").
 
-The same segment step as `simulate` runs here from Python, one jitted call per segment, with
-the accepted steps saved; derived quantities are then evaluated at every saved state.
+The same segment step as `simulate` runs here from Python, one compiled call per segment,
+with the accepted steps saved; derived quantities are then evaluated at every saved state.
+The start, the segment step and the run's summary are stored programs (`ndsweep.engine.
+stored`), so a warm `ndsweep simulate` neither traces the integrator nor imports it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable
 
 import jax
@@ -22,9 +23,9 @@ from ..model.inputs import applied_torque
 from ..model.physics import accelerations, corner_forces, floor_force
 from ..model.units import Units
 from ..types import Scalar
-from .integrate import advance, final_result, initial_state
 from .results import RunResult
 from .settings import SolverSettings
+from .stored import StoredJit
 
 #: Non-dimensional trajectory columns and (kind of quantity, SI column name).
 TRAJECTORY_COLUMNS = {
@@ -61,9 +62,31 @@ CORNER_MODE_NAMES = ("stick", "slip+", "slip-", "off")
 FLOOR_MODE_NAMES = ("stick", "slip+", "slip-")
 
 
-@functools.partial(jax.jit, static_argnames="settings")
-def _segment_with_steps(state, p, torque_input, horizon, settings):
+def _start(p, torque_input, settings):
+    from .integrate import initial_state
+
+    return initial_state(p, torque_input, settings)
+
+
+def _segment(state, p, torque_input, horizon, settings):
+    from .integrate import advance
+
     return advance(state, p, torque_input, horizon, settings, save_steps=True)
+
+
+def _summary(state, p):
+    from .integrate import final_result
+
+    return final_result(state, p)
+
+
+#: The stored programs of a time series: its start state, one segment (a chunk of the run,
+#: its accepted steps saved) and the run's summary. The states travel as numpy arrays of
+#: fixed types, so every segment, the first one too, runs the one program.
+_PROGRAMS = {
+    name: StoredJit(f"trajectory_{name}", fn, needs=("ndsweep.engine.integrate",))
+    for name, fn in (("start", _start), ("segment", _segment), ("summary", _summary))
+}
 
 
 def _columns(t, y, contact, p, torque, corner, floor, energies):
@@ -152,18 +175,13 @@ def trajectory(
     """
     if to_horizon:
         settings = dataclasses.replace(settings, energy_stop=False)
-    horizon = jnp.asarray(horizon, dtype=jnp.float64)  # one compile for floats and arrays
-    # The state made here holds weakly typed scalars (jnp.array of a Python float), the
-    # segment's results strongly typed ones: as they are, the first segment and the rest
-    # would compile a program each. With the start's types made strong, one serves all.
-    state = jax.tree.map(
-        lambda x: jnp.asarray(x, dtype=x.dtype), initial_state(p, torque_input, settings)
-    )
+    until = np.asarray(horizon, dtype=np.float64)  # one program for floats and arrays
+    state = _PROGRAMS["start"](p, torque_input, settings=settings)
     ts, ys, flags = [], [], []
     while not bool(state.done):
         contact = (bool(state.contact), int(state.corner), int(state.floor_mode))
-        state, ((t_steps, y_steps), _) = _segment_with_steps(
-            state, p, torque_input, horizon, settings
+        state, ((t_steps, y_steps), _) = _PROGRAMS["segment"](
+            state, p, torque_input, until, settings=settings
         )
         t_end = float(state.t)  # the chunk's end as the run sees it (event time or last step)
         t_all = np.append(np.asarray(t_steps), t_end)
@@ -191,7 +209,7 @@ def trajectory(
         names = TRAJECTORY_COLUMNS
     df = pd.DataFrame({k: np.asarray(cols[k]) for k in names})
     df["contact"] = df["contact"].astype(bool)
-    return df, final_result(state, p)
+    return df, _PROGRAMS["summary"](state, p)
 
 
 def trajectory_to_si(df: pd.DataFrame, units: Units, t_offset: float = 0.0) -> pd.DataFrame:
