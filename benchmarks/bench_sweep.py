@@ -295,7 +295,8 @@ def _median_wall(args, env, reps=3):
 
 def startup(tmp):
     """What a user waits for at the command line, in fresh processes: `--version`; a
-    `torque` on the paper cart; the fig7 study. Each cold (empty caches), warm (the median
+    `torque` on the paper cart; the fig7 study; the demo's time series (`simulate`, no
+    picture). Each cold (empty caches), warm (the median
     of 3), and warm without stored executables (NDSWEEP_NO_STORE=1: every process traces,
     with the compilation cache still on: the engine before them)."""
     env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp / "startup-cache")}
@@ -306,6 +307,8 @@ def startup(tmp):
         "torque": ["torque", "--cart", cart, "--step-height", "0.016"],
         "fig7": ["run", str(ROOT / "studies" / "fig7.toml"), "--out", str(tmp / "f7.parquet"),
                  "--no-progress", "--force"],
+        "simulate": ["simulate", "--cart", cart, "--step-height", "0.016", "--torque", "3.93",
+                     "--t-offset", "3.0", "--out", str(tmp / "run.parquet"), "--force"],
     }  # fmt: skip
     out = {}
     for name, args in jobs.items():
