@@ -371,3 +371,44 @@ def test_debugging_checks_are_never_stored(monkeypatch):
     assert stored.store_dir() is not None
     monkeypatch.setenv("EQX_ON_ERROR", "raise")
     assert stored.store_dir() is None
+
+
+_SERIES = f"""
+import json, sys
+import ndsweep
+cart = ndsweep.load_cart({str(PAPER_CART)!r})
+p = ndsweep.to_groups(cart, 0.016)
+df, run = ndsweep.trajectory(
+    p, ndsweep.step_input(4.5 / cart.units.torque), cart.units.to_nd(3.0, "time")
+)
+print(json.dumps(dict(
+    t_top=float(run.t_top).hex(),
+    rows=len(df),
+    c=[float(x).hex() for x in df.c],
+    traced="diffrax" in sys.modules,
+)))
+"""
+
+
+def test_a_warm_time_series_does_not_import_the_integrator():
+    """A time series' stored programs carry the run's state between segments; loading them
+    unpickles its type, whose module used to be the integrator's (diffrax and all, about
+    0.5 s of every warm `ndsweep simulate`). Run twice against the suite's cache: the
+    second process loads what the first stored (or found), imports no diffrax, and gives
+    the same series to the last bit."""
+    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(ROOT / ".jax_cache")}
+    runs = []
+    for _ in range(2):
+        out = subprocess.run(
+            [sys.executable, "-c", _SERIES],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=ROOT,
+            env=env,
+        )
+        runs.append(json.loads(out.stdout))
+    first, second = runs
+    assert not second["traced"]
+    assert second["rows"] > 10 and float.fromhex(second["t_top"]) > 0  # it climbed
+    assert (second["t_top"], second["c"]) == (first["t_top"], first["c"])

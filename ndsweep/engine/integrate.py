@@ -42,8 +42,9 @@ from ..model.physics import (
     vector_field,
 )
 from ..types import Scalar, State
-from .energy_stop import EnergyStop, cannot_climb, energy_stop_setup
+from .energy_stop import cannot_climb, energy_stop_setup
 from .results import FRICTION_FIELDS, Extremes, RunResult
+from .run_state import _State, _Track
 from .settings import SolverSettings
 from .status import Status
 
@@ -107,16 +108,6 @@ def _diagnostics(t: Scalar, y: State, args: Args) -> Extremes:
         min_F_N=fn,
         max_slip_speed=jnp.array(0.0),
     )
-
-
-class _Track(eqx.Module):
-    """What the tracking solver remembers of the last accepted step."""
-
-    dt: jax.Array
-    t: jax.Array
-    y: jax.Array
-    extremes: Extremes
-    before: Extremes  # the extremes before the last step (an event may end the chunk in it)
 
 
 def _track(solver_state: tuple) -> _Track:
@@ -431,41 +422,6 @@ def _chunk(
         steps=sol.stats["num_steps"],
         traj=traj,
     )
-
-
-# ----------------------------------------------------------------------------- run state
-class _State(eqx.Module):
-    t: jax.Array
-    y: jax.Array
-    contact: jax.Array
-    corner: jax.Array  # friction model: the corner's mode (`ndsweep.model.contact`)
-    floor_mode: jax.Array  # friction model: the floor's stick/slip mode
-    event_mask: jax.Array  # friction model: its contact events that are in play
-    done: jax.Array
-    climbed: jax.Array
-    status: jax.Array
-    n_switches: jax.Array
-    t_liftoff: jax.Array
-    t_top: jax.Array
-    extremes: Extremes
-    steps: jax.Array
-    liftoff_torque: jax.Array
-    max_switch_delta: jax.Array
-    energy_stop: jax.Array
-    slip_time: jax.Array  # (corner, floor)
-    n_slip_switches: jax.Array
-    n_separations: jax.Array
-    n_contact_events: jax.Array  # friction model: every corner or friction event
-    n_masked_events: jax.Array  # friction model: restarts with a contact event out of play
-    lost: jax.Array  # energy lost at separations (spring energy released) and impacts
-    energy0: jax.Array  # the energy at the start
-    stop_test: EnergyStop
-    # integrator carry between chunks
-    dt: jax.Array
-    restart: jax.Array
-    regime_steps: jax.Array
-    solver_state: tuple
-    controller_state: tuple
 
 
 def _cannot_climb(s: _State, p: Groups, settings: SolverSettings) -> jax.Array:
