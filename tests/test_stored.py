@@ -39,9 +39,9 @@ print(json.dumps(dict(
 """
 
 
-def _run(cache, **env):
+def _run(cache, script=_SCRIPT, **env):
     out = subprocess.run(
-        [sys.executable, "-c", _SCRIPT],
+        [sys.executable, "-c", script],
         capture_output=True,
         text=True,
         check=True,
@@ -392,22 +392,11 @@ print(json.dumps(dict(
 
 def test_a_warm_time_series_does_not_import_the_integrator():
     """A time series' stored programs carry the run's state between segments; loading them
-    unpickles its type, whose module used to be the integrator's (diffrax and all, about
-    0.5 s of every warm `ndsweep simulate`). Run twice against the suite's cache: the
+    unpickles its type, whose module used to be the integrator's (diffrax and all, 0.5
+    to 0.7 s of every warm `ndsweep simulate`). Run twice against the suite's cache: the
     second process loads what the first stored (or found), imports no diffrax, and gives
     the same series to the last bit."""
-    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(ROOT / ".jax_cache")}
-    runs = []
-    for _ in range(2):
-        out = subprocess.run(
-            [sys.executable, "-c", _SERIES],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=ROOT,
-            env=env,
-        )
-        runs.append(json.loads(out.stdout))
+    runs = [_run(ROOT / ".jax_cache", _SERIES) for _ in range(2)]
     first, second = runs
     assert not second["traced"]
     assert second["rows"] > 10 and float.fromhex(second["t_top"]) > 0  # it climbed

@@ -353,18 +353,21 @@ def test_run_batch_gives_single_runs_numbers_in_small_batches_and_in_the_pool(
         part = jax.tree.map(lambda x: x[:k], batch)
         return ndsweep.run_batch(part, levels[:k], horizons[:k], settings, **block)
 
-    # a block of 4 (the default's), of 1 (a lone run), two of 4, the second padded, and
-    # one of 16 (the largest run design by design)
+    # a block of 4 (the default's), of 1 (a lone run), five with a block of 4 (design by
+    # design all the same, nothing padded), and one of 16 (the largest run design by design)
     small = {"4": first(4), "1": first(1), "5 in blocks of 4": first(5, block=4), "16": first(16)}
     singles = [
         ndsweep.simulate_jit(d, ndsweep.step_input(lv), h, settings)
         for d, lv, h in zip(designs, levels, horizons, strict=True)
     ]
-    for field in ("climbed", "status", "steps", "t_top", "t_end", "max_compression", "min_F_N"):
-        single = np.array([np.asarray(getattr(r, field)) for r in singles])
+    # every field of every run, so that the stacked unpacking is checked leaf by leaf
+    paths = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(pooled)]
+    for i, field in enumerate(paths):
+        single = np.array([np.asarray(jax.tree.leaves(r)[i]) for r in singles])
         for name, run in small.items():
-            got = np.asarray(getattr(run, field))
-            np.testing.assert_array_equal(got, single[: got.size], err_msg=f"{name}: {field}")
+            got = np.asarray(jax.tree.leaves(run)[i])
+            np.testing.assert_array_equal(got, single[: len(got)], err_msg=f"{name}: {field}")
+    for field in ("climbed", "status", "steps", "t_top", "t_end", "max_compression", "min_F_N"):
         # the pool's program does not depend on the rest of its block
         np.testing.assert_array_equal(getattr(again, field), getattr(pooled, field)[:17])
     top = np.array([float(r.t_top) for r in singles])

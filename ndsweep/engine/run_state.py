@@ -2,7 +2,7 @@
 its own that imports neither diffrax nor the integrator: a stored program whose arguments or
 results hold it (a time series' start and segments, `ndsweep.engine.trajectory`) is loaded
 by unpickling their structure, which imports the module of each type in it, and a warm
-`ndsweep simulate` would otherwise import diffrax (about 0.5 s) for nothing."""
+`ndsweep simulate` would otherwise import diffrax (0.5 to 0.7 s) for nothing."""
 
 from __future__ import annotations
 
