@@ -297,8 +297,9 @@ def startup(tmp):
     """What a user waits for at the command line, in fresh processes: `--version`; a
     `torque` on the paper cart; the fig7 study; the demo's time series (`simulate`, no
     picture). Each cold (the first run of its command in a cache that the jobs share, in
-    this order; each command's stored programs are its own), warm (the median of 3), and warm without stored executables (NDSWEEP_NO_STORE=1: every process traces,
-    with the compilation cache still on: the engine before them)."""
+    this order; each command's stored programs are its own), warm (the median of 3), and
+    warm without stored executables (NDSWEEP_NO_STORE=1: every process traces, with the
+    compilation cache still on: the engine before them)."""
     env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp / "startup-cache")}
     no_store = {**env, "NDSWEEP_NO_STORE": "1"}
     cart = str(ROOT / "studies" / "paper_cart.toml")
