@@ -255,16 +255,16 @@ def test_cli_dask_run_and_its_bad_input(cluster, study_files, local, tmp_path, c
 
 
 def test_one_device_gives_the_frame_of_two(study_files, local, tmp_path):
-    """A climb map over 1 of this process's 2 devices and over both: the same rows, bit for
-    bit (chunks of 64: each device's share is whole vectors, 32 or 64 lanes, the first the
-    share of tests/test_sweep.py's pool test; chunks of 4: design by design in the
-    unbatched program, dealt to the devices in turn, the same program on either); and
-    the friction model's thresholds (the model whose round-off grows fastest) of 12
-    designs dealt to 2 devices (a block of 144, 6 designs in each device's share of 72)
-    and all on 1 device (a block of 72): one compiled share size, that of tests/test_shipped_results.py's friction_map and
-    fig7_friction points (chunks of 66, rounded up to whole vectors), so the friction
-    search is compiled once for all of them, and each design's threshold must not depend
-    on the device, nor on the designs beside it."""
+    """A climb map over 1 of this process's 2 devices and over both: the same rows, bit for bit
+    (chunks of 64: each device's share is whole vectors, 32 or 64 lanes, the first the share
+    of tests/test_sweep.py's pool test; chunks of 4: design by design in the unbatched
+    program, dealt to the devices in turn, the same program on either); and the friction
+    model's thresholds (the model whose round-off grows fastest) of 12 designs dealt to 2
+    devices (a block of 144, 6 designs in each device's share of 72) and all on 1 device (a
+    block of 72): one compiled share size, that of tests/test_shipped_results.py's
+    friction_map and fig7_friction points (chunks of 66, rounded up to whole vectors), so
+    the friction search is compiled once for all of them, and each design's threshold must
+    not depend on the device, nor on the designs beside it."""
     f = tmp_path / "map64.toml"
     f.write_text(study_files["map"].read_text().replace("chunk_size = 4", "chunk_size = 64"))
     study = load_study(ROOT / "studies" / "fig7_friction.toml")
