@@ -255,3 +255,26 @@ def test_a_trajectory_runs_one_segment_program(groups, horizon, cart):
     for field in ("t_top", "t_liftoff", "max_compression", "min_F_N", "steps"):
         assert float(getattr(run, field)) == float(getattr(alone, field)), field
     assert float(df.t.iloc[-1]) == float(alone.t_top)
+
+
+def test_one_derived_program_serves_series_of_any_length(groups, horizon, cart):
+    """A series' derived columns run as one stored program on blocks of 256 rows, the last
+    padded (before: a program of its own traced in every process, for each length). A run
+    that does not climb (its series of several blocks) and the same run to a shorter
+    horizon (fewer blocks, padded elsewhere): one program for both, and the rows they share
+    are the same to the last bit, so no padding row leaks in and no row's numbers depend
+    on the series' length."""
+    import pandas as pd
+
+    from ndsweep.engine import stored
+
+    stored.clear("trajectory_derived", stored=False)
+    p, level = groups[H_HIGH], step_input(3.3 / cart.units.torque)
+    long, run = ndsweep.trajectory(p, level, horizon)
+    short, _ = ndsweep.trajectory(p, level, horizon * 0.6)
+    assert not bool(run.climbed) and len(long) > 2 * 256 and 256 < len(short) < len(long)
+    assert len([k for k in stored._loaded if k[0] == "trajectory_derived"]) == 1
+    n = len(short) - 1  # its last row ends at its own horizon
+    assert float(short.t.iloc[-1]) == pytest.approx(horizon * 0.6, rel=1e-12)
+    pd.testing.assert_frame_equal(short.iloc[:n], long.iloc[:n], check_exact=True)
+    assert float(long.t.iloc[-1]) == pytest.approx(horizon, rel=1e-12)  # the last row is real

@@ -117,7 +117,6 @@ def _columns(t, y, contact, p, torque, corner, floor, energies):
     )
 
 
-@jax.jit
 def _derived(t, y, contact, p, torque_input):
     def one(t, y, contact):
         q, qd = y[:2], y[2:]
@@ -132,7 +131,6 @@ def _derived(t, y, contact, p, torque_input):
     return jax.vmap(one)(t, y, contact)
 
 
-@jax.jit
 def _derived_friction(t, y, contact, corner, floor_mode, p, torque_input):
     from ..model.contact import CORNER_OFF, contact_dynamics, contact_energy
 
@@ -156,6 +154,50 @@ def _derived_friction(t, y, contact, corner, floor_mode, p, torque_input):
         )
 
     return jax.vmap(one)(t, y, contact, corner, floor_mode)
+
+
+def _derived_rows(t, y, contact, corner, floor_mode, p, torque_input, *, friction):
+    if friction:
+        return _derived_friction(t, y, contact, corner, floor_mode, p, torque_input)
+    return _derived(t, y, contact, p, torque_input)
+
+
+#: The derived columns at every saved state, a stored program too (it was traced in every
+#: process: about 0.4 s of a warm `ndsweep simulate`), run on blocks of `_ROWS` rows, the
+#: last one padded: one program serves every length of series, and a row's numbers do not
+#: depend on the series' length (a vmapped program of another size may round a dot product
+#: differently: in the last bit of E_kinetic, in 11 of 533 rows, between 533 and 1024).
+_DERIVED = StoredJit("trajectory_derived", _derived_rows, needs=("ndsweep.model.contact",))
+_ROWS = 256
+
+
+def _derived_columns(
+    t: np.ndarray,
+    y: np.ndarray,
+    flags: np.ndarray,
+    p: Groups,
+    torque_input: Callable,
+    friction: bool,
+) -> dict:
+    """`_derived_rows` of the rows (t, y, flags: contact, corner and floor modes), in blocks
+    of `_ROWS`, the last padded with copies of the last row, which are dropped again."""
+    n = t.size
+    take = np.minimum(np.arange(-(-n // _ROWS) * _ROWS), n - 1)
+    blocks = [take[i : i + _ROWS] for i in range(0, take.size, _ROWS)]
+    parts = [
+        _DERIVED(
+            t[k],
+            y[k],
+            flags[k, 0].astype(bool),
+            flags[k, 1].astype(np.int32),
+            flags[k, 2].astype(np.int32),
+            p,
+            torque_input,
+            friction=friction,
+        )  # fmt: skip
+        for k in blocks
+    ]
+    return {c: np.concatenate([np.asarray(part[c]) for part in parts])[:n] for c in parts[0]}
 
 
 def trajectory(
@@ -196,18 +238,11 @@ def trajectory(
     if not ts:  # no equilibrium: nothing was integrated
         ts, ys = [np.zeros(1)], [np.asarray(state.y)[None]]
         flags = [np.array([[1, int(state.corner), int(state.floor_mode)]])]
-    t_cat, y_cat, f_all = (jnp.asarray(np.concatenate(a)) for a in (ts, ys, flags))
-    contact_all = f_all[:, 0].astype(bool)
-    if settings.friction:
-        cols = _derived_friction(
-            t_cat, y_cat, contact_all, f_all[:, 1].astype(jnp.int32), f_all[:, 2].astype(jnp.int32),
-            p, torque_input,
-        )  # fmt: skip
-        names = {**TRAJECTORY_COLUMNS, **FRICTION_COLUMNS}
-    else:
-        cols = _derived(t_cat, y_cat, contact_all, p, torque_input)
-        names = TRAJECTORY_COLUMNS
-    df = pd.DataFrame({k: np.asarray(cols[k]) for k in names})
+    t_cat, y_cat, f_all = (np.concatenate(a) for a in (ts, ys, flags))
+    friction = bool(settings.friction)
+    cols = _derived_columns(t_cat, y_cat, f_all, p, torque_input, friction)
+    names = {**TRAJECTORY_COLUMNS, **FRICTION_COLUMNS} if friction else TRAJECTORY_COLUMNS
+    df = pd.DataFrame({k: cols[k] for k in names})
     df["contact"] = df["contact"].astype(bool)
     return df, _PROGRAMS["summary"](state, p)
 
