@@ -165,8 +165,8 @@ def _derived_rows(t, y, contact, corner, floor_mode, p, torque_input, *, frictio
 #: The derived columns at every saved state, a stored program too (it was traced in every
 #: process: about 0.4 s of a warm `ndsweep simulate`), run on blocks of `_ROWS` rows, the
 #: last one padded: one program serves every length of series, and a row's numbers do not
-#: depend on the series' length (a vmapped program of another size may round a dot product
-#: differently: in the last bit of E_kinetic, in 11 of 533 rows, between 533 and 1024).
+#: depend on the series' length (XLA's program for another number of rows may round
+#: differently: the last bit of E_kinetic in 11 of 533 rows, between batches of 533 and 256).
 _DERIVED = StoredJit("trajectory_derived", _derived_rows, needs=("ndsweep.model.contact",))
 _ROWS = 256
 
