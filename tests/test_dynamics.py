@@ -278,3 +278,30 @@ def test_one_derived_program_serves_series_of_any_length(groups, horizon, cart):
     assert float(short.t.iloc[-1]) == pytest.approx(horizon * 0.6, rel=1e-12)
     pd.testing.assert_frame_equal(short.iloc[:n], long.iloc[:n], check_exact=True)
     assert float(long.t.iloc[-1]) == pytest.approx(horizon, rel=1e-12)  # the last row is real
+
+
+def test_the_derived_columns_keep_every_row_and_only_those(groups, cart):
+    """The blocks of 256 rows, their padding dropped: for 0, 1, 256, 257 and 600 rows of
+    states (a wheel rolling over the corner, in and out of floor contact), every column has
+    exactly the rows given, in their order, and agrees with the same function vmapped over
+    exactly those rows (a program of another size may differ in the last bits)."""
+    from ndsweep.engine import trajectory as tr
+
+    p = groups[H_HIGH]
+    level = step_input(4.0 / cart.units.torque)
+    rng = np.random.default_rng(7)
+    plain = jax.jit(tr._derived_rows, static_argnames="friction")
+    for n in (0, 1, 256, 257, 600):
+        t = np.sort(rng.uniform(0.0, 5.0, n))
+        y = np.column_stack([rng.uniform(1.7, 2.4, n), rng.uniform(0.0, 0.05, n),
+                             rng.normal(0, 1, n), rng.normal(0, 0.1, n)])  # fmt: skip
+        flags = np.column_stack([rng.integers(0, 2, n), np.zeros(n, int), np.zeros(n, int)])
+        got = tr._derived_columns(t, y, flags, p, level, friction=False)
+        want = plain(t, y, flags[:, 0].astype(bool), flags[:, 1], flags[:, 2], p, level,
+                     friction=False)  # fmt: skip
+        assert set(got) == set(want)
+        for name, column in got.items():
+            assert column.shape[0] == n, (n, name)
+            np.testing.assert_allclose(column, np.asarray(want[name]), rtol=1e-12, atol=1e-14,
+                                       err_msg=f"{n} rows: {name}")  # fmt: skip
+        np.testing.assert_array_equal(got["t"], t)  # the rows in their order

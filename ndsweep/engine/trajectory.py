@@ -182,7 +182,9 @@ def _derived_columns(
     """`_derived_rows` of the rows (t, y, flags: contact, corner and floor modes), in blocks
     of `_ROWS`, the last padded with copies of the last row, which are dropped again."""
     n = t.size
-    take = np.minimum(np.arange(-(-n // _ROWS) * _ROWS), n - 1)
+    if n == 0:  # no rows: one block of zeros computes the columns' shapes, then none is kept
+        t, y, flags = np.zeros(1), np.zeros((1, y.shape[1])), np.zeros((1, 3), np.int64)
+    take = np.minimum(np.arange(max(1, -(-n // _ROWS)) * _ROWS), t.size - 1)
     blocks = [take[i : i + _ROWS] for i in range(0, take.size, _ROWS)]
     parts = [
         _DERIVED(
@@ -194,7 +196,7 @@ def _derived_columns(
             p,
             torque_input,
             friction=friction,
-        )  # fmt: skip
+        )
         for k in blocks
     ]
     return {c: np.concatenate([np.asarray(part[c]) for part in parts])[:n] for c in parts[0]}
