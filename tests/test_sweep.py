@@ -362,10 +362,12 @@ def test_run_batch_gives_single_runs_numbers_in_small_batches_and_in_the_pool(
     ]
     # every field of every run, so that the stacked unpacking is checked leaf by leaf
     paths = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(pooled)]
+    single_leaves = [jax.tree.leaves(r) for r in singles]
+    small_leaves = {name: jax.tree.leaves(run) for name, run in small.items()}
     for i, field in enumerate(paths):
-        single = np.array([np.asarray(jax.tree.leaves(r)[i]) for r in singles])
-        for name, run in small.items():
-            got = np.asarray(jax.tree.leaves(run)[i])
+        single = np.array([np.asarray(leaves[i]) for leaves in single_leaves])
+        for name, leaves in small_leaves.items():
+            got = np.asarray(leaves[i])
             np.testing.assert_array_equal(got, single[: len(got)], err_msg=f"{name}: {field}")
     for field in ("climbed", "status", "steps", "t_top", "t_end", "max_compression", "min_F_N"):
         # the pool's program does not depend on the rest of its block

@@ -23,6 +23,7 @@ from ..model.inputs import applied_torque
 from ..model.physics import accelerations, corner_forces, floor_force
 from ..model.units import Units
 from ..types import Scalar
+from .batch import _slice, pad
 from .results import RunResult
 from .settings import SolverSettings
 from .stored import StoredJit
@@ -180,24 +181,18 @@ def _derived_columns(
     friction: bool,
 ) -> dict:
     """`_derived_rows` of the rows (t, y, flags: contact, corner and floor modes), in blocks
-    of `_ROWS`, the last padded with copies of the last row, which are dropped again."""
+    of `_ROWS`, the last padded with copies of the last row (`batch.pad`), which are
+    dropped again."""
     n = t.size
     if n == 0:  # no rows: one block of zeros computes the columns' shapes, then none is kept
         t, y, flags = np.zeros(1), np.zeros((1, y.shape[1])), np.zeros((1, 3), np.int64)
-    take = np.minimum(np.arange(max(1, -(-n // _ROWS)) * _ROWS), t.size - 1)
-    blocks = [take[i : i + _ROWS] for i in range(0, take.size, _ROWS)]
+    rows = (t, y, flags[:, 0].astype(bool), flags[:, 1].astype(np.int32),
+            flags[:, 2].astype(np.int32))  # fmt: skip
+    size = -(-t.size // _ROWS) * _ROWS
+    rows = pad(rows, size)
     parts = [
-        _DERIVED(
-            t[k],
-            y[k],
-            flags[k, 0].astype(bool),
-            flags[k, 1].astype(np.int32),
-            flags[k, 2].astype(np.int32),
-            p,
-            torque_input,
-            friction=friction,
-        )
-        for k in blocks
+        _DERIVED(*_slice(rows, i, i + _ROWS), p, torque_input, friction=friction)
+        for i in range(0, size, _ROWS)
     ]
     return {c: np.concatenate([np.asarray(part[c]) for part in parts])[:n] for c in parts[0]}
 
