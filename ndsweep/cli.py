@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import math
 import os
@@ -355,6 +356,20 @@ def file_reference() -> str:
     return "\n".join(parts)
 
 
+def _imports_done() -> None:
+    """End the start-up's pause of Python's cyclic garbage collector (`entry`): the
+    objects the imports made are frozen (moved out of the collector's generations, so that
+    its collections no longer walk them), and it runs again for what the command makes."""
+    global _gc_paused
+    if _gc_paused:
+        _gc_paused = False
+        gc.freeze()
+        gc.enable()
+
+
+_gc_paused = False  # `entry` paused the collector for the start-up's imports
+
+
 def cmd_reference(args: argparse.Namespace) -> int:
     print(file_reference())
     return 0
@@ -436,6 +451,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from .model.cart import load_cart
     from .study.store import check_output
 
+    _imports_done()
     out = Path(args.out)
     for given in (args.cart, args.data):
         if out.exists() and out.resolve() == Path(given).resolve():
@@ -482,6 +498,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from .calibration.files import write_plan
     from .calibration.plan import describe
 
+    _imports_done()
     cart, free, effects = _discovery_inputs(args, "plan.json")
     leaders = _keys(args.leaders, "--leaders") if args.leaders else None
     rep = discover(
@@ -508,6 +525,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 def cmd_discover(args: argparse.Namespace) -> int:
     from .calibration.discover import discover
 
+    _imports_done()
     cart, free, effects = _discovery_inputs(args, "report.json")
     rep = discover(args.data, cart, free, effects, sd=args.sd, log=lambda m: print(m, flush=True))
     out = Path(args.out)
@@ -578,6 +596,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .study.spec import load_study
     from .study.sweep import is_dataset_path, run_study
 
+    _imports_done()
     study = load_study(args.study, yes=args.yes)
     if args.devices is not None and args.executor == "local":
         from .config import sweep_devices
@@ -630,6 +649,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from .study.plot import plot_result
     from .study.schemas import KINDS
 
+    _imports_done()
     df = load(args.result)
     meta = df.attrs["ndsweep"]
     if meta.get("kind") not in KINDS:
@@ -691,6 +711,7 @@ def cmd_torque(args: argparse.Namespace) -> int:
     from .engine.status import STATUS_NAMES
     from .model.static import rigid_min_friction, static_torque
 
+    _imports_done()
     cart, p, solver, thresholds, rate = _design(args)
     u = cart.units
     t_static = u.to_si(float(static_torque(p.h_r, p.b_r, p.cx_b)), "torque")
@@ -801,6 +822,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .study.io import write_parquet
     from .study.store import check_output
 
+    _imports_done()
     cart, p, solver, thresholds, rate = _design(args)
     check_output(Path(args.out), _is_trajectory(Path(args.out)), args.force, "an ndsweep run")
     u = cart.units
@@ -935,7 +957,15 @@ def main(argv: list[str] | None = None) -> int:
 def entry() -> NoReturn:
     """The `ndsweep` command: `main`, then an exit that skips the interpreter's teardown
     (a quarter of a second of freeing JAX's and the modules' objects, for nothing: every
-    file ndsweep writes is written atomically and synced before `main` returns)."""
+    file ndsweep writes is written atomically and synced before `main` returns).
+
+    Python's cyclic garbage collector is paused until the command has imported what it
+    needs (`_imports_done`): its full collections walk every object the imports made
+    (JAX, pandas, pydantic), and took 0.15 to 0.2 s of a warm study's 2 s start-up for
+    some tens of objects freed."""
+    global _gc_paused
+    gc.disable()
+    _gc_paused = True
     code = main()
     try:
         sys.stdout.flush()

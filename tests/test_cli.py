@@ -210,3 +210,31 @@ def test_written_files_honour_the_umask(tmp_path):
         assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
     finally:
         os.umask(old)
+
+
+def test_the_command_line_pauses_the_garbage_collector_for_its_imports_only(tmp_path):
+    """`entry` pauses Python's cyclic garbage collector while a command imports what it
+    needs (its full collections walked every object JAX and pandas made, some 0.15 s of a
+    warm start-up), and the command's own work runs with it on again: a long sweep must
+    not keep its cyclic garbage."""
+    import subprocess
+    import sys
+
+    seen = tmp_path / "seen.txt"
+    script = f"""
+import gc, sys
+import ndsweep.study.executors as ex, ndsweep.study.sweep as sw
+def record(what):
+    with open({str(seen)!r}, "a") as f:
+        f.write(f"{{what}} {{gc.isenabled()}} {{gc.get_freeze_count() > 0}}\\n")
+make, run = ex.make_executor, sw.run_study
+ex.make_executor = lambda *a, **k: (record("imports"), make(*a, **k))[1]
+sw.run_study = lambda *a, **k: (record("work"), run(*a, **k))[1]
+sys.argv = ["ndsweep", "run", {str(ROOT / "studies" / "fig2.toml")!r}, "--out",
+            {str(tmp_path / "fig2.parquet")!r}, "--no-progress"]
+from ndsweep.cli import entry
+entry()
+"""
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert seen.read_text().split("\n")[:2] == ["imports False False", "work True True"]
