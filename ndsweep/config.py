@@ -87,8 +87,9 @@ def configure(
         compile_cache: folder of JAX's persistent compilation cache, so that a second run
             does not compile again; the default is the user cache folder (the environment
             variable NDSWEEP_CACHE_DIR moves it, NDSWEEP_NO_CACHE=1 turns it off); None
-            turns it off. Its entries are keyed without the device, so a program compiled
-            for one device is loaded, not compiled again, for the others.
+            turns it off. It keeps every program, however quick its compile, and its
+            entries are keyed without the device, so a program compiled for one device is
+            loaded, not compiled again, for the others.
         on_error: what equinox's runtime checks inside diffrax do: "nan" makes a failed
             lane a NaN row with a status (failure is data) and keeps host callbacks out of
             the executables, so they can be cached. Takes effect only before equinox is
@@ -127,7 +128,10 @@ def configure(
     path = _cache_dir(compile_cache)
     if path is not None:
         jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        # every program, however quick its compile: JAX's default keeps only those of a
+        # second or more, and a warm `ndsweep simulate` compiled three of its four stored
+        # programs again in every process (0.28 s each, about a third of its wall time)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
         _one_executable_for_all_devices()
     elif _applied is not None and _applied["compile_cache"] is not None:

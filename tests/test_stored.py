@@ -375,7 +375,12 @@ def test_debugging_checks_are_never_stored(monkeypatch):
 
 _SERIES = f"""
 import json, sys
+import jax
 import ndsweep
+misses = []
+jax.monitoring.register_event_listener(
+    lambda event, **_: misses.append(event) if event.endswith("cache_misses") else None
+)
 cart = ndsweep.load_cart({str(PAPER_CART)!r})
 p = ndsweep.to_groups(cart, 0.016)
 df, run = ndsweep.trajectory(
@@ -386,6 +391,7 @@ print(json.dumps(dict(
     rows=len(df),
     c=[float(x).hex() for x in df.c],
     traced="diffrax" in sys.modules,
+    compiled=len(misses),
 )))
 """
 
@@ -399,5 +405,8 @@ def test_a_warm_time_series_does_not_import_the_integrator():
     runs = [_run(ROOT / ".jax_cache", _SERIES) for _ in range(2)]
     first, second = runs
     assert not second["traced"]
+    # nor compiles anything: every program, even those that compile in under a second
+    # (JAX's threshold for the cache), comes from the compilation cache
+    assert second["compiled"] == 0
     assert second["rows"] > 10 and float.fromhex(second["t_top"]) > 0  # it climbed
     assert (second["t_top"], second["c"]) == (first["t_top"], first["c"])
