@@ -190,8 +190,11 @@ def _one_by_one(p: Groups, level: np.ndarray, horizon: np.ndarray, solver: Solve
     from .jitted import simulate_program
 
     n = batch_size(p)
-    devices = sweep_devices()
     shares = [(_take(p, np.asarray(i)), step_input(level[i]), horizon[i]) for i in range(n)]
+    if n == 1:  # a lone run: the program called as `simulate_jit` calls it (on the first
+        # device), without the dealing and stacking of several
+        return jax.tree.map(lambda x: x[None], simulate_program()(*shares[0], settings=solver))
+    devices = sweep_devices()
     on = [devices[i % len(devices)] for i in range(n)]
     return simulate_program().each(shares, on, stacked=True, settings=solver)()
 
