@@ -23,6 +23,11 @@ DEFAULT_CACHE = "default"
 _ON_ERROR = ("nan", "raise", "off", "breakpoint")
 _applied: dict | None = None
 
+#: The least compile time, in seconds, of a program that JAX's persistent compilation cache
+#: keeps (`configure`): every stored program of the engine takes longer (0.28 s for the
+#: smallest, on this project's machine), a single operation a few milliseconds.
+MIN_CACHED_COMPILE_S = 0.05
+
 
 def _cache_dir(compile_cache: str | Path | None) -> str | None:
     if compile_cache is None or compile_cache is False:
@@ -87,9 +92,9 @@ def configure(
         compile_cache: folder of JAX's persistent compilation cache, so that a second run
             does not compile again; the default is the user cache folder (the environment
             variable NDSWEEP_CACHE_DIR moves it, NDSWEEP_NO_CACHE=1 turns it off); None
-            turns it off. It keeps every program, however quick its compile, and its
-            entries are keyed without the device, so a program compiled for one device is
-            loaded, not compiled again, for the others.
+            turns it off. It keeps every program whose compile took `MIN_CACHED_COMPILE_S`
+            (0.05 s) or more, and its entries are keyed without the device, so a program
+            compiled for one device is loaded, not compiled again, for the others.
         on_error: what equinox's runtime checks inside diffrax do: "nan" makes a failed
             lane a NaN row with a status (failure is data) and keeps host callbacks out of
             the executables, so they can be cached. Takes effect only before equinox is
@@ -128,10 +133,12 @@ def configure(
     path = _cache_dir(compile_cache)
     if path is not None:
         jax.config.update("jax_compilation_cache_dir", path)
-        # every program, however quick its compile: JAX's default keeps only those of a
-        # second or more, and a warm `ndsweep simulate` compiled three of its four stored
-        # programs again in every process (0.28 s each, about a third of its wall time)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        # every program that takes 0.05 s or more to compile (so that none costs a
+        # process more than that again): JAX's default keeps those of a second or more,
+        # and ndsweep's threshold was 0.5 s, under which a warm `ndsweep simulate`
+        # compiled three of its four stored programs again in every process (0.28 s each,
+        # about a third of its wall time). Single operations (a few ms) stay out.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_CACHED_COMPILE_S)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
         _one_executable_for_all_devices()
     elif _applied is not None and _applied["compile_cache"] is not None:

@@ -116,10 +116,7 @@ def test_a_program_compiled_for_one_device_is_loaded_for_the_other():
     """The compile cache is keyed without the device (`ndsweep.config`): a program
     compiled for device 0 is loaded from the cache for device 1, not compiled again, and
     computes the same there. (The program is new to the cache: it holds a constant drawn
-    at random. JAX's own key would compile it twice.) It is cached although it compiles in
-    milliseconds: `configure` caches every program (JAX's default caches only those that
-    took a second; a warm `ndsweep simulate` compiled three small programs again in every
-    process)."""
+    at random. JAX's own key would compile it twice.)"""
     import jax
     import jax.numpy as jnp
 
@@ -136,11 +133,14 @@ def test_a_program_compiled_for_one_device_is_loaded_for_the_other():
     jax.monitoring.register_event_listener(on_event)
     salt = 1.0 + int.from_bytes(os.urandom(6), "little") / 2**48
     f = jax.jit(lambda x: jnp.sin(salt * x) * jnp.exp(-x / salt))
+    threshold = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # cache even this
     try:
         x = np.linspace(0.0, 3.0, 8)
         on = [f(jax.device_put(x, d)) for d in devices[:2]]
     finally:
         recording[0] = False
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", threshold)
     assert seen == ["compiled", "loaded"]
     assert [a.devices() for a in on] == [{devices[0]}, {devices[1]}]
     assert np.array_equal(np.asarray(on[0]), np.asarray(on[1]))

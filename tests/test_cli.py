@@ -1,6 +1,7 @@
 """The command line: outputs, files, and one-line errors with exit code 2."""
 
 import json
+import os
 
 import pandas as pd
 import pytest
@@ -190,7 +191,8 @@ def test_closed_pipe_ends_quietly():
         f"set -o pipefail; {sys.executable} -m ndsweep.cli torque --cart {PAPER_CART} "
         "--step-height 0.016 --json | true"
     )
-    r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=300)
+    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(ROOT / ".jax_cache")}  # the suite's cache
+    r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0 and "Traceback" not in r.stderr and r.stderr == "", r.stderr
 
 
@@ -215,26 +217,54 @@ def test_written_files_honour_the_umask(tmp_path):
 def test_the_command_line_pauses_the_garbage_collector_for_its_imports_only(tmp_path):
     """`entry` pauses Python's cyclic garbage collector while a command imports what it
     needs (its full collections walked every object JAX and pandas made, some 0.15 s of a
-    warm start-up), and the command's own work runs with it on again: a long sweep must
-    not keep its cyclic garbage."""
+    warm start-up), then freezes those objects, and the command's own work runs with it on
+    again: a long sweep must not keep its cyclic garbage."""
     import subprocess
     import sys
 
-    seen = tmp_path / "seen.txt"
     script = f"""
-import gc, sys
-import ndsweep.study.executors as ex, ndsweep.study.sweep as sw
-def record(what):
-    with open({str(seen)!r}, "a") as f:
-        f.write(f"{{what}} {{gc.isenabled()}} {{gc.get_freeze_count() > 0}}\\n")
-make, run = ex.make_executor, sw.run_study
-ex.make_executor = lambda *a, **k: (record("imports"), make(*a, **k))[1]
-sw.run_study = lambda *a, **k: (record("work"), run(*a, **k))[1]
+import gc, json, sys
+seen = dict(collections=[], freezes=[])
+gc.callbacks.append(lambda phase, info: phase == "start" and seen["collections"].append(
+    gc.get_freeze_count() > 0))
+freeze = gc.freeze
+def recording_freeze():
+    seen["freezes"].append([m in sys.modules for m in ("jax", "pandas", "ndsweep.study.sweep")])
+    freeze()
+gc.freeze = recording_freeze
+import os
+real_exit = os._exit
+def report(code=0):
+    print(json.dumps(seen), flush=True)
+    real_exit(code)
+os._exit = report
 sys.argv = ["ndsweep", "run", {str(ROOT / "studies" / "fig2.toml")!r}, "--out",
             {str(tmp_path / "fig2.parquet")!r}, "--no-progress"]
 from ndsweep.cli import entry
+seen["collections"].clear()  # from here on: the command
 entry()
 """
-    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(ROOT / ".jax_cache")}
+    r = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env
+    )
     assert r.returncode == 0, r.stderr
-    assert seen.read_text().split("\n")[:2] == ["imports False False", "work True True"]
+    seen = json.loads(r.stdout.splitlines()[-1])
+    # one freeze, once the command's heavy imports are done; no collection before it, and
+    # the collector at work after it
+    assert seen["freezes"] == [[True, True, True]]
+    assert seen["collections"] and all(seen["collections"])
+
+
+def test_every_command_that_computes_ends_the_garbage_collectors_pause():
+    """Each command but `reference` (which prints a table and exits) calls `_imports_done`:
+    one that did not would run its whole work, a fit or a sweep of hours, with the
+    collector paused."""
+    from ndsweep import cli
+
+    missing = [
+        name
+        for name, command in cli._COMMANDS.items()
+        if name != "reference" and "_imports_done" not in command.__code__.co_names
+    ]
+    assert missing == []

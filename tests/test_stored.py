@@ -377,9 +377,9 @@ _SERIES = f"""
 import json, sys
 import jax
 import ndsweep
-misses = []
+events = []  # the compilation cache's: a request at each compile, a hit where it read one
 jax.monitoring.register_event_listener(
-    lambda event, **_: misses.append(event) if event.endswith("cache_misses") else None
+    lambda event, **_: events.append(event) if "compilation_cache" in event else None
 )
 cart = ndsweep.load_cart({str(PAPER_CART)!r})
 p = ndsweep.to_groups(cart, 0.016)
@@ -391,7 +391,8 @@ print(json.dumps(dict(
     rows=len(df),
     c=[float(x).hex() for x in df.c],
     traced="diffrax" in sys.modules,
-    compiled=len(misses),
+    requests=events.count("/jax/compilation_cache/compile_requests_use_cache"),
+    hits=events.count("/jax/compilation_cache/cache_hits"),
 )))
 """
 
@@ -405,8 +406,9 @@ def test_a_warm_time_series_does_not_import_the_integrator():
     runs = [_run(ROOT / ".jax_cache", _SERIES) for _ in range(2)]
     first, second = runs
     assert not second["traced"]
-    # nor compiles anything: every program, even those that compile in under a second
-    # (JAX's threshold for the cache), comes from the compilation cache
-    assert second["compiled"] == 0
+    # nor compiles anything: every compile it asks for is read from the compilation
+    # cache, the small programs' too (the start, the summary and the derived columns
+    # compile in about 0.3 s each, under the threshold of 0.5 s that was once set)
+    assert second["requests"] > 0 and second["hits"] == second["requests"]
     assert second["rows"] > 10 and float.fromhex(second["t_top"]) > 0  # it climbed
     assert (second["t_top"], second["c"]) == (first["t_top"], first["c"])
