@@ -133,11 +133,8 @@ def configure(
     path = _cache_dir(compile_cache)
     if path is not None:
         jax.config.update("jax_compilation_cache_dir", path)
-        # every program that takes 0.05 s or more to compile (so that none costs a
-        # process more than that again): JAX's default keeps those of a second or more,
-        # and ndsweep's threshold was 0.5 s, under which a warm `ndsweep simulate`
-        # compiled three of its four stored programs again in every process (0.28 s each,
-        # about a third of its wall time). Single operations (a few ms) stay out.
+        # (JAX's default keeps only programs that took a second; at 0.5 s, a warm
+        # `ndsweep simulate` compiled three of its four stored programs again every time)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_CACHED_COMPILE_S)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
         _one_executable_for_all_devices()

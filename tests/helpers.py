@@ -4,12 +4,20 @@ from each other)."""
 from __future__ import annotations
 
 import dataclasses
+import os
 import pathlib
 
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PAPER_CART = ROOT / "studies" / "paper_cart.toml"
+#: The environment of a command the suite runs in a process of its own: the suite's
+#: compilation cache (never the user's), and this checkout on the path.
+SUBPROCESS_ENV = {
+    **os.environ,
+    "NDSWEEP_CACHE_DIR": str(ROOT / ".jax_cache"),
+    "PYTHONPATH": str(ROOT),
+}
 H_LOW, H_HIGH = 0.00842, 0.016  # Table II step heights [m]
 #: A small climb map of the paper's cart (9 points, 3 chunks), `cart` to be filled in.
 CLIMB_STUDY = """

@@ -9,7 +9,7 @@ import pytest
 import ndsweep
 from ndsweep.cli import main
 
-from .helpers import GOOD, PAPER_CART, ROOT, assert_png, one_line_error, toml
+from .helpers import GOOD, PAPER_CART, ROOT, SUBPROCESS_ENV, assert_png, one_line_error, toml
 
 
 def run(capsys, *argv):
@@ -191,15 +191,15 @@ def test_closed_pipe_ends_quietly():
         f"set -o pipefail; {sys.executable} -m ndsweep.cli torque --cart {PAPER_CART} "
         "--step-height 0.016 --json | true"
     )
-    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(ROOT / ".jax_cache")}  # the suite's cache
-    r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=300, env=env)
+    r = subprocess.run(
+        ["bash", "-c", cmd], capture_output=True, text=True, timeout=300, env=SUBPROCESS_ENV
+    )
     assert r.returncode == 0 and "Traceback" not in r.stderr and r.stderr == "", r.stderr
 
 
 def test_written_files_honour_the_umask(tmp_path):
     """Results are written atomically through a temporary file; they still get the
     permissions of a plainly created file (0666 less the umask), not mkstemp's 0600."""
-    import os
 
     from ndsweep.atomic import atomic_write_text
 
@@ -244,9 +244,12 @@ from ndsweep.cli import entry
 seen["collections"].clear()  # from here on: the command
 entry()
 """
-    env = {**os.environ, "NDSWEEP_CACHE_DIR": str(ROOT / ".jax_cache")}
     r = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=SUBPROCESS_ENV,
     )
     assert r.returncode == 0, r.stderr
     seen = json.loads(r.stdout.splitlines()[-1])

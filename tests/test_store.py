@@ -27,7 +27,7 @@ from ndsweep.study.spec import load_study
 from ndsweep.study.store import SweepStore, parts_dir
 from ndsweep.study.sweep import _jobs, fingerprint, run_study
 
-from .helpers import CLIMB_STUDY, PAPER_CART, ROOT, one_line_error
+from .helpers import CLIMB_STUDY, PAPER_CART, ROOT, SUBPROCESS_ENV, one_line_error
 
 CLIMB = CLIMB_STUDY.format(cart="cart.toml")  # beside its own copy of the cart
 STATIC = """
@@ -40,7 +40,6 @@ h_r = {linspace = [0.05, 0.5, 12]}
 [run]
 chunk_size = 5
 """
-ENV = {**os.environ, "NDSWEEP_CACHE_DIR": str(ROOT / ".jax_cache"), "PYTHONPATH": str(ROOT)}
 
 
 @pytest.fixture
@@ -82,7 +81,9 @@ def _same(df, full) -> None:
 def _start_run(study_file, out, wait_for):
     """`ndsweep run` in a child process, once the file `wait_for` exists (or it ended)."""
     argv = [sys.executable, "-m", "ndsweep.cli", "run", str(study_file), "--out", str(out)]
-    proc = subprocess.Popen(argv + ["--no-progress"], env=ENV, cwd=ROOT, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        argv + ["--no-progress"], env=SUBPROCESS_ENV, cwd=ROOT, stderr=subprocess.PIPE
+    )
     deadline = time.time() + 120
     while not wait_for.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.005)
@@ -92,7 +93,11 @@ def _start_run(study_file, out, wait_for):
 def _driver(study_file, out, mode, k, resume=False) -> subprocess.CompletedProcess:
     argv = [sys.executable, "-m", "tests.fault_driver", str(study_file), str(out), mode, str(k)]
     return subprocess.run(
-        argv + (["--resume"] if resume else []), env=ENV, cwd=ROOT, capture_output=True, text=True
+        argv + (["--resume"] if resume else []),
+        env=SUBPROCESS_ENV,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     )
 
 

@@ -184,20 +184,14 @@ def _one_by_one(p: Groups, level: np.ndarray, horizon: np.ndarray, solver: Solve
     """Each design's run by the unbatched program, `simulate_jit`'s own (one compile
     serves both, and the numbers are its, bit for bit), the designs dealt to the devices
     in turn and all dispatched before any is awaited, the results unpacked once for all
-    (`StoredJit.each(stacked=True)`); a lone design is called as `simulate_jit` calls
-    it. A vectorised loop's step costs about as much on 4 lanes as on 64, so a few runs
-    cost less this way than in the pool (`ONE_BY_ONE_MAX`)."""
+    (`StoredJit.each(stacked=True)`). A vectorised loop's step costs about as much on 4
+    lanes as on 64, so a few runs cost less this way than in the pool
+    (`ONE_BY_ONE_MAX`)."""
     from .jitted import simulate_program
 
     n = batch_size(p)
-    shares = [(_take(p, np.asarray(i)), step_input(level[i]), horizon[i]) for i in range(n)]
-    if n == 1:  # a lone run: the program called as `simulate_jit` calls it (on the first
-        # device), without the dealing and stacking of several
-        # (copied: writable arrays, like the stacked results of several)
-        return jax.tree.map(
-            lambda x: np.array(x)[None], simulate_program()(*shares[0], settings=solver)
-        )
     devices = sweep_devices()
+    shares = [(_take(p, np.asarray(i)), step_input(level[i]), horizon[i]) for i in range(n)]
     on = [devices[i % len(devices)] for i in range(n)]
     return simulate_program().each(shares, on, stacked=True, settings=solver)()
 
