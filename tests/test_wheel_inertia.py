@@ -132,3 +132,20 @@ def test_corner_force_balances_the_carts_horizontal_momentum(cart, j_w):
         fn, ft, _ = corner_forces(y, torque, p, qdd[0])
         horizontal = fn * jnp.cos(y[0]) + ft * jnp.sin(y[0])
         np.testing.assert_allclose(b_dd[0], horizontal, rtol=1e-9, atol=1e-12)
+
+
+def test_running_friction_factor_is_the_time_series_one(heavy_wheel, horizon):
+    """A run's max_mu_c (the running extreme over its accepted steps, whose theta'' comes from
+    each step's last stage) is the largest F_T/F_N of its time series, whose rows evaluate
+    the accelerations afresh; the wheel's J_w theta'' term moves it by far more than the
+    tolerance, so a wrong theta'' fails."""
+    p = ndsweep.to_groups(heavy_wheel, H_HIGH)
+    level = 1.2 * float(ndsweep.min_climb_torque_jit(p).torque)
+    df, run = ndsweep.trajectory(p, ndsweep.step_input(level), horizon)
+    assert bool(run.climbed)
+    on = df.F_N > 0
+    series = float(np.max(df.mu_c[on]))
+    np.testing.assert_allclose(float(run.max_mu_c), series, rtol=1e-9)
+    rho = float(p.r) - df.c[on]
+    without_spin = float(np.max(df.torque[on] / rho / df.F_N[on]))
+    assert abs(without_spin - series) > 1e-3 * series

@@ -35,7 +35,6 @@ from ..model.geometry import floor_penetration
 from ..model.groups import Groups
 from ..model.inputs import applied_torque
 from ..model.physics import (
-    accelerations,
     corner_forces,
     kinematics,
     radial_spring,
@@ -80,7 +79,9 @@ def _field(t: ArrayLike, y: State, args: Args) -> State:
 
 
 # ----------------------------------------------------------------------------- solver
-def _diagnostics(t: Scalar, y: State, args: Args) -> Extremes:
+def _diagnostics(t: Scalar, y: State, args: Args, rates: State | None = None) -> Extremes:
+    """The extremes' values at (t, y). `rates`, where given, is dy/dt there (a step's last
+    stage), which the rolling model's corner force then reads its theta_ddot from."""
     p, torque_input = args.groups, args.torque_input
     torque = applied_torque(p, torque_input, t)
     if _friction(y):
@@ -100,7 +101,9 @@ def _diagnostics(t: Scalar, y: State, args: Args) -> Extremes:
             max_slip_speed=speed,
         )
     # the wheel's angular acceleration enters F_T only through J_w (0 for the paper's wheel)
-    theta_ddot = jnp.where(p.Jw_mb2 > 0, accelerations(t, y, p, torque, args.contact)[0], 0.0)
+    if rates is None:
+        rates = _field(t, y, args)
+    theta_ddot = jnp.where(p.Jw_mb2 > 0, rates[2], 0.0)
     fn, _, mu = corner_forces(y, torque, p, theta_ddot)
     return Extremes(
         max_compression=y[1],
@@ -161,7 +164,8 @@ class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
             dt=t1 - t0,
             t=jnp.asarray(t1),
             y=y1,
-            extremes=track.extremes.merge(_diagnostics(t1, y1, args)),
+            # (the step's last stage is dy/dt at its end: first same as last)
+            extremes=track.extremes.merge(_diagnostics(t1, y1, args, rates=inner[1])),
             before=track.extremes,
         )
         return y1, err, dense, (inner, track), result
