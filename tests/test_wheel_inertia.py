@@ -138,7 +138,9 @@ def test_running_friction_factor_is_the_time_series_one(heavy_wheel, horizon):
     """A run's max_mu_c (the running extreme over its accepted steps, whose theta'' comes from
     each step's last stage) is the largest F_T/F_N of its time series, whose rows evaluate
     the accelerations afresh; the wheel's J_w theta'' term moves it by far more than the
-    tolerance, so a wrong theta'' fails."""
+    tolerance, so a wrong theta'' fails. (The two agree where the largest factor is at an
+    ordinary accepted step, as here, just after the torque step: the extremes also see the
+    end of a step that holds an event, past it, which the series stops short of.)"""
     p = ndsweep.to_groups(heavy_wheel, H_HIGH)
     level = 1.2 * float(ndsweep.min_climb_torque_jit(p).torque)
     df, run = ndsweep.trajectory(p, ndsweep.step_input(level), horizon)

@@ -81,7 +81,8 @@ def _field(t: ArrayLike, y: State, args: Args) -> State:
 # ----------------------------------------------------------------------------- solver
 def _diagnostics(t: Scalar, y: State, args: Args, rates: State | None = None) -> Extremes:
     """The extremes' values at (t, y). `rates`, where given, is dy/dt there (a step's last
-    stage), which the rolling model's corner force then reads its theta_ddot from."""
+    stage), which the rolling model's corner force then reads its theta_ddot from (the
+    friction model's extremes come from its contact dynamics and do not use it)."""
     p, torque_input = args.groups, args.torque_input
     torque = applied_torque(p, torque_input, t)
     if _friction(y):
@@ -121,7 +122,9 @@ def _track(solver_state: tuple) -> _Track:
 class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
     """Wraps a solver and keeps, in its state, the last accepted step (see `_Track`) and the
     running extremes of the compression, the friction factor and the corner normal force
-    at the accepted steps."""
+    at the accepted steps. The wrapped solver must be an explicit Runge-Kutta method whose
+    last stage is its result and is carried as its state (first same as last), as Tsit5:
+    the extremes read dy/dt at the step's end from that state."""
 
     solver: dfx.AbstractAdaptiveSolver  # type: ignore[misc]  # as in diffrax's HalfSolver
 
@@ -164,7 +167,8 @@ class _TrackingSolver(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
             dt=t1 - t0,
             t=jnp.asarray(t1),
             y=y1,
-            # (the step's last stage is dy/dt at its end: first same as last)
+            # Tsit5's last stage is evaluated at the step's result (t1, y1) and carried
+            # as the next step's first (FSAL): dy/dt at the end, in this step's regime
             extremes=track.extremes.merge(_diagnostics(t1, y1, args, rates=inner[1])),
             before=track.extremes,
         )
