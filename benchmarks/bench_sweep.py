@@ -214,9 +214,11 @@ def numba_comparison(n, singles):
     one = levels[:singles]
     ours(one[:1])  # compiles the batch of 1
     peer(one[:1])
-    ours_single = timed(lambda: [ours(one[i : i + 1]) for i in range(singles)], 1) / singles
+    # (each side's best of 5 passes over the same single runs: one pass of 16 runs lasts
+    # about 10 ms, within the machine's drift)
+    ours_single = timed(lambda: [ours(one[i : i + 1]) for i in range(singles)], 5) / singles
     numba.set_num_threads(1)
-    peer_single = timed(lambda: [peer(one[i : i + 1]) for i in range(singles)], 1) / singles
+    peer_single = timed(lambda: [peer(one[i : i + 1]) for i in range(singles)], 5) / singles
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     rows += [
         dict(side="ndsweep, batch of 1", seconds_per_trajectory=ours_single),
@@ -231,7 +233,7 @@ def numba_comparison(n, singles):
     jax.block_until_ready(ndsweep.simulate_jit(p, inputs[0], horizon, settings))
     rows.append(dict(side="ndsweep simulate_jit (Python API), one run",
                      seconds_per_trajectory=timed(lambda: [jax.block_until_ready(
-                         ndsweep.simulate_jit(p, x, horizon, settings)) for x in inputs], 1)
+                         ndsweep.simulate_jit(p, x, horizon, settings)) for x in inputs], 5)
                      / len(inputs)))  # fmt: skip
     peer2, peer1 = rows[1]["seconds_per_trajectory"], peer_single
     for r in rows:

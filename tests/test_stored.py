@@ -159,6 +159,62 @@ def test_a_stored_program_round_trips_with_its_result_structure(monkeypatch, tmp
     assert f.path_for(x, power=2) != f.path_for(x, power=3)
 
 
+def _awkward(x):
+    """Results of every dtype a program may give, with the values that a conversion
+    through float64 would change or lose: NaN payloads, -0.0, subnormals, int64 and
+    uint64 beyond 2**53, int32 and float32 extremes, booleans."""
+    bits = jnp.array([0x7FF8000000000001, 0x7FF0000000000123, 1, -(2**63)], dtype=jnp.int64)
+    return {
+        "f64": jnp.concatenate([jax.lax.bitcast_convert_type(bits, jnp.float64), -0.0 * x]),
+        "i64": jnp.array([2**62 + 1, -(2**53) - 1], dtype=jnp.int64) + x[:2].astype(jnp.int64),
+        "u64": jnp.array([2**64 - 1, 2**53 + 1], dtype=jnp.uint64),
+        "i32": jnp.array([-(2**31), 2**31 - 1], dtype=jnp.int32),
+        "f32": jnp.array([3.4028235e38, 1e-45, -0.0], dtype=jnp.float32) * x[0].astype(jnp.float32),
+        "flag": x > 1.5,
+    }
+
+
+def _bits(tree):
+    return {k: np.asarray(v).view(np.uint8).tobytes() for k, v in tree.items()}
+
+
+def test_a_programs_results_come_back_bit_for_bit(monkeypatch, tmp_path):
+    # A stored program gives its results as one int64 array of their bits (`Packing.
+    # words`); every dtype must come back with the plain jit's bits, on a host call, in a
+    # caller's trace, from `each` and from `each_entry` (one entry per device).
+    monkeypatch.setattr(stored, "store_dir", lambda: tmp_path)
+    stored.clear("awkward_test", stored=False)
+    f = stored.StoredJit("awkward_test", _awkward)
+    x = np.array([1.0, 2.0, 3.0])
+    want = _bits(jax.jit(_awkward)(x))
+    assert _bits(f(x)) == want
+    assert _bits(jax.jit(lambda x: f(x))(jnp.asarray(x))) == want
+    stored.clear("awkward_test", stored=False)  # loaded from its file
+    assert _bits(f(x)) == want
+    devices = jax.devices()[:2]
+    ys = [x, x + 1.0][: len(devices)]
+    for out, y in zip(f.each([(y,) for y in ys], devices)(), ys, strict=True):
+        assert _bits(out) == _bits(jax.jit(_awkward)(y))
+    stacked = f.each_entry((np.stack(ys),), devices)()
+    for i, y in enumerate(ys):
+        assert _bits({k: v[i] for k, v in stacked.items()}) == _bits(jax.jit(_awkward)(y))
+
+
+def test_packing_rows_are_each_calls_packing():
+    # `Packing.pack_rows` packs several calls at once: its row i must be `pack` of call i,
+    # for scalars and arrays of several dtypes interleaved
+    avals = [((), "<f8"), ((3,), "<f8"), ((), "<i4"), ((2, 2), "<f8"), ((), "<f8"), ((), "|b1")]
+    packing = stored.Packing(avals)
+    rng = np.random.default_rng(0)
+    n = 5
+    batched = [(rng.normal(size=(n, *shape)) * 100).astype(dtype) for shape, dtype in avals]
+    rows = packing.pack_rows(batched)
+    for i in range(n):
+        alone = packing.pack([x[i] for x in batched])
+        assert [r[i].tobytes() for r in rows] == [a.tobytes() for a in alone]
+        assert [r.dtype for r in rows] == [a.dtype for a in alone]
+
+
 @dataclasses.dataclass(frozen=True)
 class _Scaled:
     scale: float
@@ -219,9 +275,10 @@ def test_the_tolerances_as_data_give_the_numbers_of_constants(cart):
 
 
 def test_a_loaded_program_runs_on_every_device_of_a_block(monkeypatch, tmp_path):
-    # A block split over two devices compiles the loaded program for both side by side
-    # (`_Loaded.load_on`); each share must come back computed, on its own device, and no
-    # device compiled twice.
+    # A block split over two devices compiles the loaded program for both (`_Loaded.
+    # load_on`: side by side, except that a program just stored here compiles for one
+    # device first); each share must come back computed, on its own device, by the
+    # executable compiled for that device, and no device compiled twice.
     devices = jax.devices()[:2]
     if len(devices) < 2:
         pytest.skip("needs two devices")
@@ -234,27 +291,31 @@ def test_a_loaded_program_runs_on_every_device_of_a_block(monkeypatch, tmp_path)
         compiled = []
         monkeypatch.setattr(stored._Loaded, "_compile", _counting(compiled))
         dispatched = []
-        monkeypatch.setattr(stored._Loaded, "dispatch", _recording(dispatched))
-        outs = f.each(shares, devices, power=3)()
-        for (x,), out, packed, device in zip(shares, outs, dispatched, devices, strict=True):
+        monkeypatch.setattr(stored._Loaded, "dispatch_on", _recording(dispatched))
+        for _ in range(2):  # the second call compiles nothing
+            outs = f.each(shares, devices, power=3)()
+        assert len(dispatched) == 2 * len(shares)
+        for (x,), out, (packed, device) in zip(shares, outs, dispatched, strict=False):
             assert all(flat.devices() == {device} for flat in packed)
             assert jnp.array_equal(out["y"], x**3)
         (program,) = [v for k, v in stored._loaded.items() if k[0] == "tiny_test"]
         assert isinstance(program, stored._Loaded)
-        assert program.devices == {d.id for d in devices}
-        # just stored: device 0 compiles alone first (it writes the compilation cache's
-        # entry), device 1 with its call; loaded from the file: both side by side
-        assert sorted(compiled) == ([0] if fresh else [0, 1])
+        assert set(program.compiled) == {d.id for d in devices}
+        for device in devices:  # each device's executable is its own
+            assert program.compiled[device.id].input_shardings[0][0].device_set == {device}
+        # just stored: device 0 first (it writes the compilation cache's entry), then
+        # device 1; loaded from the file: both side by side
+        assert (compiled if fresh else sorted(compiled)) == [0, 1]
         monkeypatch.undo()
         f = _tiny(monkeypatch, tmp_path)
 
 
 def _recording(dispatched):
-    real = stored._Loaded.dispatch
+    real = stored._Loaded.dispatch_on
 
-    def dispatch_and_record(self, flats):
-        out = real(self, flats)
-        dispatched.append(out)
+    def dispatch_and_record(self, flats, device):
+        out = real(self, flats, device)
+        dispatched.append((out, device))
         return out
 
     return dispatch_and_record

@@ -25,7 +25,7 @@ import numpy as np
 from ..config import sweep_devices
 from ..errors import is_positive_int
 from ..model.groups import Groups
-from ..model.inputs import TorqueInput, step_input
+from ..model.inputs import TorqueInput
 from ..types import Batch
 from .results import RunResult, Threshold
 from .settings import SolverSettings, ThresholdSettings
@@ -183,18 +183,21 @@ def _run(
 def _one_by_one(p: Groups, level: np.ndarray, horizon: np.ndarray, solver: SolverSettings) -> Any:
     """Each design's run by the unbatched program, `simulate_jit`'s own (one compile
     serves both, and the numbers are its, bit for bit), the designs dealt to the devices
-    in turn and all dispatched before any is awaited, the results unpacked once for all
-    (`StoredJit.each(stacked=True)`). A vectorised loop's step costs about as much on 4
-    lanes as on 64, so a few runs cost less this way than in the pool
-    (`ONE_BY_ONE_MAX`)."""
+    in turn and all dispatched before any is awaited, packed and unpacked once for all
+    (`StoredJit.each_entry`). A vectorised loop's step costs about as much on 4 lanes as
+    on 64, so a few runs cost less this way than in the pool (`ONE_BY_ONE_MAX`)."""
     from .jitted import simulate_program
 
     n = batch_size(p)
     devices = sweep_devices()
-    shares = [(_take(p, np.asarray(i)), step_input(level[i]), horizon[i]) for i in range(n)]
     on = [devices[i % len(devices)] for i in range(n)]
-    return simulate_program().each(shares, on, stacked=True, settings=solver)()
+    # `step_input`, batched (made from its leaves: a module's checked constructor costs a
+    # lone run more than its packing)
+    inputs = jax.tree.unflatten(_STEP_INPUT, [level, np.zeros(n), np.full(n, np.inf)])
+    return simulate_program().each_entry((p, inputs, horizon), on, settings=solver)()
 
+
+_STEP_INPUT = jax.tree.structure(TorqueInput(0.0, 0.0, np.inf))
 
 #: What the block functions import when they are traced.
 _NEEDS = ("ndsweep.engine.pool", "ndsweep.engine.thresholds")

@@ -24,17 +24,19 @@ with a warning, and the entry point traced again.
 Without a compilation cache (`ndsweep.configure(compile_cache=None)`, NDSWEEP_NO_CACHE)
 nothing is stored: each process traces, as with a plain `jax.jit`.
 
-Every program takes its array arguments, and gives its results, as one flat array per
-dtype (`Packing`): a run's groups, torque input and horizon are some 20 arrays, and its
-result about 25, and each array put on a device or fetched from it costs its own transfer
-(about 20 to 25 microseconds on this machine's CPU), which for a lone run added up to
-more than a millisecond a call.
+Every program takes its array arguments as one flat array per dtype, and gives its results
+as one int64 array of their bits (`Packing`, `Packing.words`): a run's groups, torque
+input and horizon are some 20 arrays, and its result about 25, and each array put on a
+device or fetched from it costs its own transfer (about 10 to 25 microseconds on this
+machine's CPU), which for a lone run added up to more than a millisecond a call. Each
+device's executable is called directly (`_Loaded.dispatch_on`), on host arrays.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import hashlib
 import importlib
 import io
@@ -54,11 +56,11 @@ import numpy as np
 from jax.sharding import SingleDeviceSharding
 
 from ..atomic import atomic_write_bytes
-from ..config import configuration
+from ..config import configuration, sweep_devices
 from ..errors import NdsweepWarning
 from ..provenance import source_digest, versions
 
-FORMAT = 2  # of the stored files; another format is traced again
+FORMAT = 3  # of the stored files; another format is traced again
 SUFFIX = ".exported"
 
 # Entry point's call key -> its program in this process.
@@ -155,12 +157,21 @@ def _split(static: dict) -> tuple[dict, dict]:
     then serves every value), and those fields' values, a float64 array per argument."""
     key, data = {}, {}
     for name, value in static.items():
-        fields = getattr(type(value), "data_fields", ())
-        if fields:
-            data[name] = np.array([getattr(value, f) for f in fields], dtype=np.float64)
-            value = dataclasses.replace(value, **dict.fromkeys(fields))
+        if getattr(type(value), "data_fields", ()):
+            value, data[name] = _split_one(value)
         key[name] = value
     return key, data
+
+
+@functools.lru_cache(maxsize=64)
+def _split_one(value: Any) -> tuple[Any, np.ndarray]:
+    """A settings value without its data fields, and their values (`_split`; cached: a
+    lone run's call made the same copy each time). The array is read-only: it is shared
+    by every call with these settings."""
+    fields = type(value).data_fields
+    data = np.array([getattr(value, f) for f in fields], dtype=np.float64)
+    data.flags.writeable = False
+    return dataclasses.replace(value, **dict.fromkeys(fields)), data
 
 
 def _joined(static: dict, data: dict) -> dict:
@@ -196,6 +207,7 @@ class Packing:
                 size = math.prod(self.avals[i][0])
                 self.places[i] = (g, offset, size)
                 offset += size
+        self.sizes = [sum(self.places[i][2] for i in m) for m in self.members]
 
     def pack(self, arrays: list, xp: Any = np) -> list:
         """The flat arrays of `arrays` (numpy's on the host, `jax.numpy`'s in a trace)."""
@@ -203,6 +215,29 @@ class Packing:
         for dtype, members in zip(self.dtypes, self.members, strict=True):
             parts = [xp.ravel(xp.asarray(arrays[i], dtype=dtype)) for i in members]
             flats.append(parts[0] if len(parts) == 1 else xp.concatenate(parts))
+        return flats
+
+    def pack_rows(self, arrays: list) -> list:
+        """`pack` of several calls at once (numpy, on the host): each of `arrays` with a
+        leading axis of one entry per call; flat array g's row i is `pack` of the calls'
+        entry i, bit for bit. (The scalars of a dtype are put in its rows in one numpy
+        call, not one each: a lone run's arguments are some 20 scalars.)"""
+        n = np.shape(arrays[0])[0] if arrays else 0
+        flats = []
+        for g, (dtype, members) in enumerate(zip(self.dtypes, self.members, strict=True)):
+            scalars = [i for i in members if self.avals[i][0] == ()]
+            rows = np.array([arrays[i] for i in scalars], dtype=dtype).T if scalars else None
+            if len(scalars) == len(members):
+                flats.append(np.ascontiguousarray(rows))
+                continue
+            flat = np.empty((n, self.sizes[g]), dtype)
+            if rows is not None:
+                flat[:, [self.places[i][1] for i in scalars]] = rows
+            for i in members:
+                _, offset, size = self.places[i]
+                if self.avals[i][0] != ():
+                    flat[:, offset : offset + size] = np.reshape(arrays[i], (n, size))
+            flats.append(flat)
         return flats
 
     def unpack(self, flats: list) -> list:
@@ -215,16 +250,57 @@ class Packing:
             for (g, offset, size), (shape, _) in zip(self.places, self.avals, strict=True)
         ]
 
+    def words(self, flats: list, xp: Any = np) -> Any:
+        """The flat arrays as one int64 array of their bits, so that a program's results
+        come back in one transfer, not one per dtype (each costs about 10 microseconds,
+        several times over for a lone run): 64-bit values bit for bit, narrower integers
+        and booleans widened, narrower floats widened to float64 (all exact)."""
+        parts = []
+        for flat, dtype in zip(flats, self.dtypes, strict=True):
+            if dtype.kind == "f" and dtype.itemsize < 8:
+                flat, dtype = flat.astype(np.float64), np.dtype(np.float64)
+            if dtype.itemsize == 8 and dtype.kind in "fu":
+                parts.append(_bitcast(flat, np.int64, xp))
+            elif dtype.kind in "biu" and dtype.itemsize <= 8:
+                parts.append(flat.astype(np.int64))
+            else:
+                raise TypeError(f"a program's result of dtype {dtype} cannot be packed")
+        return parts[0] if len(parts) == 1 else xp.concatenate(parts, axis=-1)
+
+    def from_words(self, words: Any, xp: Any = np) -> list:
+        """The arrays of `words` (`words`; with a leading axis of several calls, arrays
+        with that axis first)."""
+        flats, start = [], 0
+        for dtype, size in zip(self.dtypes, self.sizes, strict=True):
+            part = words[..., start : start + size]
+            start += size
+            if dtype.kind == "f":
+                part = _bitcast(part, np.float64, xp)
+                flats.append(part if dtype.itemsize == 8 else part.astype(dtype))
+            elif dtype.kind == "u" and dtype.itemsize == 8:
+                flats.append(_bitcast(part, dtype, xp))
+            else:
+                flats.append(part.astype(dtype))
+        return self.unpack(flats)
+
+    def words_aval(self) -> list[tuple[tuple[int, ...], str]]:
+        """The shape and dtype of `words`'s array, as a list (a program's results)."""
+        return [((sum(self.sizes),), np.dtype(np.int64).str)]
+
     def flat_avals(self) -> list[tuple[tuple[int, ...], str]]:
         """The shapes and dtypes of the flat arrays this packing makes."""
-        sizes = [0] * len(self.dtypes)
-        for g, _, size in self.places:
-            sizes[g] += size
-        return [((n,), d.str) for n, d in zip(sizes, self.dtypes, strict=True)]
+        return [((n,), d.str) for n, d in zip(self.sizes, self.dtypes, strict=True)]
 
     @staticmethod
     def of(arrays: list) -> Packing:
         return Packing([(tuple(np.shape(x)), np.dtype(x.dtype).str) for x in arrays])
+
+
+def _bitcast(x: Any, dtype: Any, xp: Any) -> Any:
+    """`x`'s 64-bit values reread as `dtype` (numpy: a view)."""
+    if xp is np:
+        return np.asarray(x).view(dtype)
+    return jax.lax.bitcast_convert_type(x, dtype)
 
 
 class StoredJit:
@@ -281,27 +357,47 @@ class StoredJit:
         once from the stacked packed arrays instead of leaf by leaf)."""
         key, tree, first = self._key(shares[0], static)
         run = self._run(key, tree, first, dict(key[1]))
-        if isinstance(run, _Loaded):
-            run.load_on(devices)
         data = _split(static)[1]
-        outs = []
-        for share, device in zip(shares, devices, strict=True):
+        flats = []
+        for share in shares:
             if share is shares[0]:
                 leaves = first
             else:
                 leaves = [_as_array(x) for x in jax.tree.leaves((share, data))]
                 if tuple((x.shape, x.dtype.str) for x in leaves) != key[3]:
                     raise ValueError("the shares of one call must have the same shapes")
-            outs.append(run.dispatch(jax.device_put(run.packing.pack(leaves), device)))
-        if not stacked:
-            return lambda: [run.results(out) for out in outs]
+            flats.append(run.packing.pack(leaves))
+        return _dispatched(run, flats, devices, stacked)
 
-        def collect() -> Any:
-            flats = [np.stack(column) for column in zip(*jax.device_get(outs), strict=True)]
-            out_tree, out_packing = run.outputs()
-            return out_tree.unflatten(out_packing.unpack(flats))
+    def each_entry(self, batched: tuple, devices: list, **static: Any) -> Callable[[], Any]:
+        """The program on every entry of the batched arguments `batched` (a tuple of
+        pytrees whose leaves all have a leading axis of one entry per device of `devices`:
+        entry i is a call's arguments), entry i on device i, all dispatched before any
+        result is awaited. Returns a function that awaits the results and returns them as
+        one result whose leaves have the entries on a leading axis.
 
-        return collect
+        The numbers are those of a call of each entry by itself, bit for bit (the same
+        program, on the same packed arrays), but the arguments are flattened and packed
+        once for all entries, not entry by entry: for a few short runs (`ndsweep.engine.
+        batch.run_batch` of up to 16) that work cost more than the runs."""
+        n = len(devices)
+        key_static, data = _split(static)
+        batched_leaves, tree = jax.tree.flatten((batched, data))
+        count = len(jax.tree.leaves(batched))
+        batched_leaves = [np.asarray(x) for x in batched_leaves]
+        avals = tuple([(x.shape[1:], x.dtype.str) for x in batched_leaves[:count]]) + tuple(
+            [(x.shape, x.dtype.str) for x in batched_leaves[count:]]
+        )
+        if any(x.shape[:1] != (n,) for x in batched_leaves[:count]):
+            raise ValueError(f"every argument needs a leading axis of {n} (one per device)")
+        key = (self.name, tuple(sorted(key_static.items())), tree, avals)
+        run = _loaded.get(key)
+        if run is None:
+            first = [x[0] for x in batched_leaves[:count]] + batched_leaves[count:]
+            run = self._run(key, tree, first, dict(key[1]))
+        data_rows = [np.broadcast_to(x, (n, *x.shape)) for x in batched_leaves[count:]]
+        rows = run.packing.pack_rows(batched_leaves[:count] + data_rows)
+        return _dispatched(run, [[row[i] for row in rows] for i in range(n)], devices, True)
 
     def _file(self, key: tuple) -> Path | None:
         folder = store_dir()
@@ -356,7 +452,7 @@ class StoredJit:
             out_leaves = [jnp.asarray(x) for x in out_leaves]
             out_packing = Packing.of(out_leaves)
             outs.append((out_tree, out_packing))
-            return out_packing.pack(out_leaves, jnp)
+            return [out_packing.words(out_packing.pack(out_leaves, jnp), jnp)]
 
         jitted = jax.jit(flat)
         if path is None or lock is None:  # no store: a plain jit, traced on its first call
@@ -407,7 +503,7 @@ class StoredJit:
             out_tree = item["out"]
             out_packing = Packing(item["out_avals"])
             results = _module_avals(exported.out_avals)
-            if out_tree.num_leaves != len(out_packing.avals) or out_packing.flat_avals() != results:
+            if out_tree.num_leaves != len(out_packing.avals) or out_packing.words_aval() != results:
                 raise ValueError("its result structure does not match its module")
             if packing.flat_avals() != _module_avals(exported.in_avals):
                 raise ValueError("its arguments do not match its module")
@@ -478,6 +574,24 @@ class _CompileLock:
             lock.release()
 
 
+def _dispatched(run: Program, flats: list[list], devices: list, stacked: bool) -> Callable:
+    """Dispatch `run` on each packed argument list of `flats`, list i on device i, before
+    any is awaited; returns the function that awaits them (`StoredJit.each`)."""
+    if isinstance(run, _Loaded):
+        run.load_on(devices)
+    outs = [run.dispatch_on(f, device) for f, device in zip(flats, devices, strict=True)]
+    if not stacked:
+        return lambda: [run.results(out) for out in outs]
+
+    def collect() -> Any:
+        got = [np.asarray(out) for (out,) in outs]
+        words = got[0][None] if len(got) == 1 else np.stack(got)  # (one: a view, no copy)
+        out_tree, out_packing = run.outputs()
+        return out_tree.unflatten(out_packing.from_words(words))
+
+    return collect
+
+
 class Program:
     """A program of this process, called on the packed arrays of its arguments
     (`dispatch`, which returns the packed results on their device, not awaited) and
@@ -488,24 +602,34 @@ class Program:
     def dispatch(self, flats: list) -> list:
         raise NotImplementedError
 
+    def dispatch_on(self, flats: list, device: Any) -> list:
+        """`dispatch` of host arrays on `device`."""
+        return self.dispatch(jax.device_put(flats, device))
+
     def outputs(self) -> tuple[Any, Packing]:
         """The results' structure and packing (known once the program has been traced)."""
         raise NotImplementedError
 
+    def dispatch_host(self, flats: list) -> list:
+        """`dispatch` of host arrays, wherever the results come from (they are fetched)."""
+        return self.dispatch(flats)
+
     def results(self, flats: list) -> Any:
         out_tree, out_packing = self.outputs()
-        return out_tree.unflatten(out_packing.unpack(jax.device_get(flats)))
+        (words,) = flats
+        return out_tree.unflatten(out_packing.from_words(np.asarray(words)))
 
     def __call__(self, leaves: list) -> Any:
         if not any(isinstance(x, jax.Array) for x in leaves):  # host values: numpy packs
-            return self.results(self.dispatch(self.packing.pack(leaves)))
+            return self.results(self.dispatch_host(self.packing.pack(leaves)))
         # JAX arrays are packed where they are (the program runs on their device), and
         # values traced by a caller's own jit are given back traced
         flats = self.dispatch(self.packing.pack(leaves, jnp))
         if not any(isinstance(x, jax.core.Tracer) for x in leaves):
             return self.results(flats)
         out_tree, out_packing = self.outputs()
-        return out_tree.unflatten(out_packing.unpack(list(flats)))
+        (words,) = flats
+        return out_tree.unflatten(out_packing.from_words(words, jnp))
 
 
 class _Plain(Program):
@@ -546,7 +670,9 @@ class _Loaded(Program):
         self.out_tree = out_tree
         self.out_packing = out_packing
         self.in_avals = exported.in_avals
-        self.devices: set[int] = set()  # the ids of those it has been compiled for
+        # device id -> the program compiled for it (`load_on`), called on host arrays,
+        # which it puts on its device itself
+        self.compiled: dict[int, Any] = {}
 
     def dispatch(self, flats: list) -> list:
         if self.lock is None:
@@ -559,29 +685,43 @@ class _Loaded(Program):
     def outputs(self) -> tuple[Any, Packing]:
         return self.out_tree, self.out_packing
 
+    def dispatch_on(self, flats: list, device: Any) -> list:
+        compiled = self.compiled.get(device.id)
+        if compiled is None:
+            return super().dispatch_on(flats, device)
+        return compiled(*flats)
+
+    def dispatch_host(self, flats: list) -> list:
+        # on the sweep's first device, with the executable `each` uses there: a host
+        # call through the jit would compile (read from the cache) a second one, 0.3 s
+        device = sweep_devices()[0]
+        self.load_on([device])
+        return self.dispatch_on(flats, device)
+
     def load_on(self, devices: list) -> None:
-        """Compile for the devices of `devices` not done yet, side by side where there are
-        two or more (one alone compiles at its first call, as any jitted call, unless the
-        program was just stored here: that first compile is made here, under the lock, and
-        the others after it, side by side): reading an
-        executable from the compilation cache takes 0.3 to 0.5 s a device here, most of it
-        outside Python's lock, and a block split over two devices would otherwise wait for
-        one read after the other. (A compile for a device also serves the jitted call there;
-        under a JAX configuration context of the caller's, e.g. `jax.numpy_dtype_promotion`,
-        which the threads do not see, the calls compile once more: slower, never wrong.)"""
-        new = list({d.id: d for d in devices if d.id not in self.devices}.values())
-        if new and self.fresh and (self.lock is not None or len(new) > 1):
+        """Compile for the devices of `devices` not done yet (`compiled`), side by side
+        where there are two or more, except that a program just stored here is first
+        compiled for one alone, under its lock (the compile that writes the compilation
+        cache's entry, which the others then read): reading an executable from the
+        compilation cache takes 0.3 to 0.5 s a device here, most of it outside Python's
+        lock, and a block split over two devices would otherwise wait for one read after
+        the other. Each device's program is then called directly (`dispatch_on`), by
+        `StoredJit.each` and by a call on host values alike: one executable per device
+        serves both."""
+        new = list({d.id: d for d in devices if d.id not in self.compiled}.values())
+        if new and self.fresh:
             try:  # just stored here: the first compile alone (under the lock, if held)
                 self._compile(new[0])
             finally:
                 self._unlock()
             new = new[1:]
-        if len(new) > 1:
+        self.fresh = False
+        if len(new) == 1:
+            self._compile(new[0])
+        elif new:
             with ThreadPoolExecutor(len(new)) as pool:
                 for future in [pool.submit(self._compile, d) for d in new]:
                     future.result()
-        self.fresh = False
-        self.devices.update(d.id for d in devices)
 
     def _unlock(self) -> None:
         if self.lock is not None:
@@ -589,7 +729,7 @@ class _Loaded(Program):
             self.lock = None
 
     def _compile(self, device: Any) -> None:
-        self.call.lower(
+        self.compiled[device.id] = self.call.lower(
             *(
                 jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=SingleDeviceSharding(device))
                 for a in self.in_avals
