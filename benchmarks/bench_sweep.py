@@ -454,7 +454,8 @@ def climb_map_16k(tmp):
     """The warm end-to-end wall time of `ndsweep run` on a 16384-point climb map (the
     study's defaults: rtol 1e-7, atol 1e-9, the energy stop on), against the numba peer's
     computing time for the same 16384 runs (no energy stop: it has none; 2 threads, one
-    `run_many` per h/r), after checking that they agree on the climbed flags."""
+    `run_many` per h/r), after checking that they agree on the climbed flags; the two
+    timed three times, alternated, the median of each."""
     import numba
 
     from benchmarks import numba_peer as nb
@@ -467,7 +468,6 @@ def climb_map_16k(tmp):
     env = {**os.environ, "NDSWEEP_CACHE_DIR": str(tmp / "map-cache")}
     args = ["run", str(study), "--out", str(out), "--no-progress", "--force"]
     run_cli(args, env)  # cold: compiles and stores
-    wall = _median_wall(args, env)
     # like for like with the peer, which has no energy stop
     study_off = tmp / "map16k_off.toml"
     study_off.write_text(study.read_text().replace("[solver]", "[solver]\nenergy_stop = false"))
@@ -510,9 +510,14 @@ def climb_map_16k(tmp):
     agree = float(np.mean(peer() == ours))
     if agree < 0.99:
         raise AssertionError(f"16k map: the peer agrees on only {100 * agree:.1f} % of the flags")
-    t0 = time.perf_counter()
-    peer()
-    peer_seconds = time.perf_counter() - t0
+    # both timed three times, alternated (the machine drifts), the median of each
+    walls, peers = [], []
+    for _ in range(3):
+        walls.append(run_cli(args, env))
+        t0 = time.perf_counter()
+        peer()
+        peers.append(time.perf_counter() - t0)
+    wall, peer_seconds = float(np.median(walls)), float(np.median(peers))
     off = ndsweep.load(tmp / "off.parquet").sort_values(["h_r", "T_ratio"]).climbed.to_numpy()
     agree_off = float(np.mean(off == ours))
     ratio = wall / peer_seconds
@@ -579,7 +584,8 @@ def friction_cost(n):
     torques (3 to 6 N m, 16 mm, the paper cart with its wheel's J_w = 8e-4 kg m^2, 3 s),
     both without the energy stop (the friction model has none): no slip (mu = inf, through
     the friction model: it must agree with the rolling model on every climbed flag) and
-    mu = 0.8 at corner and floor."""
+    mu = 0.8 at corner and floor. Each timed three times, the cases alternated; the best of
+    each."""
     cart = ndsweep.load_cart(ROOT / "studies" / "paper_cart.toml").replace(wheel_inertia=8e-4)
     u = cart.units
     p = ndsweep.to_groups(cart, 0.016)
@@ -596,19 +602,25 @@ def friction_cost(n):
         "friction, mu = inf": (p, friction),
         "friction, mu = 0.8": (p.replace(mu_corner=0.8, mu_floor=0.8), friction),
     }
-    out = {}
+    out, calls = {}, {}
     for name, (groups, settings) in cases.items():
         batch = jax.tree.map(lambda x, groups=groups: np.full(n, x), groups)
-        run = ndsweep.run_batch(batch, levels, np.full(n, horizon), settings, block=n)  # compile
-        t0 = time.perf_counter()
-        run = ndsweep.run_batch(batch, levels, np.full(n, horizon), settings, block=n)
-        per = (time.perf_counter() - t0) / n
+        calls[name] = lambda batch=batch, settings=settings: ndsweep.run_batch(
+            batch, levels, np.full(n, horizon), settings, block=n
+        )
+        run = calls[name]()  # compiles
         out[name] = dict(
-            seconds_per_trajectory=per,
+            seconds_per_trajectory=np.inf,
             climbed_fraction=float(np.mean(run.climbed)),
             mean_steps=float(np.mean(run.steps)),
             climbed=np.asarray(run.climbed),
         )
+    for _ in range(3):  # the cases alternated (the machine drifts), the best of each
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            per = (time.perf_counter() - t0) / n
+            out[name]["seconds_per_trajectory"] = min(out[name]["seconds_per_trajectory"], per)
     agree = float(np.mean(out["rolling"]["climbed"] == out["friction, mu = inf"]["climbed"]))
     base = out["rolling"]["seconds_per_trajectory"]
     rows = []

@@ -161,15 +161,22 @@ def test_a_stored_program_round_trips_with_its_result_structure(monkeypatch, tmp
 
 def _awkward(x):
     """Results of every dtype a program may give, with the values that a conversion
-    through float64 would change or lose: NaN payloads, -0.0, subnormals, int64 and
-    uint64 beyond 2**53, int32 and float32 extremes, booleans."""
+    through float64 (or the CPU's flush of subnormals to zero) would change or lose: NaN
+    payloads, -0.0, subnormals, int64 and uint64 beyond 2**53, narrow integers and floats
+    at their extremes, booleans."""
     bits = jnp.array([0x7FF8000000000001, 0x7FF0000000000123, 1, -(2**63)], dtype=jnp.int64)
+    on = x[0] > 0  # (a selected constant: no arithmetic touches the subnormals)
+    f32 = jnp.array([3.4028235e38, 1e-45, -0.0, jnp.nan], dtype=jnp.float32)
+    f16 = jnp.array([65504.0, 6e-8, -0.0], dtype=jnp.float16)
     return {
         "f64": jnp.concatenate([jax.lax.bitcast_convert_type(bits, jnp.float64), -0.0 * x]),
         "i64": jnp.array([2**62 + 1, -(2**53) - 1], dtype=jnp.int64) + x[:2].astype(jnp.int64),
         "u64": jnp.array([2**64 - 1, 2**53 + 1], dtype=jnp.uint64),
         "i32": jnp.array([-(2**31), 2**31 - 1], dtype=jnp.int32),
-        "f32": jnp.array([3.4028235e38, 1e-45, -0.0], dtype=jnp.float32) * x[0].astype(jnp.float32),
+        "u32": jnp.array([2**32 - 1, 7], dtype=jnp.uint32),
+        "i8": jnp.array([-128, 127], dtype=jnp.int8),
+        "f32": jnp.where(on, f32, jnp.float32(1.0)),
+        "f16": jnp.where(on, f16, jnp.float16(1.0)),
         "flag": x > 1.5,
     }
 
@@ -180,14 +187,18 @@ def _bits(tree):
 
 def test_a_programs_results_come_back_bit_for_bit(monkeypatch, tmp_path):
     # A stored program gives its results as one int64 array of their bits (`Packing.
-    # words`); every dtype must come back with the plain jit's bits, on a host call, in a
-    # caller's trace, from `each` and from `each_entry` (one entry per device).
+    # words`); every dtype must come back with the plain jit's bits and dtype, on a host
+    # call, in a caller's trace, from `each` and from `each_entry` (one entry per device,
+    # with one device and with two)
     monkeypatch.setattr(stored, "store_dir", lambda: tmp_path)
     stored.clear("awkward_test", stored=False)
     f = stored.StoredJit("awkward_test", _awkward)
     x = np.array([1.0, 2.0, 3.0])
-    want = _bits(jax.jit(_awkward)(x))
+    plain = jax.jit(_awkward)(x)
+    assert np.asarray(plain["f32"])[1] != 0  # (the subnormal is there to be kept)
+    want = _bits(plain)
     assert _bits(f(x)) == want
+    assert {k: v.dtype for k, v in f(x).items()} == {k: v.dtype for k, v in plain.items()}
     assert _bits(jax.jit(lambda x: f(x))(jnp.asarray(x))) == want
     stored.clear("awkward_test", stored=False)  # loaded from its file
     assert _bits(f(x)) == want
@@ -195,9 +206,44 @@ def test_a_programs_results_come_back_bit_for_bit(monkeypatch, tmp_path):
     ys = [x, x + 1.0][: len(devices)]
     for out, y in zip(f.each([(y,) for y in ys], devices)(), ys, strict=True):
         assert _bits(out) == _bits(jax.jit(_awkward)(y))
-    stacked = f.each_entry((np.stack(ys),), devices)()
-    for i, y in enumerate(ys):
-        assert _bits({k: v[i] for k, v in stacked.items()}) == _bits(jax.jit(_awkward)(y))
+    for k in {1, len(devices)}:
+        stacked = f.each_entry((np.stack(ys[:k]),), devices[:k])()
+        for i, y in enumerate(ys[:k]):
+            assert _bits({key: v[i] for key, v in stacked.items()}) == _bits(jax.jit(_awkward)(y))
+        assert all(v.flags.writeable for v in stacked.values())  # the caller's arrays
+
+
+def test_a_host_call_uses_the_executable_of_a_block(monkeypatch, tmp_path):
+    # A call on host values runs the device's executable that `each` and `each_entry`
+    # compiled (`_Loaded.dispatch_on`): nothing is compiled again, nor run through the
+    # jitted module (which would read the executable from the compilation cache a second
+    # time, 0.3 s for a run's program)
+    f = _tiny(monkeypatch, tmp_path)
+    x = np.arange(4.0)
+    f(jnp.asarray(x), power=3)  # traced and stored
+    stored.clear("tiny_test", stored=False)  # loaded from its file
+    device = jax.devices()[0]
+    f.each_entry((x[None],), [device], power=3)()
+    (program,) = [v for k, v in stored._loaded.items() if k[0] == "tiny_test"]
+    assert set(program.compiled) == {device.id}
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("compiled or dispatched through the jit again")
+
+    monkeypatch.setattr(stored._Loaded, "_compile", refuse)
+    monkeypatch.setattr(stored._Loaded, "dispatch", refuse)
+    assert np.array_equal(f(x, power=3)["y"], x**3)
+
+
+def test_settings_split_keeps_every_value_exactly():
+    # The data fields' split (`_split`) is cached per settings value: a settings value
+    # that cannot be hashed (an array field) is split uncached, and 0.0 and -0.0, equal
+    # as numbers, keep their own bits
+    a = stored._split({"s": _Scaled(0.0, 2)})[1]["s"]
+    b = stored._split({"s": _Scaled(-0.0, 2)})[1]["s"]
+    assert a.tobytes() != b.tobytes() and a.tobytes() == np.array([0.0]).tobytes()
+    key, data = stored._split({"s": _Scaled(np.array(2.5), 2)})
+    assert key["s"] == _Scaled(None, 2) and data["s"].tolist() == [2.5]
 
 
 def test_packing_rows_are_each_calls_packing():

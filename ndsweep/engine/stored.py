@@ -56,7 +56,7 @@ import numpy as np
 from jax.sharding import SingleDeviceSharding
 
 from ..atomic import atomic_write_bytes
-from ..config import configuration, sweep_devices
+from ..config import configuration
 from ..errors import NdsweepWarning
 from ..provenance import source_digest, versions
 
@@ -157,21 +157,24 @@ def _split(static: dict) -> tuple[dict, dict]:
     then serves every value), and those fields' values, a float64 array per argument."""
     key, data = {}, {}
     for name, value in static.items():
-        if getattr(type(value), "data_fields", ()):
-            value, data[name] = _split_one(value)
+        fields = getattr(type(value), "data_fields", ())
+        if fields:
+            values = np.array([getattr(value, f) for f in fields], dtype=np.float64)
+            try:  # (the values' bits in the key: 0.0 and -0.0 are equal, not the same)
+                value, data[name] = _split_one(value, values.tobytes())
+            except TypeError:  # settings that cannot be hashed as they are (array fields)
+                value, data[name] = dataclasses.replace(value, **dict.fromkeys(fields)), values
         key[name] = value
     return key, data
 
 
 @functools.lru_cache(maxsize=64)
-def _split_one(value: Any) -> tuple[Any, np.ndarray]:
-    """A settings value without its data fields, and their values (`_split`; cached: a
-    lone run's call made the same copy each time). The array is read-only: it is shared
-    by every call with these settings."""
-    fields = type(value).data_fields
-    data = np.array([getattr(value, f) for f in fields], dtype=np.float64)
-    data.flags.writeable = False
-    return dataclasses.replace(value, **dict.fromkeys(fields)), data
+def _split_one(value: Any, bits: bytes) -> tuple[Any, np.ndarray]:
+    """A settings value without its data fields, and their values, whose float64 bytes are
+    `bits` (`_split`; cached: a lone run's call made the same copy each time). The array
+    is read-only: it is shared by every call with these settings."""
+    data = np.frombuffer(bits, dtype=np.float64)
+    return dataclasses.replace(value, **dict.fromkeys(type(value).data_fields)), data
 
 
 def _joined(static: dict, data: dict) -> dict:
@@ -253,18 +256,21 @@ class Packing:
     def words(self, flats: list, xp: Any = np) -> Any:
         """The flat arrays as one int64 array of their bits, so that a program's results
         come back in one transfer, not one per dtype (each costs about 10 microseconds,
-        several times over for a lone run): 64-bit values bit for bit, narrower integers
-        and booleans widened, narrower floats widened to float64 (all exact)."""
+        several times over for a lone run). No value goes through arithmetic: a 64-bit
+        array is reread as int64; a narrower one is reread as the signed integers of its
+        width, then widened (booleans as 0 and 1). Complex results are refused."""
         parts = []
         for flat, dtype in zip(flats, self.dtypes, strict=True):
-            if dtype.kind == "f" and dtype.itemsize < 8:
-                flat, dtype = flat.astype(np.float64), np.dtype(np.float64)
-            if dtype.itemsize == 8 and dtype.kind in "fu":
-                parts.append(_bitcast(flat, np.int64, xp))
-            elif dtype.kind in "biu" and dtype.itemsize <= 8:
+            if dtype.kind == "b":
                 parts.append(flat.astype(np.int64))
-            else:
+            elif dtype.kind == "c" or dtype.itemsize > 8:
                 raise TypeError(f"a program's result of dtype {dtype} cannot be packed")
+            elif dtype.kind in "iu" and dtype.itemsize < 8:
+                parts.append(flat.astype(np.int64))  # (exact: every value fits)
+            else:
+                width = _SIGNED[dtype.itemsize]
+                part = flat if dtype == width else _bitcast(flat, width, xp)
+                parts.append(part if width == np.int64 else part.astype(np.int64))
         return parts[0] if len(parts) == 1 else xp.concatenate(parts, axis=-1)
 
     def from_words(self, words: Any, xp: Any = np) -> list:
@@ -274,13 +280,12 @@ class Packing:
         for dtype, size in zip(self.dtypes, self.sizes, strict=True):
             part = words[..., start : start + size]
             start += size
-            if dtype.kind == "f":
-                part = _bitcast(part, np.float64, xp)
-                flats.append(part if dtype.itemsize == 8 else part.astype(dtype))
-            elif dtype.kind == "u" and dtype.itemsize == 8:
-                flats.append(_bitcast(part, dtype, xp))
-            else:
+            if dtype.kind == "b" or (dtype.kind in "iu" and dtype.itemsize < 8):
                 flats.append(part.astype(dtype))
+            else:
+                width = _SIGNED[dtype.itemsize]
+                part = part if width == np.int64 else part.astype(width)
+                flats.append(part if dtype == width else _bitcast(part, dtype, xp))
         return self.unpack(flats)
 
     def words_aval(self) -> list[tuple[tuple[int, ...], str]]:
@@ -296,8 +301,17 @@ class Packing:
         return Packing([(tuple(np.shape(x)), np.dtype(x.dtype).str) for x in arrays])
 
 
+#: The signed integer type of each width in bytes (`Packing.words`).
+_SIGNED = {
+    1: np.dtype(np.int8),
+    2: np.dtype(np.int16),
+    4: np.dtype(np.int32),
+    8: np.dtype(np.int64),
+}
+
+
 def _bitcast(x: Any, dtype: Any, xp: Any) -> Any:
-    """`x`'s 64-bit values reread as `dtype` (numpy: a view)."""
+    """`x`'s values reread as `dtype`, of the same width (numpy: a view)."""
     if xp is np:
         return np.asarray(x).view(dtype)
     return jax.lax.bitcast_convert_type(x, dtype)
@@ -307,8 +321,9 @@ class StoredJit:
     """`fn` jitted, and exported to the store on its first call for each key.
 
     Called as `stored(*args, **static)`: `args` are pytrees of arrays (or numbers), `static`
-    the hashable arguments it specialises on. It runs on the device its arguments are on
-    (`ndsweep.engine.batch` puts each device's share of a block there).
+    the hashable arguments it specialises on. It runs on the device its JAX-array
+    arguments are on, and on host values on JAX's default device (`each` and `each_entry`
+    name a device for each share: `ndsweep.engine.batch` deals a block's shares to them).
 
     `needs` names the modules `fn` imports lazily (so that loading a stored program does
     not import them); they are imported before `fn` is traced, never during the trace,
@@ -585,7 +600,7 @@ def _dispatched(run: Program, flats: list[list], devices: list, stacked: bool) -
 
     def collect() -> Any:
         got = [np.asarray(out) for (out,) in outs]
-        words = got[0][None] if len(got) == 1 else np.stack(got)  # (one: a view, no copy)
+        words = np.stack(got)  # (a copy: the results are the caller's to write)
         out_tree, out_packing = run.outputs()
         return out_tree.unflatten(out_packing.from_words(words))
 
@@ -594,8 +609,9 @@ def _dispatched(run: Program, flats: list[list], devices: list, stacked: bool) -
 
 class Program:
     """A program of this process, called on the packed arrays of its arguments
-    (`dispatch`, which returns the packed results on their device, not awaited) and
-    unpacked (`results`: numpy leaves in the results' structure)."""
+    (`dispatch`, which returns its packed results, a list of one int64 array
+    (`Packing.words`), on their device, not awaited) and unpacked (`results`: numpy
+    leaves in the results' structure)."""
 
     packing: Packing
 
@@ -649,8 +665,10 @@ class _Plain(Program):
 
 
 class _Loaded(Program):
-    """A stored program loaded in this process: its module, jitted, which compiles (in
-    fact reads its executable from the compilation cache) once per device it runs on."""
+    """A stored program loaded in this process: its module, compiled (in fact read from the
+    compilation cache) once per device it runs on (`load_on`), each device's executable
+    called directly on host arrays (`dispatch_on`). Called on JAX arrays (`dispatch`), it
+    goes through its jitted module, which compiles once more per device."""
 
     def __init__(
         self,
@@ -692,9 +710,12 @@ class _Loaded(Program):
         return compiled(*flats)
 
     def dispatch_host(self, flats: list) -> list:
-        # on the sweep's first device, with the executable `each` uses there: a host
-        # call through the jit would compile (read from the cache) a second one, 0.3 s
-        device = sweep_devices()[0]
+        # on JAX's default device (as a jitted call on host values), with the executable
+        # that `each` uses there: through the jit it would compile (in fact read from the
+        # cache) a second one, 0.3 s
+        device = getattr(jax.config, "jax_default_device", None)  # (a context of the caller)
+        if not isinstance(device, jax.Device):
+            device = jax.devices()[0] if device is None else jax.devices(device)[0]
         self.load_on([device])
         return self.dispatch_on(flats, device)
 
