@@ -20,6 +20,7 @@ Writes results/benchmarks.json and prints a Markdown table.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -137,6 +138,66 @@ def throughput(batches, n_scipy):
     )
 
 
+def _threshold_rows(p, settings, peer, timed):
+    """One threshold (issue 11's "a single run or threshold"): ndsweep's lone search
+    (`min_climb_torque_jit`: the bracket's top, then `iterations` halvings, each a run of
+    the step horizon) against the same bisection over the peer's single runs, driven from
+    Python on 1 thread. Both test the same levels, so they find the same threshold where
+    every run's climbed flag agrees; checked to one halving (the levels can differ in the
+    last bit: the static torque is computed by XLA on one side, by numpy on the other).
+    Per run: the search's time over its runs. ndsweep's also with the energy stop, as
+    `ndsweep torque` runs it."""
+    import numba
+
+    from ndsweep.model.static import static_torque
+
+    search = ndsweep.ThresholdSettings()
+    t_static = float(static_torque(p.h_r, p.b_r, p.cx_b))
+    horizon = float(search.step_horizon_for(p))
+    runs = search.iterations + 1
+
+    def peer_threshold():
+        lo, hi = float(p.preload_mgb), search.bracket * t_static
+        if not peer(np.array([hi]), horizon=horizon)[0][0]:
+            return np.nan
+        for _ in range(search.iterations):
+            m = 0.5 * (lo + hi)
+            if peer(np.array([m]), horizon=horizon)[0][0]:
+                hi = m
+            else:
+                lo = m
+        return hi
+
+    with_stop = dataclasses.replace(settings, energy_stop=True)
+    ours = float(ndsweep.min_climb_torque_jit(p, settings).torque)
+    ours_stop = float(ndsweep.min_climb_torque_jit(p, with_stop).torque)
+    numba.set_num_threads(1)
+    theirs = peer_threshold()
+    gap = max(abs(ours - theirs), abs(ours_stop - theirs)) / (search.tol * t_static)
+    if not gap <= 1.01:
+        raise AssertionError(f"thresholds disagree: {ours}, {ours_stop} against {theirs}")
+    ours_s = timed(lambda: jax.block_until_ready(ndsweep.min_climb_torque_jit(p, settings)), 5)
+    stop_s = timed(lambda: jax.block_until_ready(ndsweep.min_climb_torque_jit(p, with_stop)), 5)
+    peer_s = timed(peer_threshold, 5)
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    print(f"one threshold ({runs} runs): ndsweep {ours_s * 1e3:.2f} ms ({stop_s * 1e3:.2f} ms "
+          f"with the energy stop), the peer's bisection {peer_s * 1e3:.2f} ms; thresholds "
+          f"{ours:.10f}, {ours_stop:.10f}, {theirs:.10f} (over m g b)")  # fmt: skip
+    return dict(
+        runs=runs,
+        torque=dict(ndsweep=ours, ndsweep_energy_stop=ours_stop, numba_peer=theirs),
+        gap_in_halvings=gap,
+        rows=[
+            dict(side=f"ndsweep min_climb_torque_jit, one threshold, per run of its {runs}",
+                 seconds_per_trajectory=ours_s / runs),
+            dict(side="the same, with the energy stop (as `ndsweep torque`)",
+                 seconds_per_trajectory=stop_s / runs),
+            dict(side="numba peer, the same bisection, 1 thread, per run",
+                 seconds_per_trajectory=peer_s / runs),
+        ],
+    )  # fmt: skip
+
+
 def numba_comparison(n, singles):
     """ndsweep against the numba peer (benchmarks/numba_peer.py, adaptive DOPRI5, prange) on
     the same work: the paper cart at 16 mm, n step torques from 3 to 6 N m, 3 s, rtol 1e-6,
@@ -161,7 +222,7 @@ def numba_comparison(n, singles):
     d = p.as_dict()
     dtmax = settings.dtmax_fraction * 2 * np.pi / np.sqrt(max(d["K"], d["K_v"]))
 
-    def peer(lv, rtol=RTOL, atol=ATOL):
+    def peer(lv, rtol=RTOL, atol=ATOL, horizon=horizon):
         return nb.run_many(
             y0, nb.params(p), lv, horizon, rtol, atol, dtmax, settings.contact_hysteresis,
             settings.event_tol, settings.max_steps, settings.max_switches,
@@ -235,6 +296,8 @@ def numba_comparison(n, singles):
                      seconds_per_trajectory=timed(lambda: [jax.block_until_ready(
                          ndsweep.simulate_jit(p, x, horizon, settings)) for x in inputs], 5)
                      / len(inputs)))  # fmt: skip
+    threshold = _threshold_rows(p, settings, peer, timed)
+    rows += threshold.pop("rows")
     peer2, peer1 = rows[1]["seconds_per_trajectory"], peer_single
     for r in rows:
         r["vs_numba_2_threads"] = peer2 / r["seconds_per_trajectory"]
@@ -242,6 +305,7 @@ def numba_comparison(n, singles):
         print(f"{r['side']:40s}: {r['seconds_per_trajectory'] * 1e3:8.4f} ms/trajectory")
     return dict(
         batch=n,
+        threshold=threshold,
         climbed_agree=agree,
         climbed_fraction=float(np.mean(climbed_o)),
         t_top_max_relative_difference=top_rel,
