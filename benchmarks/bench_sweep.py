@@ -138,15 +138,15 @@ def throughput(batches, n_scipy):
     )
 
 
-def _threshold_rows(p, settings, peer, timed):
+def _threshold_rows(p, settings, peer):
     """One threshold (issue 11's "a single run or threshold"): ndsweep's lone search
     (`min_climb_torque_jit`: the bracket's top, then `iterations` halvings, each a run of
     the step horizon) against the same bisection over the peer's single runs, driven from
     Python on 1 thread. Both test the same levels, so they find the same threshold where
     every run's climbed flag agrees; checked to one halving (the levels can differ in the
     last bit: the static torque is computed by XLA on one side, by numpy on the other).
-    Per run: the search's time over its runs. ndsweep's also with the energy stop, as
-    `ndsweep torque` runs it."""
+    ndsweep's also with the energy stop, as `ndsweep torque` runs it. Returns the check's
+    figures and the three searches to time, each with its number of runs."""
     import numba
 
     from ndsweep.model.static import static_torque
@@ -168,34 +168,35 @@ def _threshold_rows(p, settings, peer, timed):
                 lo = m
         return hi
 
+    def on_one_thread():
+        numba.set_num_threads(1)
+        try:
+            return peer_threshold()
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+
     with_stop = dataclasses.replace(settings, energy_stop=True)
     ours = float(ndsweep.min_climb_torque_jit(p, settings).torque)
     ours_stop = float(ndsweep.min_climb_torque_jit(p, with_stop).torque)
-    numba.set_num_threads(1)
-    theirs = peer_threshold()
+    theirs = on_one_thread()
     gap = max(abs(ours - theirs), abs(ours_stop - theirs)) / (search.tol * t_static)
     if not gap <= 1.01:
         raise AssertionError(f"thresholds disagree: {ours}, {ours_stop} against {theirs}")
-    ours_s = timed(lambda: jax.block_until_ready(ndsweep.min_climb_torque_jit(p, settings)), 5)
-    stop_s = timed(lambda: jax.block_until_ready(ndsweep.min_climb_torque_jit(p, with_stop)), 5)
-    peer_s = timed(peer_threshold, 5)
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    print(f"one threshold ({runs} runs): ndsweep {ours_s * 1e3:.2f} ms ({stop_s * 1e3:.2f} ms "
-          f"with the energy stop), the peer's bisection {peer_s * 1e3:.2f} ms; thresholds "
-          f"{ours:.10f}, {ours_stop:.10f}, {theirs:.10f} (over m g b)")  # fmt: skip
-    return dict(
+    print(f"one threshold ({runs} runs): thresholds {ours:.10f}, {ours_stop:.10f} with the "
+          f"energy stop, the peer's {theirs:.10f} (over m g b)")  # fmt: skip
+    info = dict(
         runs=runs,
         torque=dict(ndsweep=ours, ndsweep_energy_stop=ours_stop, numba_peer=theirs),
         gap_in_halvings=gap,
-        rows=[
-            dict(side=f"ndsweep min_climb_torque_jit, one threshold, per run of its {runs}",
-                 seconds_per_trajectory=ours_s / runs),
-            dict(side="the same, with the energy stop (as `ndsweep torque`)",
-                 seconds_per_trajectory=stop_s / runs),
-            dict(side="numba peer, the same bisection, 1 thread, per run",
-                 seconds_per_trajectory=peer_s / runs),
-        ],
-    )  # fmt: skip
+    )
+    variants = {
+        f"ndsweep min_climb_torque_jit, one threshold, per run of its {runs}": (
+            lambda: jax.block_until_ready(ndsweep.min_climb_torque_jit(p, settings)), runs),
+        "the same, with the energy stop (as `ndsweep torque`)": (
+            lambda: jax.block_until_ready(ndsweep.min_climb_torque_jit(p, with_stop)), runs),
+        "numba peer, the same bisection, 1 thread, per run": (on_one_thread, runs),
+    }  # fmt: skip
+    return info, variants
 
 
 def numba_comparison(n, singles):
@@ -273,31 +274,41 @@ def numba_comparison(n, singles):
         )
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     one = levels[:singles]
-    ours(one[:1])  # compiles the batch of 1
-    peer(one[:1])
-    # (each side's best of 5 passes over the same single runs: one pass of 16 runs lasts
-    # about 10 ms, within the machine's drift)
-    ours_single = timed(lambda: [ours(one[i : i + 1]) for i in range(singles)], 5) / singles
-    numba.set_num_threads(1)
-    peer_single = timed(lambda: [peer(one[i : i + 1]) for i in range(singles)], 5) / singles
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    rows += [
-        dict(side="ndsweep, batch of 1", seconds_per_trajectory=ours_single),
-        dict(side="numba peer, batch of 1, 1 thread", seconds_per_trajectory=peer_single),
-    ]
-    # small batches and the Python API's single run, per trajectory
-    for k in (4, 16):
-        ours(one[:k])  # compiles the batch of k
-        rows.append(dict(side=f"ndsweep, batch of {k}",
-                         seconds_per_trajectory=timed(lambda k=k: ours(one[:k])) / k))  # fmt: skip
     inputs = [ndsweep.step_input(float(lv)) for lv in one]
-    jax.block_until_ready(ndsweep.simulate_jit(p, inputs[0], horizon, settings))
-    rows.append(dict(side="ndsweep simulate_jit (Python API), one run",
-                     seconds_per_trajectory=timed(lambda: [jax.block_until_ready(
-                         ndsweep.simulate_jit(p, x, horizon, settings)) for x in inputs], 5)
-                     / len(inputs)))  # fmt: skip
-    threshold = _threshold_rows(p, settings, peer, timed)
-    rows += threshold.pop("rows")
+
+    def peer_singles():
+        numba.set_num_threads(1)
+        try:
+            return [peer(one[i : i + 1]) for i in range(singles)]
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+
+    # The single runs, small batches and a threshold: each a pass over the same runs (a
+    # few to 15 ms), all timed in turn, seven rounds, the best of each: the machine's
+    # speed drifts within seconds, and a row timed in a moment of its own could land in
+    # another speed than its peer's row (one such run gave a batch of 4 6.9x and of 1
+    # 4.5x the peer).
+    variants = {
+        "ndsweep, batch of 1": (lambda: [ours(one[i : i + 1]) for i in range(singles)], singles),
+        "numba peer, batch of 1, 1 thread": (peer_singles, singles),
+        "ndsweep, batch of 4": (lambda: ours(one[:4]), one[:4].size),
+        "ndsweep, batch of 16": (lambda: ours(one[:16]), one[:16].size),
+        "ndsweep simulate_jit (Python API), one run": (lambda: [jax.block_until_ready(
+            ndsweep.simulate_jit(p, x, horizon, settings)) for x in inputs], singles),
+    }  # fmt: skip
+    threshold, searches = _threshold_rows(p, settings, peer)
+    variants.update(searches)
+    best = {}
+    for fn, _ in variants.values():
+        fn()  # compiles
+    for _ in range(7):
+        for name, (fn, count) in variants.items():
+            t0 = time.perf_counter()
+            fn()
+            per = (time.perf_counter() - t0) / count
+            best[name] = min(best.get(name, np.inf), per)
+    rows += [dict(side=name, seconds_per_trajectory=best[name]) for name in variants]
+    peer_single = best["numba peer, batch of 1, 1 thread"]
     peer2, peer1 = rows[1]["seconds_per_trajectory"], peer_single
     for r in rows:
         r["vs_numba_2_threads"] = peer2 / r["seconds_per_trajectory"]
