@@ -488,6 +488,13 @@ events = []  # the compilation cache's: a request at each compile, a hit where i
 jax.monitoring.register_event_listener(
     lambda event, **_: events.append(event) if "compilation_cache" in event else None
 )
+missed = []  # the compile time of each request the cache did not answer
+def on_compile(event, duration, **_):
+    if event == "/jax/core/compile/backend_compile_duration":
+        asked = events.count("/jax/compilation_cache/compile_requests_use_cache")
+        if asked > events.count("/jax/compilation_cache/cache_hits") + len(missed):
+            missed.append(duration)
+jax.monitoring.register_event_duration_secs_listener(on_compile)
 cart = ndsweep.load_cart({str(PAPER_CART)!r})
 p = ndsweep.to_groups(cart, 0.016)
 df, run = ndsweep.trajectory(
@@ -500,6 +507,7 @@ print(json.dumps(dict(
     traced="diffrax" in sys.modules,
     requests=events.count("/jax/compilation_cache/compile_requests_use_cache"),
     hits=events.count("/jax/compilation_cache/cache_hits"),
+    missed=missed,
 )))
 """
 
@@ -513,9 +521,15 @@ def test_a_warm_time_series_does_not_import_the_integrator():
     runs = [_run(ROOT / ".jax_cache", _SERIES) for _ in range(2)]
     first, second = runs
     assert not second["traced"]
-    # nor compiles anything: every compile it asks for is read from the compilation
-    # cache, the small programs' too (the start, the summary and the derived columns
-    # compile in about 0.3 s each, under the threshold of 0.5 s that was once set)
-    assert second["requests"] > 0 and second["hits"] == second["requests"]
+    # nor compiles anything that costs: every compile it asks for is read from the
+    # compilation cache, except a program whose compile takes about the cache's threshold
+    # (`MIN_CACHED_COMPILE_S`, 0.05 s; such a program is not kept, and at 0.04 s was not
+    # in one run). The small programs were once compiled every time (about 0.3 s each,
+    # under a threshold of 0.5 s that was once set): a miss of 0.2 s or more fails.
+    from ndsweep.config import MIN_CACHED_COMPILE_S
+
+    assert second["requests"] > 0
+    assert second["hits"] + len(second["missed"]) == second["requests"]
+    assert all(s < 4 * MIN_CACHED_COMPILE_S for s in second["missed"]), second["missed"]
     assert second["rows"] > 10 and float.fromhex(second["t_top"]) > 0  # it climbed
     assert (second["t_top"], second["c"]) == (first["t_top"], first["c"])
