@@ -261,11 +261,9 @@ class Packing:
         width, then widened (booleans as 0 and 1). Complex results are refused."""
         parts = []
         for flat, dtype in zip(flats, self.dtypes, strict=True):
-            if dtype.kind == "b":
-                parts.append(flat.astype(np.int64))
-            elif dtype.kind == "c" or dtype.itemsize > 8:
+            if dtype.kind == "c" or dtype.itemsize > 8:
                 raise TypeError(f"a program's result of dtype {dtype} cannot be packed")
-            elif dtype.kind in "iu" and dtype.itemsize < 8:
+            if _widened(dtype):
                 parts.append(flat.astype(np.int64))  # (exact: every value fits)
             else:
                 width = _SIGNED[dtype.itemsize]
@@ -280,7 +278,7 @@ class Packing:
         for dtype, size in zip(self.dtypes, self.sizes, strict=True):
             part = words[..., start : start + size]
             start += size
-            if dtype.kind == "b" or (dtype.kind in "iu" and dtype.itemsize < 8):
+            if _widened(dtype):
                 flats.append(part.astype(dtype))
             else:
                 width = _SIGNED[dtype.itemsize]
@@ -308,6 +306,12 @@ _SIGNED = {
     4: np.dtype(np.int32),
     8: np.dtype(np.int64),
 }
+
+
+def _widened(dtype: np.dtype) -> bool:
+    """Whether `Packing.words` widens this dtype's values to int64 (booleans and integers
+    narrower than 64 bits), rather than rereading their bits."""
+    return dtype.kind == "b" or (dtype.kind in "iu" and dtype.itemsize < 8)
 
 
 def _bitcast(x: Any, dtype: Any, xp: Any) -> Any:
@@ -339,11 +343,13 @@ class StoredJit:
         leaves, tree = jax.tree.flatten((args, data))
         leaves = [_as_array(x) for x in leaves]
         avals = tuple((x.shape, x.dtype.str) for x in leaves)
-        return (
-            (self.name, tuple(sorted(static.items())), tree, avals),
-            tree,
-            leaves,
-        )
+        return self._call_key(static, tree, avals), tree, leaves
+
+    def _call_key(self, static: dict, tree: Any, avals: tuple) -> tuple:
+        """The key of a call's program in this process (`_loaded`) and in the store
+        (`_file`): the static arguments (without their data fields), the structure and
+        the shapes and dtypes of the arrays."""
+        return (self.name, tuple(sorted(static.items())), tree, avals)
 
     def path_for(self, *args: Any, **static: Any) -> Path | None:
         """The stored file of the program that a call with these arguments runs (None
@@ -405,7 +411,7 @@ class StoredJit:
         )
         if any(x.shape[:1] != (n,) for x in batched_leaves[:count]):
             raise ValueError(f"every argument needs a leading axis of {n} (one per device)")
-        key = (self.name, tuple(sorted(key_static.items())), tree, avals)
+        key = self._call_key(key_static, tree, avals)
         run = _loaded.get(key)
         if run is None:
             first = [x[0] for x in batched_leaves[:count]] + batched_leaves[count:]
