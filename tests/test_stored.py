@@ -1,7 +1,8 @@
-"""Stored executables (`ndsweep.engine.stored`): a second process loads what the first
-traced, and computes the same numbers; a damaged file is replaced; the key follows
-everything a program depends on; without a cache nothing is stored; and the command line
-answers --version without importing JAX."""
+"""Stored executables (`ndsweep.engine.stored`, `ndsweep.engine.executables`): a second
+process loads what the first traced, and runs each device's executable read from its file,
+whether it was compiled or read from the compilation cache, with the same numbers; a
+damaged file is replaced; the key follows everything a program depends on; without a
+cache nothing is stored; and the command line answers --version without importing JAX."""
 
 import dataclasses
 import json
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 import ndsweep
-from ndsweep.engine import stored
+from ndsweep.engine import executables, stored
 from ndsweep.engine.jitted import _STORED
 
 from .helpers import PAPER_CART, ROOT
@@ -25,6 +26,7 @@ from .helpers import PAPER_CART, ROOT
 _SCRIPT = f"""
 import json, sys, warnings
 import ndsweep
+from ndsweep.engine import executables
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     p = ndsweep.to_groups(ndsweep.load_cart({str(PAPER_CART)!r}), 0.016)
@@ -34,6 +36,7 @@ print(json.dumps(dict(
     t_top=float(th.run.t_top).hex(),
     steps=int(th.run.steps),
     traced="diffrax" in sys.modules,
+    read=executables.READ[0],
     warnings=[str(w.message) for w in caught],
 )))
 """
@@ -51,9 +54,9 @@ def _run(cache, script=_SCRIPT, **env):
     return json.loads(out.stdout)
 
 
-def _files(cache):
+def _files(cache, suffix=".exported"):
     folder = cache / "ndsweep-exported"
-    return sorted(f.name for f in folder.glob("*.exported")) if folder.is_dir() else []
+    return sorted(f.name for f in folder.glob(f"*{suffix}")) if folder.is_dir() else []
 
 
 def test_a_second_process_loads_what_the_first_traced(tmp_path):
@@ -64,11 +67,23 @@ def test_a_second_process_loads_what_the_first_traced(tmp_path):
     assert first["traced"]
     files = _files(cache)
     assert len(files) == 1 and files[0].startswith("min_climb_torque-")
+    # the first stored its executable (compiled fresh); the second runs it as read
+    (executable,) = _files(cache, executables.SUFFIX)
+    assert executable.startswith(files[0].removesuffix(".exported"))
     second = _run(cache)
     assert not second["traced"] and not second["warnings"]  # loaded, not traced
+    assert second["read"] == 1
     assert _files(cache) == files
+    # Without its executable's file the module is compiled again, the compilation cache
+    # answering; that executable cannot be serialised again (XLA's CPU client loses its
+    # kernels), so it is stored as the bytes the cache read, and a fresh process runs it.
+    (cache / "ndsweep-exported" / executable).unlink()
+    from_cache = _run(cache)
+    assert from_cache["read"] == 0 and _files(cache, executables.SUFFIX) == [executable]
+    again = _run(cache)
+    assert again["read"] == 1 and not again["warnings"]
     # the same numbers, to the last bit, whichever way the program came
-    for r in (first, second):
+    for r in (first, second, from_cache, again):
         assert (r["torque"], r["t_top"], r["steps"]) == (
             plain["torque"],
             plain["t_top"],
@@ -76,7 +91,15 @@ def test_a_second_process_loads_what_the_first_traced(tmp_path):
         )
     assert float.fromhex(first["torque"]) > 0
 
-    # a damaged file: a warning, traced again, rewritten, the same numbers
+    # a damaged executable: a warning, compiled again, rewritten, the same numbers
+    path = cache / "ndsweep-exported" / executable
+    path.write_bytes(path.read_bytes()[:1000])
+    damaged = _run(cache)
+    assert damaged["read"] == 0 and not damaged["traced"]
+    assert any("unreadable" in w and executable in w for w in damaged["warnings"])
+    assert damaged["torque"] == plain["torque"] and path.stat().st_size > 1000
+
+    # a damaged module: a warning, traced again, rewritten, the same numbers
     path = cache / "ndsweep-exported" / files[0]
     path.write_bytes(path.read_bytes()[:1000])
     third = _run(cache)
@@ -396,7 +419,7 @@ _LOCKING = """
 import json, os, sys, time
 import jax.numpy as jnp
 import ndsweep
-from ndsweep.engine import stored
+from ndsweep.engine import executables, stored
 if os.environ.get("HOLD"):
     dispatch = stored._Loaded.dispatch
     def slow(self, flats):
@@ -495,6 +518,7 @@ def on_compile(event, duration, **_):
         if asked > events.count("/jax/compilation_cache/cache_hits") + len(missed):
             missed.append(duration)
 jax.monitoring.register_event_duration_secs_listener(on_compile)
+from ndsweep.engine import executables
 cart = ndsweep.load_cart({str(PAPER_CART)!r})
 p = ndsweep.to_groups(cart, 0.016)
 df, run = ndsweep.trajectory(
@@ -508,6 +532,7 @@ print(json.dumps(dict(
     requests=events.count("/jax/compilation_cache/compile_requests_use_cache"),
     hits=events.count("/jax/compilation_cache/cache_hits"),
     missed=missed,
+    read=executables.READ[0],
 )))
 """
 
@@ -521,15 +546,38 @@ def test_a_warm_time_series_does_not_import_the_integrator():
     runs = [_run(ROOT / ".jax_cache", _SERIES) for _ in range(2)]
     first, second = runs
     assert not second["traced"]
-    # nor compiles anything that costs: every compile it asks for is read from the
-    # compilation cache, except a program whose compile takes about the cache's threshold
-    # (`MIN_CACHED_COMPILE_S`, 0.05 s; such a program is not kept, and at 0.04 s was not
-    # in one run). The small programs were once compiled every time (about 0.3 s each,
-    # under a threshold of 0.5 s that was once set): a miss of 0.2 s or more fails.
+    # nor compiles anything that costs: its programs' executables are read from their
+    # files (`ndsweep.engine.executables`), and any compile it still asks for is read from
+    # the compilation cache, except a program whose compile takes about the cache's
+    # threshold (`MIN_CACHED_COMPILE_S`, 0.05 s; such a program is not kept, and at 0.04 s
+    # was not in one run). The small programs were once compiled every time (about 0.3 s
+    # each, under a threshold of 0.5 s that was once set): a miss of 0.2 s or more fails.
     from ndsweep.config import MIN_CACHED_COMPILE_S
 
-    assert second["requests"] > 0
+    assert second["read"] > 0
     assert second["hits"] + len(second["missed"]) == second["requests"]
     assert all(s < 4 * MIN_CACHED_COMPILE_S for s in second["missed"]), second["missed"]
     assert second["rows"] > 10 and float.fromhex(second["t_top"]) > 0  # it climbed
     assert (second["t_top"], second["c"]) == (first["t_top"], first["c"])
+
+
+def test_an_executable_is_kept_apart_by_the_machine_it_was_compiled_on(monkeypatch):
+    # XLA compiles for this machine's processor and under its XLA flags: another machine
+    # sharing the cache folder, or other flags, must not read this one's executables.
+    module = stored.store_dir() or ROOT
+    device = jax.devices()[0]
+    here = executables.path_for(module / "p-0.exported", device)
+    for change in ("XLA_FLAGS", "processor"):
+        monkeypatch.setattr(executables, "_machine", [])
+        if change == "XLA_FLAGS":
+            monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_other=1")
+        else:
+            import platform
+
+            monkeypatch.setattr(platform, "processor", lambda: "another processor")
+        assert executables.path_for(module / "p-0.exported", device) != here
+        monkeypatch.undo()
+    monkeypatch.setattr(executables, "_machine", [])
+    assert executables.path_for(module / "p-0.exported", device) == here
+    other = executables.path_for(module / "p-0.exported", jax.devices()[-1])
+    assert (other == here) == (len(jax.devices()) == 1)

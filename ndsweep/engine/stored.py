@@ -6,7 +6,9 @@ Tracing and lowering the integrator cost a small job most of its wall time: a wa
 persistent compilation cache skips only the compile after the trace). So each entry point
 (`StoredJit`) is exported with `jax.export` on its first call for a given key and the
 serialised module is written next to JAX's compilation cache; a later process loads it
-(about 50 ms), and JAX's compilation cache supplies its executable.
+(about 50 ms). Each device's executable of it is stored beside it as well
+(`ndsweep.engine.executables`) and read back directly; where none is stored yet, the
+module is lowered and JAX's compilation cache supplies the executable.
 
 The key of a stored module is everything that could change what it computes:
 - the entry point's name and its static arguments (the solver and search settings; the
@@ -59,6 +61,7 @@ from ..atomic import atomic_write_bytes
 from ..config import configuration
 from ..errors import NdsweepWarning
 from ..provenance import source_digest, versions
+from . import executables
 
 FORMAT = 3  # of the stored files; another format is traced again
 SUFFIX = ".exported"
@@ -445,7 +448,7 @@ class StoredJit:
                 if loaded is not None:
                     lock.release()
                     exported, out_tree, out_packing = loaded
-                    return _Loaded(exported, packing, out_tree, out_packing)
+                    return _Loaded(exported, packing, out_tree, out_packing, path=path)
             return self._trace(tree, static, packing, path, lock)
         except BaseException:
             lock.release()
@@ -513,7 +516,7 @@ class StoredJit:
         # compile the same program and share the compilation cache's entry; it also
         # compiles it for the other devices of a block side by side. It holds the lock
         # until that first compile.
-        return _Loaded(exported, packing, out_tree, out_packing, lock=lock)
+        return _Loaded(exported, packing, out_tree, out_packing, lock=lock, path=path)
 
     def _load(self, path: Path, packing: Packing) -> tuple | None:
         try:
@@ -683,8 +686,10 @@ class _Loaded(Program):
         out_tree: Any,
         out_packing: Packing,
         lock: _CompileLock | None = None,
+        path: Path | None = None,
     ):
         self.call = jax.jit(exported.call)
+        self.path = path  # the stored module's file (its executables lie beside it)
         # Just exported by this process, `lock` held (`_CompileLock`): its first compile is
         # a real one, which writes the compilation cache's entry; the other devices, and
         # other processes, then read it. The lock is released once that compile is made.
@@ -756,12 +761,23 @@ class _Loaded(Program):
             self.lock = None
 
     def _compile(self, device: Any) -> None:
-        self.compiled[device.id] = self.call.lower(
-            *(
-                jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=SingleDeviceSharding(device))
-                for a in self.in_avals
+        """The executable for `device`: read from its file where one is stored
+        (`ndsweep.engine.executables`), or compiled (the compilation cache answers, if it
+        holds it) and stored."""
+        stored = None if self.path is None else executables.path_for(self.path, device)
+        compiled = None if stored is None else executables.read(stored, device, self.in_avals)
+        if compiled is None:
+            lowered = self.call.lower(
+                *(
+                    jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=SingleDeviceSharding(device))
+                    for a in self.in_avals
+                )
             )
-        ).compile()
+            if stored is None:
+                compiled = lowered.compile()
+            else:
+                compiled = executables.compile_and_store(lowered, stored)
+        self.compiled[device.id] = compiled
 
 
 def clear(name: str | None = None, stored: bool = True) -> None:
@@ -771,5 +787,6 @@ def clear(name: str | None = None, stored: bool = True) -> None:
         del _loaded[key]
     folder = store_dir()
     if stored and folder is not None and folder.is_dir():
-        for f in folder.glob(f"{name or '*'}-*{SUFFIX}"):
-            f.unlink(missing_ok=True)
+        for suffix in (SUFFIX, executables.SUFFIX):
+            for f in folder.glob(f"{name or '*'}-*{suffix}"):
+                f.unlink(missing_ok=True)

@@ -1,0 +1,278 @@
+"""Each device's compiled executable of a stored module, stored beside the module.
+
+A stored module (`ndsweep.engine.stored`) spares a warm process the trace, but it still had
+to be lowered (about 0.1 to 0.2 s of Python for the integrator's programs) and its
+executable looked up in JAX's compilation cache (a key that hashes the whole module) before
+its first run, once per device, the devices' lowerings one after the other under Python's
+lock. So the executable that a compile gives each device is stored too, in a file of its
+own, and a later process reads it back directly: XLA's deserialisation, the devices side
+by side.
+
+What is stored is what JAX's compilation cache holds and how it loads it: the serialised
+executable (of a fresh compile, or the cache's own bytes where the cache answered the
+compile) and the compile options it was compiled or read under (they name its device), with
+the wrapper that `jax.experimental.serialize_executable` pickles around it (the arguments'
+shardings and the results' structure). Two traps of XLA's CPU client shape this:
+- an executable it deserialised cannot be serialised again (its kernels are lost: running
+  the copy fails with "Function ... not found"), so an executable the compilation cache
+  supplied is stored as the bytes the cache read (`_CacheReads`), or not at all;
+- a deserialised executable run in a process that has not made JAX's LAPACK set-up
+  crashes (a segmentation fault, jax-ml/jax#28908), even one that calls no LAPACK; the set-up
+  is made before any read (`_initialize_lapack`), as JAX makes it when it lowers an
+  exported module.
+
+The file's name holds the module's (its key: the program, the package versions, ndsweep's
+source), the device, and the machine (`machine_key`: XLA's runtime, the XLA flags and the
+processor, for which XLA compiled the code). A file that cannot be read, or whose
+executable does not take the module's arguments on the device, is deleted with a warning
+and the program compiled again. Where the cache's bytes cannot be had (another JAX, whose
+internals differ), nothing is stored and each process compiles as before.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import pickle
+import threading
+import warnings
+import zlib
+from pathlib import Path
+from typing import Any, ClassVar
+
+import jax
+
+from ..atomic import atomic_write_bytes
+from ..errors import NdsweepWarning
+
+SUFFIX = ".xla"
+FORMAT = 1  # of the files; another format is compiled again
+#: How many executables this process has read from their files (for tests and profiles).
+READ: list[int] = [0]
+_machine: list[str] = []  # the machine key, computed once per process
+
+
+def machine_key() -> str:
+    """What an executable depends on beyond its module (whose key holds the package
+    versions): XLA's runtime, the XLA flags it was compiled under, and the processor (XLA
+    compiles for the host's CPU features: an executable from another machine that shares
+    this cache folder could use instructions this one lacks)."""
+    if not _machine:
+        import platform
+
+        cpu = f"{platform.machine()} {platform.processor()}"
+        try:
+            with open("/proc/cpuinfo") as f:  # Linux: the model and its feature flags
+                cpu += "".join(sorted({x for x in f if x.startswith(("model name", "flags"))}))
+        except OSError:
+            pass
+        client = jax.devices()[0].client
+        text = json.dumps(
+            [client.platform, client.platform_version, os.environ.get("XLA_FLAGS", ""), cpu]
+        )
+        _machine.append(hashlib.sha256(text.encode()).hexdigest()[:16])
+    return _machine[0]
+
+
+def path_for(module: Path, device: Any) -> Path:
+    """The file of the executable of the stored module `module` for `device`."""
+    return module.with_name(f"{module.stem}-{machine_key()}-d{device.id}{SUFFIX}")
+
+
+def compile_and_store(lowered: Any, path: Path) -> Any:
+    """`lowered.compile()`, the executable then stored at `path` for the next process
+    (atomically; a cache folder that cannot be written warns, and the next process
+    compiles again)."""
+    with _CacheReads() as read:
+        compiled = lowered.compile()
+    if read.options is None or (read.hit and read.raw is None):
+        return compiled  # not what the cache would hold: nothing is stored
+    try:
+        executable, in_tree, out_tree = _serialize(compiled, read.raw if read.hit else None)
+    except (ValueError, NotImplementedError, AttributeError):  # none XLA can serialise
+        return compiled
+    item = dict(
+        format=FORMAT, executable=executable, options=read.options, in_tree=in_tree,
+        out_tree=out_tree,
+    )  # fmt: skip
+    data = zlib.compress(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL), 1)
+    try:  # (level 1: a fifth of the size, some 10 ms to read back)
+        atomic_write_bytes(path, lambda tmp: Path(tmp).write_bytes(data))
+    except OSError as e:
+        warnings.warn(
+            f"cannot store the executable {path} ({e.strerror or e}); the next process "
+            "will compile it again",
+            NdsweepWarning,
+            stacklevel=5,
+        )
+    return compiled
+
+
+def read(path: Path, device: Any, in_avals: Any) -> Any:
+    """The executable stored at `path` for `device` (a `jax.stages.Compiled`), or None
+    where there is none. A file that cannot be read, or whose executable does not take
+    arguments of `in_avals` on `device`, is deleted with a warning."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    try:
+        item = pickle.loads(zlib.decompress(data))
+        if item.get("format") != FORMAT:
+            raise ValueError(f"format {item.get('format')}, expected {FORMAT}")
+        compiled = _deserialize(item, device)
+        takes = [(a.shape, a.dtype) for a in compiled.in_avals[0]]
+        if takes != [(a.shape, a.dtype) for a in in_avals] or any(
+            s.device_set != {device} for s in compiled.input_shardings[0]
+        ):
+            raise ValueError("it does not take the module's arguments on this device")
+    except MemoryError:
+        raise
+    except Exception as e:
+        warnings.warn(
+            f"stored executable {path} is unreadable ({type(e).__name__}: {e}); "
+            "deleted, compiling again",
+            NdsweepWarning,
+            stacklevel=5,
+        )
+        try:
+            path.unlink(missing_ok=True)
+        except OSError:  # a read-only cache: it stays, and is compiled past each time
+            pass
+        return None
+    READ[0] += 1
+    return compiled
+
+
+class _CacheReads:
+    """What a compile in this thread asked of JAX's compilation cache: the compile options
+    of its lookup (`options`), whether the cache answered it (`hit`, JAX's own monitoring
+    event), and then the serialised executable it read (`raw`). Found by wrapping the
+    cache's two module functions that JAX's compiler calls with them (where this JAX has
+    them; otherwise `options` stays None, and nothing is stored)."""
+
+    _local = threading.local()
+    _installed: ClassVar[list[bool]] = []
+
+    def __enter__(self) -> _CacheReads:
+        self.hit: bool = False
+        self.raw: bytes | None = None
+        self.options: bytes | None = None
+        self._install()
+        self._local.current = self
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._local.current = None
+
+    @classmethod
+    def _current(cls) -> _CacheReads | None:
+        return getattr(cls._local, "current", None)
+
+    @classmethod
+    def _install(cls) -> None:
+        if cls._installed:
+            return
+        cls._installed.append(True)
+
+        def on_event(event: str, **_: Any) -> None:
+            current = cls._current()
+            if current is not None and event == "/jax/compilation_cache/cache_hits":
+                current.hit = True
+
+        try:
+            from jax._src import compilation_cache as cc
+
+            get, extract = cc.get_executable_and_time, cc.extract_executable_and_time
+        except (ImportError, AttributeError):
+            return
+        jax.monitoring.register_event_listener(on_event)
+
+        def get_and_keep(cache_key: str, compile_options: Any, *args: Any, **kw: Any) -> Any:
+            current = cls._current()
+            if current is not None:
+                current.options = compile_options.SerializeAsString()
+            return get(cache_key, compile_options, *args, **kw)
+
+        def extract_and_keep(executable_and_time: bytes) -> tuple[bytes, int]:
+            serialized, compile_time = extract(executable_and_time)
+            current = cls._current()
+            if current is not None:
+                current.raw = bytes(serialized)
+            return serialized, compile_time
+
+        cc.get_executable_and_time = get_and_keep  # type: ignore[assignment]  # (same call)
+        cc.extract_executable_and_time = extract_and_keep
+
+
+class _Pickler(pickle.Pickler):
+    """`jax.experimental.serialize_executable`'s pickling of an executable's wrapper, with
+    the executable itself as the bytes `raw` where given (the compilation cache's), or
+    serialised as the cache serialises a fresh one."""
+
+    def __init__(self, file: Any, raw: bytes | None):
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self.raw = raw
+
+    def persistent_id(self, obj: Any) -> Any:
+        from jax._src.lib import _jax
+        from jax._src.lib import xla_client as xc
+
+        if isinstance(obj, xc.LoadedExecutable | _jax.Executable):
+            if self.raw is not None:
+                return ("exec", self.raw)
+            if hasattr(obj, "serialize"):
+                return ("exec", obj.serialize())
+            return ("exec", obj.client.serialize_executable(obj))
+        if isinstance(obj, xc.Device):
+            return ("device", obj.id)
+        if isinstance(obj, xc.Client):
+            return ("client",)
+        return None
+
+
+def _serialize(compiled: Any, raw: bytes | None) -> tuple[bytes, Any, Any]:
+    """`jax.experimental.serialize_executable.serialize`, the executable as `raw` where
+    given."""
+    unloaded = getattr(compiled._executable, "_unloaded_executable", None)
+    if unloaded is None or compiled._params.const_args:
+        raise NotImplementedError("this executable cannot be serialised")
+    args_info_flat, in_tree = jax.tree.flatten(compiled.args_info)
+    with io.BytesIO() as f:
+        _Pickler(f, raw).dump((unloaded, args_info_flat, compiled._no_kwargs))
+        return f.getvalue(), in_tree, compiled.out_tree
+
+
+def _initialize_lapack() -> None:
+    """JAX's set-up of its CPU LAPACK kernels (their FFI handlers), made when it lowers an
+    exported CPU module: without it a deserialised executable crashes when it runs."""
+    from jax._src.lax import linalg
+
+    linalg.initialize_lapack()
+
+
+def _deserialize(item: dict, device: Any) -> Any:
+    """`jax.experimental.serialize_executable.deserialize_and_load` on `device`, the
+    executable deserialised under its stored compile options, as the compilation cache
+    does."""
+    from jax._src.lib import xla_client as xc
+    from jax.experimental.serialize_executable import _JaxPjrtUnpickler
+
+    _initialize_lapack()
+    client = device.client
+    options = xc.CompileOptions.ParseFromString(item["options"])
+
+    class Unpickler(_JaxPjrtUnpickler):
+        def persistent_load(self, pid: Any) -> Any:
+            if pid[0] == "exec":
+                return client.deserialize_executable(pid[1], xc.DeviceList((device,)), options)
+            return super().persistent_load(pid)
+
+    unloaded, args_info_flat, no_kwargs = Unpickler(
+        io.BytesIO(item["executable"]), client, [device]
+    ).load()
+    args_info = item["in_tree"].unflatten(args_info_flat)
+    loaded = unloaded.load()
+    return jax.stages.Compiled(loaded, [], args_info, item["out_tree"], no_kwargs=no_kwargs)
