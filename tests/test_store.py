@@ -368,12 +368,31 @@ def test_unwritable_folder_is_refused(static_file, tmp_path, capsys):
         locked.chmod(0o700)
 
 
-def test_static_study_runs_in_chunks_and_streams_its_result(static_file, tmp_path):
+def run_study_file(study, folder):
+    out = folder / "first.parquet"
+    run_study(study, out, progress=False)
+    return out
+
+
+@pytest.mark.parametrize("keep", ["all", "none", "some"])
+def test_static_study_runs_in_chunks_and_streams_its_result(
+    static_file, tmp_path, monkeypatch, keep
+):
+    # `finish` keeps the chunks it made for the schema for the write while they fit in
+    # KEEP_BYTES, and makes the others again: the file is the same either way
+    if keep == "some":  # room for the first chunk (5 rows) and the last (2), not more
+        first = pq.ParquetFile(run_study_file(static_file, tmp_path)).read_row_group(0)
+        monkeypatch.setattr(SweepStore, "KEEP_BYTES", int(first.nbytes * 1.5))
+    elif keep == "none":
+        monkeypatch.setattr(SweepStore, "KEEP_BYTES", 0)
     out = tmp_path / "r.parquet"
     chunks = []
     df = run_study(static_file, out, progress=False, on_chunk=chunks.append)
     assert chunks == [0, 1, 2]  # 12 points in chunks of 5
     assert pq.ParquetFile(out).metadata.num_row_groups == 3  # one row group per chunk
+    written = pq.read_table(out)
+    assert written.to_pandas().equals(df) and written.schema.metadata
+    assert [pq.ParquetFile(out).metadata.row_group(i).num_rows for i in range(3)] == [5, 5, 2]
     # the closed form, point by point, in grid order
     expected = np.asarray(ndsweep.static_torque(df.h_r.to_numpy(), 6.46, 0.45))
     assert list(df.h_r) == sorted(df.h_r) and len(df) == 12

@@ -90,6 +90,9 @@ def _describe_change(old: dict, new: dict) -> str | None:
 class SweepStore:
     """The saved chunks of one run on `out` (see the module's doc)."""
 
+    #: The most bytes of transformed chunks `finish` keeps between its two passes.
+    KEEP_BYTES = 64 * 2**20
+
     def __init__(self, out: Path, fingerprint: dict, rows: list[int]):
         self.out = Path(out)
         self.dir = parts_dir(self.out)
@@ -261,14 +264,28 @@ class SweepStore:
         dataset folder of one file per chunk; then remove the saved chunks. The saved
         chunks go only once the result is on disk."""
         info = json.dumps({"versions": versions(), **meta}).encode()
+        # The chunks made for the schema are kept for the write while they fit in
+        # KEEP_BYTES (a small study's finish read and transformed each chunk twice: 0.12 s
+        # of a 16k-point map's 3 s); past that, each is made again when it is written.
+        kept: dict[int, pa.Table] = {}
+        room = [self.KEEP_BYTES]
 
         def chunk(i: int) -> pa.Table:
+            if i in kept:
+                return kept.pop(i)
             df = transform(pq.read_table(self.part(i)).to_pandas())
             return pa.Table.from_pandas(df, preserve_index=False)
 
+        def for_schema(i: int) -> pa.Schema:
+            table = chunk(i)
+            if table.nbytes <= room[0]:
+                room[0] -= table.nbytes
+                kept[i] = table
+            return table.schema
+
         # Chunks of different input types have different columns (a ramp's rate): the
         # file's schema is their union, a column missing from a chunk is null there.
-        schema = _union_schema([chunk(i).schema for i in range(len(self.rows))])
+        schema = _union_schema([for_schema(i) for i in range(len(self.rows))])
         schema = schema.with_metadata({**(schema.metadata or {}), METADATA_KEY: info})
 
         def conformed(i: int) -> pa.Table:
