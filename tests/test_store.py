@@ -385,9 +385,18 @@ def test_static_study_runs_in_chunks_and_streams_its_result(
         monkeypatch.setattr(SweepStore, "KEEP_BYTES", int(first.nbytes * 1.5))
     elif keep == "none":
         monkeypatch.setattr(SweepStore, "KEEP_BYTES", 0)
+    import ndsweep.study.sweep as sweep
+
+    made = []  # each chunk's transform for the file, in finish's two passes
+    real = sweep._with_si
+    monkeypatch.setattr(
+        sweep, "_with_si", lambda study, df: made.append(len(df)) or real(study, df)
+    )
     out = tmp_path / "r.parquet"
     chunks = []
     df = run_study(static_file, out, progress=False, on_chunk=chunks.append)
+    # kept: each chunk made once; none kept: twice; some: the second chunk twice
+    assert made == {"all": [5, 5, 2], "none": [5, 5, 2] * 2, "some": [5, 5, 2, 5]}[keep]
     assert chunks == [0, 1, 2]  # 12 points in chunks of 5
     assert pq.ParquetFile(out).metadata.num_row_groups == 3  # one row group per chunk
     written = pq.read_table(out)

@@ -7,8 +7,10 @@ cache nothing is stored; and the command line answers --version without importin
 import dataclasses
 import json
 import os
+import pickle
 import subprocess
 import sys
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -25,8 +27,13 @@ from .helpers import PAPER_CART, ROOT
 # (it is imported only to trace).
 _SCRIPT = f"""
 import json, sys, warnings
+import jax
 import ndsweep
 from ndsweep.engine import executables
+hits = []  # the compilation cache's answers
+jax.monitoring.register_event_listener(
+    lambda event, **_: hits.append(event) if event.endswith("cache_hits") else None
+)
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     p = ndsweep.to_groups(ndsweep.load_cart({str(PAPER_CART)!r}), 0.016)
@@ -37,6 +44,7 @@ print(json.dumps(dict(
     steps=int(th.run.steps),
     traced="diffrax" in sys.modules,
     read=executables.READ[0],
+    hits=len(hits),
     warnings=[str(w.message) for w in caught],
 )))
 """
@@ -79,7 +87,8 @@ def test_a_second_process_loads_what_the_first_traced(tmp_path):
     # kernels), so it is stored as the bytes the cache read, and a fresh process runs it.
     (cache / "ndsweep-exported" / executable).unlink()
     from_cache = _run(cache)
-    assert from_cache["read"] == 0 and _files(cache, executables.SUFFIX) == [executable]
+    assert from_cache["read"] == 0 and from_cache["hits"] >= 1
+    assert _files(cache, executables.SUFFIX) == [executable]
     again = _run(cache)
     assert again["read"] == 1 and not again["warnings"]
     # the same numbers, to the last bit, whichever way the program came
@@ -91,13 +100,14 @@ def test_a_second_process_loads_what_the_first_traced(tmp_path):
         )
     assert float.fromhex(first["torque"]) > 0
 
-    # a damaged executable: a warning, compiled again, rewritten, the same numbers
-    path = cache / "ndsweep-exported" / executable
-    path.write_bytes(path.read_bytes()[:1000])
+    # a damaged executable: a warning, deleted, compiled again, the same numbers (the
+    # process that refused it stores no executables: the next one does)
+    stored_executable = cache / "ndsweep-exported" / executable
+    stored_executable.write_bytes(stored_executable.read_bytes()[:1000])
     damaged = _run(cache)
     assert damaged["read"] == 0 and not damaged["traced"]
     assert any("unreadable" in w and executable in w for w in damaged["warnings"])
-    assert damaged["torque"] == plain["torque"] and path.stat().st_size > 1000
+    assert damaged["torque"] == plain["torque"] and not stored_executable.exists()
 
     # a damaged module: a warning, traced again, rewritten, the same numbers
     path = cache / "ndsweep-exported" / files[0]
@@ -106,6 +116,7 @@ def test_a_second_process_loads_what_the_first_traced(tmp_path):
     assert third["traced"]
     assert any("unreadable" in w and files[0] in w for w in third["warnings"])
     assert third["torque"] == plain["torque"] and path.stat().st_size > 1000
+    assert stored_executable.stat().st_size > 1000  # stored again
 
 
 def _key_file(**change):
@@ -559,6 +570,41 @@ def test_a_warm_time_series_does_not_import_the_integrator():
     assert all(s < 4 * MIN_CACHED_COMPILE_S for s in second["missed"]), second["missed"]
     assert second["rows"] > 10 and float.fromhex(second["t_top"]) > 0  # it climbed
     assert (second["t_top"], second["c"]) == (first["t_top"], first["c"])
+
+
+def test_an_executable_for_another_device_or_module_is_not_run(monkeypatch, tmp_path):
+    # A stored executable must be of its module and take its arguments on its device: a
+    # file that is not (another device's, another module's) is refused with a warning and
+    # deleted, the program compiled, with the right results; the process that refused it
+    # stores no more executables, and the next one stores it again.
+    devices = jax.devices()[:2]
+    if len(devices) < 2:
+        pytest.skip("needs two devices")
+    f = _tiny(monkeypatch, tmp_path)
+    shares = [(jnp.arange(4.0),), (jnp.arange(4.0) + 10.0,)]
+
+    def in_a_new_process():
+        stored.clear("tiny_test", stored=False)
+        monkeypatch.setattr(executables, "_failed", False)
+        outs = f.each(shares, devices, power=3)()
+        for (x,), out in zip(shares, outs, strict=True):
+            assert jnp.array_equal(out["y"], x**3)
+
+    in_a_new_process()  # traced and stored, with both executables
+    files = sorted(tmp_path.glob(f"tiny_test-*{executables.SUFFIX}"))
+    assert [p.name[-7:] for p in files] == ["-d0.xla", "-d1.xla"]
+    for case in ("device", "module"):
+        if case == "device":  # device 0's executable as device 1's
+            files[1].write_bytes(files[0].read_bytes())
+        else:  # device 1's, of another module
+            item = pickle.loads(zlib.decompress(files[1].read_bytes()))
+            item["module"] = "another module"
+            files[1].write_bytes(zlib.compress(pickle.dumps(item)))
+        with pytest.warns(ndsweep.NdsweepWarning, match="unreadable"):
+            in_a_new_process()
+        assert not files[1].exists() and executables._failed
+        in_a_new_process()
+        assert files[1].exists()
 
 
 def test_an_executable_is_kept_apart_by_the_machine_it_was_compiled_on(monkeypatch):

@@ -22,11 +22,17 @@ shardings and the results' structure). Two traps of XLA's CPU client shape this:
   exported module.
 
 The file's name holds the module's (its key: the program, the package versions, ndsweep's
-source), the device, and the machine (`machine_key`: XLA's runtime, the XLA flags and the
-processor, for which XLA compiled the code). A file that cannot be read, or whose
-executable does not take the module's arguments on the device, is deleted with a warning
-and the program compiled again. Where the cache's bytes cannot be had (another JAX, whose
-internals differ), nothing is stored and each process compiles as before.
+source), the device, and the machine (`machine_key`: XLA's runtime, the devices' kind, the
+XLA flags, the compile options JAX's configuration sets, and the processor, for which XLA
+compiled the code); the file holds the digest of the module it was compiled from. A file
+that cannot be read, or that is of another module, or whose executable does not take the
+module's arguments on the device and give its results, is deleted with a warning and the
+program compiled; that process then reads and stores no more executables (a JAX whose
+files cannot be read back warns once a process). Where the cache's bytes cannot be had
+(another JAX, whose internals differ), nothing is stored and each process compiles as
+before. (An executable that JAX's compilation cache supplied is whatever that cache holds:
+a compilation cache folder shared by machines with different processors hands out one
+machine's code to the other already, with or without these files.)
 """
 
 from __future__ import annotations
@@ -52,25 +58,43 @@ FORMAT = 1  # of the files; another format is compiled again
 #: How many executables this process has read from their files (for tests and profiles).
 READ: list[int] = [0]
 _machine: list[str] = []  # the machine key, computed once per process
+_failed = False  # a read failed in this process: no more reads or writes here
+_lock = threading.Lock()
 
 
 def machine_key() -> str:
     """What an executable depends on beyond its module (whose key holds the package
-    versions): XLA's runtime, the XLA flags it was compiled under, and the processor (XLA
-    compiles for the host's CPU features: an executable from another machine that shares
-    this cache folder could use instructions this one lacks)."""
+    versions): XLA's runtime and the devices' kind, the XLA flags and the compile options
+    that JAX's configuration sets (optimisation level and effort, among them), and the
+    processor (XLA compiles for the host's CPU features: an executable from another
+    machine that shares this cache folder could use instructions this one lacks)."""
     if not _machine:
         import platform
 
         cpu = f"{platform.machine()} {platform.processor()}"
-        try:
-            with open("/proc/cpuinfo") as f:  # Linux: the model and its feature flags
-                cpu += "".join(sorted({x for x in f if x.startswith(("model name", "flags"))}))
+        try:  # Linux: the model and its features (x86: model name, flags; Arm: CPU ...)
+            with open("/proc/cpuinfo") as f:
+                wanted = ("model name", "flags", "Features", "CPU implementer", "CPU part",
+                          "CPU architecture", "CPU variant")  # fmt: skip
+                cpu += "".join(sorted({x for x in f if x.startswith(wanted)}))
         except OSError:
             pass
         client = jax.devices()[0].client
+        try:
+            from jax._src import compiler
+
+            options = compiler.get_compile_options(1, 1, backend=client).SerializeAsString()
+        except Exception:  # noqa: BLE001 (another JAX: its configuration, as text)
+            options = repr(sorted(jax.config.values.items())).encode()
         text = json.dumps(
-            [client.platform, client.platform_version, os.environ.get("XLA_FLAGS", ""), cpu]
+            [
+                client.platform,
+                client.platform_version,
+                sorted({d.device_kind for d in jax.devices()}),
+                os.environ.get("XLA_FLAGS", ""),
+                hashlib.sha256(options).hexdigest(),
+                cpu,
+            ]
         )
         _machine.append(hashlib.sha256(text.encode()).hexdigest()[:16])
     return _machine[0]
@@ -81,24 +105,27 @@ def path_for(module: Path, device: Any) -> Path:
     return module.with_name(f"{module.stem}-{machine_key()}-d{device.id}{SUFFIX}")
 
 
-def compile_and_store(lowered: Any, path: Path) -> Any:
+def compile_and_store(lowered: Any, path: Path, module: str) -> Any:
     """`lowered.compile()`, the executable then stored at `path` for the next process
-    (atomically; a cache folder that cannot be written warns, and the next process
-    compiles again)."""
+    (atomically), for the module whose digest is `module`. Where it cannot be stored as
+    the compilation cache would hold it, or the folder cannot be written (a warning), or
+    a read failed in this process, nothing is stored: the next process compiles again."""
     with _CacheReads() as read:
         compiled = lowered.compile()
-    if read.options is None or (read.hit and read.raw is None):
-        return compiled  # not what the cache would hold: nothing is stored
+    if _failed or read.options is None or (read.hit and read.raw is None):
+        return compiled
     try:
         executable, in_tree, out_tree = _serialize(compiled, read.raw if read.hit else None)
-    except (ValueError, NotImplementedError, AttributeError):  # none XLA can serialise
+        item = dict(
+            format=FORMAT, module=module, executable=executable, options=read.options,
+            in_tree=in_tree, out_tree=out_tree,
+        )  # fmt: skip
+        data = zlib.compress(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL), 1)
+    except MemoryError:
+        raise
+    except Exception:  # noqa: BLE001 (an executable that cannot be serialised: not stored)
         return compiled
-    item = dict(
-        format=FORMAT, executable=executable, options=read.options, in_tree=in_tree,
-        out_tree=out_tree,
-    )  # fmt: skip
-    data = zlib.compress(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL), 1)
-    try:  # (level 1: a fifth of the size, some 10 ms to read back)
+    try:  # (zlib level 1: a fifth of the size, some 10 ms to read back)
         atomic_write_bytes(path, lambda tmp: Path(tmp).write_bytes(data))
     except OSError as e:
         warnings.warn(
@@ -110,47 +137,57 @@ def compile_and_store(lowered: Any, path: Path) -> Any:
     return compiled
 
 
-def read(path: Path, device: Any, in_avals: Any) -> Any:
+def read(path: Path, device: Any, module: str, in_avals: Any, out_avals: Any) -> Any:
     """The executable stored at `path` for `device` (a `jax.stages.Compiled`), or None
-    where there is none. A file that cannot be read, or whose executable does not take
-    arguments of `in_avals` on `device`, is deleted with a warning."""
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
+    where there is none. A file that cannot be read, or whose executable is not of the
+    module whose digest is `module`, or does not take arguments of `in_avals` on `device`
+    and give results of `out_avals`, is deleted with a warning (where it can be), and this
+    process stores and reads no more executables (a JAX whose executables cannot be read
+    back warns once a process, not at every program)."""
+    global _failed
+    if _failed:
         return None
     try:
-        item = pickle.loads(zlib.decompress(data))
+        item = pickle.loads(zlib.decompress(path.read_bytes()))
         if item.get("format") != FORMAT:
             raise ValueError(f"format {item.get('format')}, expected {FORMAT}")
+        if item.get("module") != module:
+            raise ValueError("it was compiled from another module")
         compiled = _deserialize(item, device)
         takes = [(a.shape, a.dtype) for a in compiled.in_avals[0]]
-        if takes != [(a.shape, a.dtype) for a in in_avals] or any(
-            s.device_set != {device} for s in compiled.input_shardings[0]
+        gives = [(a.shape, a.dtype) for a in jax.tree.leaves(compiled.out_info)]
+        if (
+            takes != [(a.shape, a.dtype) for a in in_avals]
+            or gives != [(a.shape, a.dtype) for a in out_avals]
+            or any(s.device_set != {device} for s in compiled.input_shardings[0])
         ):
             raise ValueError("it does not take the module's arguments on this device")
+    except FileNotFoundError:
+        return None
     except MemoryError:
         raise
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 (damaged, foreign, or unreadable by this JAX)
+        _failed = True
         warnings.warn(
-            f"stored executable {path} is unreadable ({type(e).__name__}: {e}); "
-            "deleted, compiling again",
+            f"stored executable {path} is unreadable ({type(e).__name__}: {e}); compiling again",
             NdsweepWarning,
             stacklevel=5,
         )
         try:
             path.unlink(missing_ok=True)
-        except OSError:  # a read-only cache: it stays, and is compiled past each time
+        except OSError:  # a read-only cache: it stays
             pass
         return None
-    READ[0] += 1
+    with _lock:
+        READ[0] += 1
     return compiled
 
 
 class _CacheReads:
     """What a compile in this thread asked of JAX's compilation cache: the compile options
-    of its lookup (`options`), whether the cache answered it (`hit`, JAX's own monitoring
-    event), and then the serialised executable it read (`raw`). Found by wrapping the
-    cache's two module functions that JAX's compiler calls with them (where this JAX has
+    of its lookup (`options`), whether the cache answered it (`hit`: the lookup returned an
+    executable), and then the serialised executable it read (`raw`). Found by wrapping the
+    cache's two module functions that JAX's compiler calls for them (where this JAX has
     them; otherwise `options` stays None, and nothing is stored)."""
 
     _local = threading.local()
@@ -160,12 +197,14 @@ class _CacheReads:
         self.hit: bool = False
         self.raw: bytes | None = None
         self.options: bytes | None = None
-        self._install()
+        with _lock:
+            self._install()
+        self._outer = self._current()
         self._local.current = self
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        self._local.current = None
+        self._local.current = self._outer
 
     @classmethod
     def _current(cls) -> _CacheReads | None:
@@ -176,25 +215,20 @@ class _CacheReads:
         if cls._installed:
             return
         cls._installed.append(True)
-
-        def on_event(event: str, **_: Any) -> None:
-            current = cls._current()
-            if current is not None and event == "/jax/compilation_cache/cache_hits":
-                current.hit = True
-
         try:
             from jax._src import compilation_cache as cc
 
             get, extract = cc.get_executable_and_time, cc.extract_executable_and_time
         except (ImportError, AttributeError):
             return
-        jax.monitoring.register_event_listener(on_event)
 
         def get_and_keep(cache_key: str, compile_options: Any, *args: Any, **kw: Any) -> Any:
+            found = get(cache_key, compile_options, *args, **kw)
             current = cls._current()
             if current is not None:
                 current.options = compile_options.SerializeAsString()
-            return get(cache_key, compile_options, *args, **kw)
+                current.hit = found[0] is not None
+            return found
 
         def extract_and_keep(executable_and_time: bytes) -> tuple[bytes, int]:
             serialized, compile_time = extract(executable_and_time)

@@ -447,8 +447,10 @@ class StoredJit:
                 loaded = self._load(path, packing)
                 if loaded is not None:
                     lock.release()
-                    exported, out_tree, out_packing = loaded
-                    return _Loaded(exported, packing, out_tree, out_packing, path=path)
+                    exported, out_tree, out_packing, digest = loaded
+                    return _Loaded(
+                        exported, packing, out_tree, out_packing, path=path, digest=digest
+                    )
             return self._trace(tree, static, packing, path, lock)
         except BaseException:
             lock.release()
@@ -495,10 +497,11 @@ class StoredJit:
             lock.release()
             return _Plain(jitted, packing, outs)
         out_tree, out_packing = outs[0]
+        serialized = bytes(exported.serialize())
         data = _dumps(
             {
                 "format": FORMAT,
-                "exported": bytes(exported.serialize()),
+                "exported": serialized,
                 "out": out_tree,
                 "out_avals": out_packing.avals,
             }
@@ -516,7 +519,10 @@ class StoredJit:
         # compile the same program and share the compilation cache's entry; it also
         # compiles it for the other devices of a block side by side. It holds the lock
         # until that first compile.
-        return _Loaded(exported, packing, out_tree, out_packing, lock=lock, path=path)
+        digest = _digest(serialized)
+        return _Loaded(
+            exported, packing, out_tree, out_packing, lock=lock, path=path, digest=digest
+        )
 
     def _load(self, path: Path, packing: Packing) -> tuple | None:
         try:
@@ -547,7 +553,12 @@ class StoredJit:
             except OSError:  # a read-only cache: it stays, and is traced past each time
                 pass
             return None
-        return exported, out_tree, out_packing
+        return exported, out_tree, out_packing, _digest(item["exported"])
+
+
+def _digest(module: bytes) -> str:
+    """The digest of a serialised module (its executables' files name it)."""
+    return hashlib.sha256(module).hexdigest()
 
 
 def _module_avals(avals: Any) -> list[tuple[tuple[int, ...], str]]:
@@ -687,9 +698,12 @@ class _Loaded(Program):
         out_packing: Packing,
         lock: _CompileLock | None = None,
         path: Path | None = None,
+        digest: str = "",
     ):
         self.call = jax.jit(exported.call)
         self.path = path  # the stored module's file (its executables lie beside it)
+        self.digest = digest  # the module's (`_digest`), which its executables' files hold
+        self.out_avals = exported.out_avals
         # Just exported by this process, `lock` held (`_CompileLock`): its first compile is
         # a real one, which writes the compilation cache's entry; the other devices, and
         # other processes, then read it. The lock is released once that compile is made.
@@ -765,7 +779,11 @@ class _Loaded(Program):
         (`ndsweep.engine.executables`), or compiled (the compilation cache answers, if it
         holds it) and stored."""
         stored = None if self.path is None else executables.path_for(self.path, device)
-        compiled = None if stored is None else executables.read(stored, device, self.in_avals)
+        compiled = None
+        if stored is not None:
+            compiled = executables.read(
+                stored, device, self.digest, self.in_avals, self.out_avals
+            )  # fmt: skip
         if compiled is None:
             lowered = self.call.lower(
                 *(
@@ -776,7 +794,7 @@ class _Loaded(Program):
             if stored is None:
                 compiled = lowered.compile()
             else:
-                compiled = executables.compile_and_store(lowered, stored)
+                compiled = executables.compile_and_store(lowered, stored, self.digest)
         self.compiled[device.id] = compiled
 
 
