@@ -241,30 +241,24 @@ class _CacheReads:
         cc.extract_executable_and_time = extract_and_keep
 
 
-class _Pickler(pickle.Pickler):
-    """`jax.experimental.serialize_executable`'s pickling of an executable's wrapper, with
+def _pickler(file: Any, raw: bytes | None) -> pickle.Pickler:
+    """`jax.experimental.serialize_executable`'s pickler of an executable's wrapper, with
     the executable itself as the bytes `raw` where given (the compilation cache's), or
     serialised as the cache serialises a fresh one."""
+    from jax._src.lib import _jax
+    from jax._src.lib import xla_client as xc
+    from jax.experimental.serialize_executable import _JaxPjrtPickler
 
-    def __init__(self, file: Any, raw: bytes | None):
-        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
-        self.raw = raw
+    class Pickler(_JaxPjrtPickler):
+        def persistent_id(self, obj: Any) -> Any:
+            if isinstance(obj, xc.LoadedExecutable | _jax.Executable):
+                if raw is not None:
+                    return ("exec", raw)
+                if hasattr(obj, "serialize"):
+                    return ("exec", obj.serialize())
+            return super().persistent_id(obj)
 
-    def persistent_id(self, obj: Any) -> Any:
-        from jax._src.lib import _jax
-        from jax._src.lib import xla_client as xc
-
-        if isinstance(obj, xc.LoadedExecutable | _jax.Executable):
-            if self.raw is not None:
-                return ("exec", self.raw)
-            if hasattr(obj, "serialize"):
-                return ("exec", obj.serialize())
-            return ("exec", obj.client.serialize_executable(obj))
-        if isinstance(obj, xc.Device):
-            return ("device", obj.id)
-        if isinstance(obj, xc.Client):
-            return ("client",)
-        return None
+    return Pickler(file)
 
 
 def _serialize(compiled: Any, raw: bytes | None) -> tuple[bytes, Any, Any]:
@@ -275,7 +269,7 @@ def _serialize(compiled: Any, raw: bytes | None) -> tuple[bytes, Any, Any]:
         raise NotImplementedError("this executable cannot be serialised")
     args_info_flat, in_tree = jax.tree.flatten(compiled.args_info)
     with io.BytesIO() as f:
-        _Pickler(f, raw).dump((unloaded, args_info_flat, compiled._no_kwargs))
+        _pickler(f, raw).dump((unloaded, args_info_flat, compiled._no_kwargs))
         return f.getvalue(), in_tree, compiled.out_tree
 
 

@@ -685,10 +685,11 @@ class _Plain(Program):
 
 
 class _Loaded(Program):
-    """A stored program loaded in this process: its module, compiled (in fact read from the
-    compilation cache) once per device it runs on (`load_on`), each device's executable
-    called directly on host arrays (`dispatch_on`). Called on JAX arrays (`dispatch`), it
-    goes through its jitted module, which compiles once more per device."""
+    """A stored program loaded in this process: its module, and once per device it runs on
+    (`load_on`) its executable, read from its stored file or compiled (in fact read from
+    the compilation cache; `_compile`), each device's executable called directly on host
+    arrays (`dispatch_on`). Called on JAX arrays (`dispatch`), it goes through its jitted
+    module, which compiles once more per device."""
 
     def __init__(
         self,
@@ -745,15 +746,14 @@ class _Loaded(Program):
         return self.dispatch_on(flats, device)
 
     def load_on(self, devices: list) -> None:
-        """Compile for the devices of `devices` not done yet (`compiled`), side by side
-        where there are two or more, except that a program just stored here is first
-        compiled for one alone, under its lock (the compile that writes the compilation
-        cache's entry, which the others then read): reading an executable from the
-        compilation cache takes 0.3 to 0.5 s a device here, most of it outside Python's
-        lock, and a block split over two devices would otherwise wait for one read after
-        the other. Each device's program is then called directly (`dispatch_on`), by
-        `StoredJit.each` and by a call on host values alike: one executable per device
-        serves both."""
+        """Get the executables of the devices of `devices` not done yet (`compiled`,
+        `_compile`), side by side where there are two or more, except that a program just
+        stored here is first compiled for one alone, under its lock (the compile that
+        writes the compilation cache's entry, which the others then read): reading an
+        executable takes 0.2 to 0.5 s a device here, most of it outside Python's lock, and
+        a block split over two devices would otherwise wait for one read after the other.
+        Each device's program is then called directly (`dispatch_on`), by `StoredJit.each`
+        and by a call on host values alike: one executable per device serves both."""
         new = list({d.id: d for d in devices if d.id not in self.compiled}.values())
         if new and self.fresh:
             try:  # just stored here: the first compile alone (under the lock, if held)

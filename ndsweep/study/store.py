@@ -268,7 +268,7 @@ class SweepStore:
         # KEEP_BYTES (a small study's finish read and transformed each chunk twice: 0.12 s
         # of a 16k-point map's 3 s); past that, each is made again when it is written.
         kept: dict[int, pa.Table] = {}
-        room = [self.KEEP_BYTES]
+        room = self.KEEP_BYTES
 
         def chunk(i: int) -> pa.Table:
             if i in kept:
@@ -277,9 +277,10 @@ class SweepStore:
             return pa.Table.from_pandas(df, preserve_index=False)
 
         def for_schema(i: int) -> pa.Schema:
+            nonlocal room
             table = chunk(i)
-            if table.nbytes <= room[0]:
-                room[0] -= table.nbytes
+            if table.nbytes <= room:
+                room -= table.nbytes
                 kept[i] = table
             return table.schema
 
